@@ -1,0 +1,35 @@
+# The two commands of the quick start: `make demo` and `make test`.
+# Each creates .venv and installs the pinned dependencies on first use.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-stamp
+RUNS   ?= runs
+
+.PHONY: demo test lint bench clean venv
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade "pip>=24"
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+# The paper's mission with and without the barrier, then Fig. 3 and Fig. 4.
+demo: $(STAMP)
+	$(BIN)/gcs simulate missions/paper.toml --log $(RUNS)/paper-cbf
+	$(BIN)/gcs simulate missions/paper.toml --no-cbf --log $(RUNS)/paper-nocbf
+	$(BIN)/gcs plot $(RUNS)/paper-cbf $(RUNS)/paper-nocbf --out $(RUNS)/figures
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+test: lint
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/python tools/bench_core.py
+
+clean:
+	rm -rf $(VENV) $(RUNS) .pytest_cache .ruff_cache

@@ -1,0 +1,1 @@
+"""What the supervisor (`gcs`) and the simulator (`agent_sim`) agree on: frames, MAVLink mapping, zenoh keys."""
