@@ -1,0 +1,93 @@
+"""Small validators shared by the codecs: each raises the module's error with a reason naming the field."""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+
+def _no_constants(name: str) -> Any:
+    # json accepts NaN/Infinity/-Infinity literals by default: refuse them at parse time.
+    raise ValueError(f"non-finite number {name} is not allowed")
+
+
+def load_json_object(data: bytes | bytearray | memoryview | str, max_bytes: int,
+                     err: type[Exception]) -> dict:
+    """Bytes -> dict, or raise `err` with the reason. Never returns a partly read object."""
+    if isinstance(data, str):
+        data = data.encode("utf-8")
+    data = bytes(data)
+    if len(data) > max_bytes:
+        raise err(f"payload of {len(data)} bytes exceeds the limit of {max_bytes}")
+    try:
+        obj = json.loads(data.decode("utf-8"), parse_constant=_no_constants)
+    except UnicodeDecodeError as e:
+        raise err(f"payload is not UTF-8: {e}") from None
+    except ValueError as e:  # JSONDecodeError is a ValueError, and so is _no_constants'
+        raise err(f"payload is not valid JSON: {e}") from None
+    if not isinstance(obj, dict):
+        raise err(f"payload must be a JSON object, got {type(obj).__name__}")
+    return obj
+
+
+def exact_keys(obj: dict, required: set[str], optional: set[str], err: type[Exception], what: str) -> None:
+    missing = required - obj.keys()
+    if missing:
+        raise err(f"{what}: missing key(s) {sorted(missing)}")
+    extra = obj.keys() - required - optional
+    if extra:
+        raise err(f"{what}: unexpected key(s) {sorted(extra)}")
+
+
+def finite(obj: dict, key: str, err: type[Exception], what: str, *, lo: float | None = None,
+           hi: float | None = None, positive: bool = False) -> float:
+    v = obj[key]
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise err(f"{what}.{key} must be a number, got {v!r}")
+    v = float(v)
+    if not math.isfinite(v):
+        raise err(f"{what}.{key} must be finite, got {v!r}")
+    if positive and v <= 0:
+        raise err(f"{what}.{key} must be > 0, got {v}")
+    if lo is not None and v < lo:
+        raise err(f"{what}.{key} must be >= {lo}, got {v}")
+    if hi is not None and v > hi:
+        raise err(f"{what}.{key} must be <= {hi}, got {v}")
+    return v
+
+
+def vector(obj: dict, key: str, n: int, err: type[Exception], what: str) -> tuple[float, ...]:
+    v = obj[key]
+    if not isinstance(v, list) or len(v) != n:
+        raise err(f"{what}.{key} must be a list of {n} numbers, got {v!r}")
+    out = []
+    for k, x in enumerate(v):
+        if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(float(x)):
+            raise err(f"{what}.{key}[{k}] must be a finite number, got {x!r}")
+        out.append(float(x))
+    return tuple(out)
+
+
+def integer(obj: dict, key: str, err: type[Exception], what: str, *, lo: int | None = None,
+            hi: int | None = None) -> int:
+    v = obj[key]
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise err(f"{what}.{key} must be an integer, got {v!r}")
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        raise err(f"{what}.{key} must be within [{lo}, {hi}], got {v}")
+    return v
+
+
+def boolean(obj: dict, key: str, err: type[Exception], what: str) -> bool:
+    v = obj[key]
+    if not isinstance(v, bool):
+        raise err(f"{what}.{key} must be true or false, got {v!r}")
+    return v
+
+
+def check_finite_out(value: float, name: str, err: type[Exception]) -> float:
+    """For encoders: refuse to send what the decoder would refuse."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise err(f"{name} must be a finite number, got {value!r}")
+    return float(value)

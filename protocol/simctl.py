@@ -1,0 +1,180 @@
+"""Control interface of the simulator (agent_sim): JSON over UDP on 127.0.0.1, one datagram each way.
+
+The supervisor and tests drive the simulator through this, never by importing agent_sim.
+
+Request  `{"v": 1, "id": <int>, "op": <op>, ...}`; reply `{"v": 1, "id": <same>, "ok": true, ...}` or
+`{"v": 1, "id": <same>, "ok": false, "error": "<reason>"}`. Ops:
+
+    ping                                  -> t, lockstep
+    step     dt [s] (sim time, > 0)       -> t, ticks. Lockstep only: advances by whole physics ticks
+                                             until at least dt has passed; the reply is sent after the
+                                             telemetry of the last tick has gone out.
+    status                                -> t, lockstep, vehicles, speed_up, tick_hz, stats {...}
+    truth                                 -> t, vehicles: [{sysid, position, velocity (world ENU), yaw
+                                             (ENU, rad), focal_length, mode, armed, link}]
+    fault    sysid, kind, at (sim s|null) -> scheduled. kind "silence": the vehicle's link goes dead (no
+                                             MAVLink in or out, no zenoh), the vehicle flies on and runs
+                                             its own failsafe; "remove": it vanishes (link dead and its
+                                             motion frozen). at null = now.
+    restore  sysid                        -> the link of a silenced vehicle comes back.
+
+The server remembers the last reply per client address, so a request re-sent with the same id after a
+lost reply is answered again without being executed twice.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import socket
+from typing import Any
+
+from . import _checks as c
+
+__all__ = ["FAULT_KINDS", "MAX_DATAGRAM", "OPS", "SimControlClient", "SimControlError", "decode_reply",
+           "decode_request", "encode_reply", "encode_request"]
+
+VERSION = 1
+MAX_DATAGRAM = 65000
+OPS = ("ping", "step", "status", "truth", "fault", "restore")
+FAULT_KINDS = ("silence", "remove")
+
+
+class SimControlError(RuntimeError):
+    """The simulator refused a control request, or a control message was malformed."""
+
+
+class _Malformed(ValueError):
+    pass
+
+
+def encode_request(req_id: int, op: str, **args: Any) -> bytes:
+    req = {"v": VERSION, "id": req_id, "op": op, **args}
+    decode_request(json.dumps(req).encode())  # validate what we send with the server's own check
+    return json.dumps(req, allow_nan=False).encode()
+
+
+def decode_request(data: bytes) -> dict:
+    """Validate a request; returns a dict with `id`, `op` and the op's arguments. Raises ValueError."""
+    obj = c.load_json_object(data, MAX_DATAGRAM, _Malformed)
+    what = "request"
+    if obj.get("v") != VERSION:
+        raise _Malformed(f"unsupported control version {obj.get('v')!r}, this side speaks {VERSION}")
+    for k in ("id", "op"):
+        if k not in obj:
+            raise _Malformed(f"request: missing key {k!r}")
+    c.integer(obj, "id", _Malformed, what, lo=0, hi=2**53)
+    op = obj["op"]
+    if op not in OPS:
+        raise _Malformed(f"unknown op {op!r}; known: {', '.join(OPS)}")
+    base = {"v", "id", "op"}
+    if op == "step":
+        c.exact_keys(obj, base | {"dt"}, set(), _Malformed, what)
+        c.finite(obj, "dt", _Malformed, what, positive=True, hi=3600.0)
+    elif op == "fault":
+        c.exact_keys(obj, base | {"sysid", "kind"}, {"at"}, _Malformed, what)
+        c.integer(obj, "sysid", _Malformed, what, lo=1, hi=254)
+        if obj["kind"] not in FAULT_KINDS:
+            raise _Malformed(f"fault kind must be one of {FAULT_KINDS}, got {obj['kind']!r}")
+        if obj.get("at") is not None:
+            c.finite(obj, "at", _Malformed, what, lo=0.0)
+    elif op == "restore":
+        c.exact_keys(obj, base | {"sysid"}, set(), _Malformed, what)
+        c.integer(obj, "sysid", _Malformed, what, lo=1, hi=254)
+    else:
+        c.exact_keys(obj, base, set(), _Malformed, what)
+    return obj
+
+
+def encode_reply(req_id: int | None, ok: bool, error: str | None = None, **fields: Any) -> bytes:
+    rep: dict[str, Any] = {"v": VERSION, "id": req_id, "ok": ok, **fields}
+    if not ok:
+        rep["error"] = error or "error"
+    return json.dumps(rep, allow_nan=False).encode()
+
+
+def decode_reply(data: bytes) -> dict:
+    obj = c.load_json_object(data, MAX_DATAGRAM, _Malformed)
+    if obj.get("v") != VERSION or "ok" not in obj or "id" not in obj:
+        raise _Malformed(f"not a control reply: {str(obj)[:200]}")
+    return obj
+
+
+class SimControlClient:
+    """Client of the control port. Blocking; one request at a time; safe to re-send after a timeout.
+
+    >>> sim = SimControlClient(14600)          # doctest: +SKIP
+    >>> sim.step(0.02)                          # doctest: +SKIP
+    0.02
+    """
+
+    def __init__(self, port: int, host: str = "127.0.0.1", timeout: float = 5.0, retries: int = 2):
+        if not 1 <= port <= 65535:
+            raise ValueError(f"control port must be within 1..65535, got {port}")
+        if not (math.isfinite(timeout) and timeout > 0):
+            raise ValueError(f"timeout must be > 0, got {timeout}")
+        self.address = (host, port)
+        self.timeout = timeout
+        self.retries = retries
+        self._ids = itertools.count(1)
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.bind(("127.0.0.1", 0))
+
+    def request(self, op: str, **args: Any) -> dict:
+        """Send one request and wait for its reply (re-sent up to `retries` times). Raises SimControlError."""
+        req_id = next(self._ids)
+        data = encode_request(req_id, op, **args)
+        for _ in range(self.retries + 1):
+            self._sock.sendto(data, self.address)
+            self._sock.settimeout(self.timeout)
+            try:
+                while True:
+                    raw, _ = self._sock.recvfrom(MAX_DATAGRAM)
+                    rep = decode_reply(raw)
+                    if rep["id"] == req_id:
+                        break  # a late reply to an earlier request is dropped
+            except TimeoutError:
+                continue
+            if not rep["ok"]:
+                raise SimControlError(f"{op}: {rep.get('error')}")
+            return rep
+        raise SimControlError(f"{op}: no reply from the simulator at {self.address} "
+                              f"within {self.timeout} s x {self.retries + 1}")
+
+    def ping(self) -> dict:
+        return self.request("ping")
+
+    def step(self, dt: float) -> float:
+        """Lockstep: advance the simulation by dt [s]; returns the new sim time [s]."""
+        return float(self.request("step", dt=float(dt))["t"])
+
+    def advance(self, duration: float, dt: float) -> float:
+        """Step repeatedly by dt until `duration` [s] of sim time has passed; returns the sim time."""
+        t = self.ping()["t"]
+        end = t + duration
+        while t < end - 1e-9:
+            t = self.step(min(dt, end - t))
+        return t
+
+    def status(self) -> dict:
+        return self.request("status")
+
+    def truth(self) -> dict:
+        """Ground truth of every vehicle (world ENU), for tests and logs; not what a controller should use."""
+        return self.request("truth")
+
+    def fault(self, sysid: int, kind: str = "silence", at: float | None = None) -> dict:
+        return self.request("fault", sysid=int(sysid), kind=kind, at=None if at is None else float(at))
+
+    def restore(self, sysid: int) -> dict:
+        return self.request("restore", sysid=int(sysid))
+
+    def close(self) -> None:
+        self._sock.close()
+
+    def __enter__(self) -> SimControlClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
