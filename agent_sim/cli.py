@@ -1,0 +1,124 @@
+"""`agent-sim`: command line of the simulator. See docs/agent-sim.md for every option."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+from protocol.geodesy import GeoOrigin
+
+from .mission import MissionError, default_mission, load_mission
+from .sim import Fault, SimConfig, Simulator, install_signal_handlers
+
+__all__ = ["build_parser", "main"]
+
+
+def _fault(text: str) -> tuple[int, float]:
+    try:
+        sysid, at = text.split("@")
+        s, t = int(sysid), float(at)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected SYSID@T (e.g. 2@30.5), got {text!r}") from None
+    if t < 0 or t != t:
+        raise argparse.ArgumentTypeError(f"fault time must be >= 0 s, got {text!r}")
+    return s, t
+
+
+def _home(text: str) -> GeoOrigin:
+    try:
+        lat, lon, alt = (float(x) for x in text.split(","))
+        return GeoOrigin(lat, lon, alt)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT (deg, deg, m AMSL), got {text!r}: {e}") \
+            from None
+
+
+def _port(text: str) -> int:
+    p = int(text)
+    if not 0 <= p <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be within 0..65535, got {p}")
+    return p
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="agent-sim", description="A team of PX4-like quadcopters with zoom "
+                                 "cameras in one process, speaking MAVLink 2 over UDP on 127.0.0.1.")
+    ap.add_argument("--vehicles", "-n", type=int, help="number of vehicles (default 1, or the mission's)")
+    ap.add_argument("--mission", help="mission TOML: start positions, lens, limits, client ports")
+    ap.add_argument("--base-port", type=_port, default=14540,
+                    help="vehicle i sends to the offboard client at 127.0.0.1:(BASE+i) (default 14540)")
+    ap.add_argument("--gcs-port", type=_port, default=14550,
+                    help="every vehicle also sends to a ground station here (default 14550; 0: none)")
+    ap.add_argument("--local-base-port", type=_port, default=0,
+                    help="vehicle i binds 127.0.0.1:(LOCAL+i) (default 0: ephemeral ports)")
+    clock = ap.add_mutually_exclusive_group()
+    clock.add_argument("--speed-up", type=float, default=1.0, help="run K times faster than real time")
+    clock.add_argument("--lockstep", action="store_true",
+                       help="advance only when a client steps the clock through the control port")
+    ap.add_argument("--tick-hz", type=float, default=100.0, help="physics and scheduling rate [Hz] (100)")
+    ap.add_argument("--control-port", type=_port, default=0,
+                    help="UDP control port on 127.0.0.1 (JSON, protocol.simctl); required with --lockstep")
+    ap.add_argument("--zenoh-port", type=_port, default=0,
+                    help="publish camera zoom state on zenoh, listening on tcp/127.0.0.1:PORT (0: off)")
+    ap.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                    help="also connect the zenoh peer to ENDPOINT (e.g. tcp/127.0.0.1:7447); repeatable")
+    ap.add_argument("--home", type=_home, default=GeoOrigin(),
+                    help="geodetic position of world (0,0,0): LAT,LON,ALT (default PX4 SITL's Zurich)")
+    ap.add_argument("--spacing", type=float, default=3.0, help="without --mission: metres between vehicles")
+    ap.add_argument("--silence", type=_fault, action="append", default=[], metavar="SYSID@T",
+                    help="at sim time T, vehicle SYSID's link goes dead (it flies on its failsafe); "
+                    "repeatable")
+    ap.add_argument("--remove", type=_fault, action="append", default=[], metavar="SYSID@T",
+                    help="at sim time T, vehicle SYSID vanishes (link dead, motion frozen); repeatable")
+    ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return ap
+
+
+def config_from_args(args: argparse.Namespace) -> SimConfig:
+    if args.mission:
+        mission = load_mission(args.mission)
+        if args.vehicles is not None and args.vehicles != mission.n:
+            raise MissionError(f"--vehicles {args.vehicles} contradicts the mission's {mission.n} agents")
+    else:
+        mission = default_mission(args.vehicles or 1, args.spacing)
+    faults = [Fault(s, "silence", t) for s, t in args.silence]
+    faults += [Fault(s, "remove", t) for s, t in args.remove]
+    return SimConfig(mission=mission, base_port=args.base_port, gcs_port=args.gcs_port,
+                     local_base_port=args.local_base_port, speed_up=args.speed_up, lockstep=args.lockstep,
+                     tick_hz=args.tick_hz, control_port=args.control_port, zenoh_port=args.zenoh_port,
+                     zenoh_connect=args.zenoh_connect, origin=args.home, faults=faults)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        cfg = config_from_args(args)
+        sim = Simulator(cfg)
+    except (MissionError, ValueError, OSError) as e:
+        print(f"agent-sim: {e}", file=sys.stderr)
+        return 2
+    install_signal_handlers(sim)
+    ready = {"vehicles": sim.n, "sysids": [i + 1 for i in range(sim.n)],
+             "client_ports": [lk.default_dests[0][1] for lk in sim.links],
+             "local_ports": [lk.local_port for lk in sim.links], "gcs_port": cfg.gcs_port or None,
+             "control_port": sim.control.port if sim.control else None,
+             "zenoh": f"tcp/127.0.0.1:{cfg.zenoh_port}" if cfg.zenoh_port else None,
+             "mission": cfg.mission.name, "lockstep": cfg.lockstep, "speed_up": cfg.speed_up}
+    # One machine-readable line on stdout tells scripts and tests that every socket is bound.
+    print("agent-sim ready " + json.dumps(ready), flush=True)
+    try:
+        sim.run()
+    finally:
+        stats = sim.stats()
+        sim.close()
+        logging.getLogger("agent_sim").info("stopped at t=%.2f s after %d ticks; %s", sim.t, sim.ticks,
+                                            json.dumps(stats))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

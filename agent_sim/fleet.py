@@ -1,0 +1,250 @@
+"""The vehicles' state and PX4-like autopilot logic, as arrays over the fleet.
+
+Modes, arming, setpoints and failsafes of all vehicles are arrays; each tick the mode logic and the
+velocity command are computed for everyone at once, and the handful of vehicles whose mode changes are
+reported back as events (so the simulator can send a heartbeat at once). World frame ENU [m, m/s];
+`yaw` is NED yaw [rad] as PX4 reports it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol.frames import ned_to_enu
+from protocol.mavlink import (
+    MAV_FRAME_BODY_NED,
+    MAV_FRAME_BODY_OFFSET_NED,
+    MAV_FRAME_LOCAL_NED,
+    MAV_FRAME_LOCAL_OFFSET_NED,
+    TypeMask,
+)
+from protocol.px4 import Px4Mode
+
+from . import dynamics
+from .params import ParamTable
+
+__all__ = ["MODES", "Fleet", "ModeEvent"]
+
+MODES = list(Px4Mode)
+M = {mode: k for k, mode in enumerate(MODES)}
+# COM_OBL_RC_ACT value -> mode (PX4: 0 Position, 1 Altitude, 2 Manual, 3 Return, 4 Land, 5 Hold).
+FAILSAFE_MODES = [Px4Mode.POSCTL, Px4Mode.ALTCTL, Px4Mode.MANUAL, Px4Mode.AUTO_RTL, Px4Mode.AUTO_LAND,
+                  Px4Mode.AUTO_LOITER]
+HOLD_MODES = [M[Px4Mode.POSCTL], M[Px4Mode.ALTCTL], M[Px4Mode.MANUAL], M[Px4Mode.AUTO_LOITER]]
+
+KP_POS = 1.0  # [1/s] position hold gain
+KP_YAW = 2.0  # [1/s]
+LANDED_Z = 0.02  # [m] below this a vehicle counts as on the ground
+MAX_ABS_POSITION = 1e5  # [m] setpoints beyond this are absurd and refused
+MAX_ABS_VELOCITY = 100.0  # [m/s] setpoints beyond this are absurd and refused
+
+
+@dataclass
+class ModeEvent:
+    i: int
+    mode: Px4Mode
+    reason: str
+
+
+class Fleet:
+    """State of N vehicles. Arrays: pos, vel, acc shape=(N, 3) world ENU; yaw shape=(N,) NED [rad]."""
+
+    def __init__(self, starts: np.ndarray, params: ParamTable):
+        n = len(starts)
+        self.n = n
+        self.params = params
+        self.spawn = np.array(starts, dtype=np.float64)
+        self.pos = self.spawn.copy()
+        self.vel = np.zeros((n, 3))
+        self.acc = np.zeros((n, 3))
+        self.yaw = np.zeros(n)
+        self.yaw_rate = np.zeros(n)
+        self.armed = np.zeros(n, dtype=bool)
+        self.mode = np.full(n, M[Px4Mode.AUTO_LOITER], dtype=np.int16)  # PX4 boots into Hold on ground
+        self.hold = self.spawn.copy()
+        self.takeoff_z = np.zeros(n)
+        self.arm_time = np.zeros(n)
+        self.landed_since = np.zeros(n)
+        self.flown = np.zeros(n, dtype=bool)  # took off since the last arming
+        self.frozen = np.zeros(n, dtype=bool)  # removed by a fault: motion stops
+        self._was_landed = np.ones(n, dtype=bool)
+        # Latest valid offboard setpoint, already converted to world ENU; NaN where not given.
+        self.sp_time = np.full(n, -math.inf)
+        self.sp_pos = np.full((n, 3), np.nan)
+        self.sp_vel = np.full((n, 3), np.nan)
+        self.sp_yaw = np.full(n, np.nan)
+        self.sp_yaw_rate = np.full(n, np.nan)
+
+    # ----- queries -------------------------------------------------------------------------------
+    def mode_of(self, i: int) -> Px4Mode:
+        return MODES[int(self.mode[i])]
+
+    def landed(self) -> np.ndarray:
+        return (self.pos[:, 2] <= LANDED_Z) & (self.vel[:, 2] <= 0.05)
+
+    def local_ned(self) -> tuple[np.ndarray, np.ndarray]:
+        """Position and velocity in each vehicle's local NED frame (origin at its spawn point, as PX4's
+        EKF origin), shape=(N, 3) each."""
+        d = self.pos - self.spawn
+        return np.stack([d[:, 1], d[:, 0], -d[:, 2]], axis=1), np.stack(
+            [self.vel[:, 1], self.vel[:, 0], -self.vel[:, 2]], axis=1)
+
+    def offboard_fresh(self, i: int, t: float) -> bool:
+        return t - self.sp_time[i] <= self.params["COM_OF_LOSS_T"][i]
+
+    # ----- commands (one vehicle) ----------------------------------------------------------------
+    def set_mode(self, i: int, mode: Px4Mode, t: float) -> None:
+        self.mode[i] = M[mode]
+        if mode in (Px4Mode.POSCTL, Px4Mode.ALTCTL, Px4Mode.MANUAL, Px4Mode.AUTO_LOITER):
+            self.hold[i] = self.pos[i]
+        if mode is Px4Mode.AUTO_TAKEOFF:
+            self.hold[i] = self.pos[i]
+
+    def arm(self, i: int, t: float) -> None:
+        self.armed[i] = True
+        self.arm_time[i] = t
+        self.flown[i] = False
+        self.hold[i] = self.pos[i]
+
+    def disarm(self, i: int) -> None:
+        self.armed[i] = False
+
+    def start_takeoff(self, i: int, alt_above_home: float, t: float) -> None:
+        self.takeoff_z[i] = self.spawn[i, 2] + alt_above_home
+        self.set_mode(i, Px4Mode.AUTO_TAKEOFF, t)
+
+    def accept_setpoint(self, i: int, t: float, frame: int, mask: int, pos_ned: tuple, vel_ned: tuple,
+                        yaw: float, yaw_rate: float) -> str | None:
+        """Store a SET_POSITION_TARGET_LOCAL_NED. Returns None if accepted, else why it was refused."""
+        tm = TypeMask(mask & 0xFFF)
+        use_pos = [not (tm & b) for b in (TypeMask.X_IGNORE, TypeMask.Y_IGNORE, TypeMask.Z_IGNORE)]
+        use_vel = [not (tm & b) for b in (TypeMask.VX_IGNORE, TypeMask.VY_IGNORE, TypeMask.VZ_IGNORE)]
+        use_yaw = not (tm & TypeMask.YAW_IGNORE)
+        use_rate = not (tm & TypeMask.YAW_RATE_IGNORE)
+        if frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_OFFSET_NED, MAV_FRAME_BODY_NED,
+                         MAV_FRAME_BODY_OFFSET_NED):
+            return f"coordinate_frame {frame} is not supported (1, 7, 8, 9 are)"
+        if not any(use_pos) and not any(use_vel) and not use_yaw and not use_rate:
+            return f"type_mask {mask} ignores position, velocity and yaw: nothing to track"
+        p = np.array([pos_ned[k] if use_pos[k] else 0.0 for k in range(3)])
+        v = np.array([vel_ned[k] if use_vel[k] else 0.0 for k in range(3)])
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))
+                and (not use_yaw or math.isfinite(yaw)) and (not use_rate or math.isfinite(yaw_rate))):
+            return "non-finite value in a field the type_mask uses"
+        if np.any(np.abs(p) > MAX_ABS_POSITION) or np.any(np.abs(v) > MAX_ABS_VELOCITY):
+            return (f"absurd setpoint (|position| > {MAX_ABS_POSITION:g} m or "
+                    f"|velocity| > {MAX_ABS_VELOCITY:g} m/s)")
+        if frame in (MAV_FRAME_BODY_NED, MAV_FRAME_BODY_OFFSET_NED):
+            # Body frame: x forward, y right, z down, rotated by the vehicle's yaw into NED.
+            c, s = math.cos(self.yaw[i]), math.sin(self.yaw[i])
+            rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            p, v = rot @ p, rot @ v
+        pos_w = ned_to_enu(p)  # world offsets
+        vel_w = ned_to_enu(v)
+        if frame == MAV_FRAME_LOCAL_NED:
+            pos_w = pos_w + self.spawn[i]  # local NED is relative to the vehicle's own origin
+        else:
+            pos_w = pos_w + self.pos[i]  # offset frames are relative to where the vehicle is now
+        pw = np.full(3, np.nan)
+        vw = np.full(3, np.nan)
+        # Axis k of NED maps to world axis (1, 0, 2)[k].
+        for k, wk in enumerate((1, 0, 2)):
+            if use_pos[k]:
+                pw[wk] = pos_w[wk]
+            if use_vel[k]:
+                vw[wk] = vel_w[wk]
+        self.sp_pos[i], self.sp_vel[i] = pw, vw
+        self.sp_yaw[i] = yaw if use_yaw else np.nan
+        self.sp_yaw_rate[i] = yaw_rate if use_rate else np.nan
+        self.sp_time[i] = t
+        return None
+
+    # ----- the tick (all vehicles) ---------------------------------------------------------------
+    def update_modes(self, t: float) -> list[ModeEvent]:
+        """Mode transitions PX4 makes by itself: offboard loss, takeoff done, touchdown, auto-disarm."""
+        ev: list[ModeEvent] = []
+        P = self.params
+        landed = self.landed()
+        armed = self.armed
+        # Offboard loss: no setpoint for COM_OF_LOSS_T -> the COM_OBL_RC_ACT mode.
+        lost = armed & (self.mode == M[Px4Mode.OFFBOARD]) & (t - self.sp_time > P["COM_OF_LOSS_T"])
+        for i in np.flatnonzero(lost):
+            act = int(P["COM_OBL_RC_ACT"][i])
+            mode = FAILSAFE_MODES[act] if 0 <= act < len(FAILSAFE_MODES) else Px4Mode.AUTO_LAND
+            self.set_mode(i, mode, t)
+            ev.append(ModeEvent(int(i), mode, f"offboard setpoints lost for > {P['COM_OF_LOSS_T'][i]:g} s"))
+        # Takeoff reached its altitude -> Hold (AUTO.LOITER), as PX4 does.
+        done = (self.mode == M[Px4Mode.AUTO_TAKEOFF]) & armed & (self.pos[:, 2] >= self.takeoff_z - 0.05)
+        for i in np.flatnonzero(done):
+            self.set_mode(i, Px4Mode.AUTO_LOITER, t)
+            ev.append(ModeEvent(int(i), Px4Mode.AUTO_LOITER, "takeoff altitude reached"))
+        airborne = ~landed
+        self.flown |= armed & airborne & (self.pos[:, 2] > 0.3)
+        self.landed_since = np.where(landed & ~self._was_landed, t, self.landed_since)
+        self._was_landed = landed
+        # Auto-disarm on the ground: COM_DISARM_LAND after a landing, COM_DISARM_PRFLT after arming.
+        limit = np.where(self.flown, P["COM_DISARM_LAND"], P["COM_DISARM_PRFLT"])
+        since = np.maximum(self.landed_since, self.arm_time)
+        auto_disarm = (armed & landed & (self.mode != M[Px4Mode.AUTO_TAKEOFF]) & (limit > 0)
+                       & (t - since > limit) & ~self.frozen)
+        for i in np.flatnonzero(auto_disarm):
+            self.disarm(i)
+            if self.mode[i] in (M[Px4Mode.AUTO_LAND], M[Px4Mode.AUTO_RTL]):
+                self.set_mode(i, Px4Mode.AUTO_LOITER, t)
+            ev.append(ModeEvent(int(i), self.mode_of(i), "auto-disarmed on the ground"))
+        return ev
+
+    def velocity_command(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Commanded velocity shape=(N, 3) world ENU [m/s] and yaw rate shape=(N,) [rad/s] by mode."""
+        P = self.params
+        mode = self.mode
+        v = np.zeros((self.n, 3))
+        hold_err = self.hold - self.pos
+        hold_v = KP_POS * hold_err
+        hold = np.isin(mode, HOLD_MODES)
+        v[hold] = hold_v[hold]
+        # Takeoff: climb at MPC_TKO_SPEED, slowing near the target; hold horizontally.
+        tko = mode == M[Px4Mode.AUTO_TAKEOFF]
+        v[tko, :2] = hold_v[tko, :2]
+        v[tko, 2] = np.minimum(P["MPC_TKO_SPEED"][tko], 1.5 * (self.takeoff_z[tko] - self.pos[tko, 2]) + 0.2)
+        # Land: descend at MPC_LAND_SPEED, hold horizontally.
+        land = mode == M[Px4Mode.AUTO_LAND]
+        v[land, :2] = hold_v[land, :2]
+        v[land, 2] = -P["MPC_LAND_SPEED"][land]
+        # RTL (simplified): fly back above the spawn point at the current altitude, then land there.
+        rtl = mode == M[Px4Mode.AUTO_RTL]
+        home_err = self.spawn[:, :2] - self.pos[:, :2]
+        far = np.hypot(home_err[:, 0], home_err[:, 1]) > 0.5
+        v[rtl, :2] = KP_POS * home_err[rtl]
+        v[rtl, 2] = np.where(far[rtl], 0.0, -P["MPC_LAND_SPEED"][rtl])
+        # Offboard: velocity setpoint, plus a P term toward any position setpoint.
+        off = mode == M[Px4Mode.OFFBOARD]
+        sp_v = np.where(np.isnan(self.sp_vel), 0.0, self.sp_vel)
+        sp_p = np.where(np.isnan(self.sp_pos), 0.0, KP_POS * (self.sp_pos - self.pos))
+        v[off] = sp_v[off] + sp_p[off]
+        # Yaw: offboard yaw rate, or a P term toward the yaw setpoint.
+        yaw_err = (self.sp_yaw - self.yaw + math.pi) % (2 * math.pi) - math.pi
+        yr = np.where(np.isnan(self.sp_yaw_rate), np.where(np.isnan(self.sp_yaw), 0.0, KP_YAW * yaw_err),
+                      self.sp_yaw_rate)
+        ymax = np.radians(P["MPC_YAWRAUTO_MAX"])
+        yr = np.where(off, np.clip(yr, -ymax, ymax), 0.0)
+        v[~self.armed] = 0.0
+        return v, yr
+
+    def limits(self) -> dynamics.Limits:
+        P = self.params
+        return dynamics.Limits(P["MPC_XY_VEL_MAX"], P["MPC_Z_VEL_MAX_UP"], P["MPC_Z_VEL_MAX_DN"],
+                               P["MPC_ACC_HOR"], P["MPC_ACC_UP_MAX"], P["MPC_ACC_DOWN_MAX"], P["SIM_VEL_TAU"])
+
+    def step(self, t: float, dt: float) -> list[ModeEvent]:
+        """One physics tick for everyone: mode logic, velocity command, motion. Returns mode events."""
+        ev = self.update_modes(t)
+        v_cmd, yaw_rate = self.velocity_command(t)
+        self.pos, self.vel, self.acc = dynamics.step(self.pos, self.vel, v_cmd, self.armed, self.frozen,
+                                                     self.limits(), dt)
+        self.yaw_rate = np.where(self.frozen | self.landed(), 0.0, yaw_rate)
+        self.yaw = (self.yaw + self.yaw_rate * dt + math.pi) % (2 * math.pi) - math.pi
+        return ev

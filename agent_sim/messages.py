@@ -1,0 +1,145 @@
+"""MAVLink messages built from the fleet's state: telemetry streams, on-request and camera messages.
+
+`Snapshot` converts the fleet's arrays once per tick (local NED, geodetic, attitude) into Python
+lists, so that building each of thousands of messages per second is cheap.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import common as m
+
+from protocol.geodesy import GeoOrigin, enu_to_geodetic
+
+from . import dynamics
+from .camera import CameraBank
+from .fleet import Fleet
+from .telemetry import PREARM, SENSORS, heartbeat
+
+__all__ = ["Snapshot", "build_stream", "autopilot_version", "camera_information", "camera_settings",
+           "camera_fov_status", "camera_capture_status"]
+
+FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0 release
+CAPABILITIES = (m.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | m.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | m.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | m.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                | m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+# Camera looking straight down: attitude quaternion (w, x, y, z) of a -90 deg pitch.
+Q_DOWN = [math.cos(-math.pi / 4), 0.0, math.sin(-math.pi / 4), 0.0]
+
+
+@dataclass
+class Snapshot:
+    t: float
+    ms: int
+    lpos: list  # (N, 3) local NED [m]
+    lvel: list  # (N, 3) local NED [m/s]
+    lla: list  # (N, 3) lat, lon [deg], alt [m AMSL]
+    home_lla: list  # (N, 3)
+    att: list  # (N, 3) roll, pitch, yaw [rad]
+    yaw_rate: list
+    in_air: list
+    armed: list
+    mode: list
+
+    @classmethod
+    def take(cls, fleet: Fleet, origin: GeoOrigin, t: float) -> Snapshot:
+        lp, lv = fleet.local_ned()
+        roll, pitch = dynamics.tilt_from_accel(fleet.acc, fleet.yaw)
+        return cls(t=t, ms=int(t * 1000.0) & 0xFFFFFFFF, lpos=lp.tolist(), lvel=lv.tolist(),
+                   lla=enu_to_geodetic(fleet.pos, origin).tolist(),
+                   home_lla=enu_to_geodetic(fleet.spawn, origin).tolist(),
+                   att=np.stack([roll, pitch, fleet.yaw], axis=1).tolist(), yaw_rate=fleet.yaw_rate.tolist(),
+                   in_air=(~fleet.landed()).tolist(), armed=fleet.armed.tolist(),
+                   mode=[fleet.mode_of(i) for i in range(fleet.n)])
+
+
+def _i32(x: float) -> int:
+    return int(max(min(x, 2**31 - 1), -(2**31)))
+
+
+def build_stream(msg_id: int, s: Snapshot, i: int):
+    """The message `msg_id` of vehicle i at snapshot s (msg_id from telemetry.STREAM_IDS)."""
+    if msg_id == m.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+        p, v = s.lpos[i], s.lvel[i]
+        return m.MAVLink_local_position_ned_message(s.ms, p[0], p[1], p[2], v[0], v[1], v[2])
+    if msg_id == m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+        g, v, home = s.lla[i], s.lvel[i], s.home_lla[i]
+        hdg = round(math.degrees(s.att[i][2]) % 360.0 * 100) % 36000
+        return m.MAVLink_global_position_int_message(
+            s.ms, _i32(g[0] * 1e7), _i32(g[1] * 1e7), _i32(g[2] * 1e3), _i32((g[2] - home[2]) * 1e3),
+            int(max(min(v[0] * 100, 32767), -32768)), int(max(min(v[1] * 100, 32767), -32768)),
+            int(max(min(v[2] * 100, 32767), -32768)), hdg)
+    if msg_id == m.MAVLINK_MSG_ID_ATTITUDE:
+        a = s.att[i]
+        return m.MAVLink_attitude_message(s.ms, a[0], a[1], a[2], 0.0, 0.0, s.yaw_rate[i])
+    if msg_id == m.MAVLINK_MSG_ID_HEARTBEAT:
+        return heartbeat(s.mode[i], s.armed[i], s.in_air[i])
+    if msg_id == m.MAVLINK_MSG_ID_SYS_STATUS:
+        return sys_status()
+    if msg_id == m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+        landed = m.MAV_LANDED_STATE_IN_AIR if s.in_air[i] else m.MAV_LANDED_STATE_ON_GROUND
+        mode = s.mode[i].name
+        if s.in_air[i] and mode == "AUTO_LAND":
+            landed = m.MAV_LANDED_STATE_LANDING
+        elif mode == "AUTO_TAKEOFF" and s.armed[i]:
+            landed = m.MAV_LANDED_STATE_TAKEOFF
+        return m.MAVLink_extended_sys_state_message(m.MAV_VTOL_STATE_MC, landed)
+    if msg_id == m.MAVLINK_MSG_ID_GPS_RAW_INT:
+        g, v = s.lla[i], s.lvel[i]
+        speed = math.hypot(v[0], v[1])
+        cog = round(math.degrees(math.atan2(v[1], v[0])) % 360.0 * 100) % 36000 if speed > 0.1 else 65535
+        return m.MAVLink_gps_raw_int_message(int(s.t * 1e6), m.GPS_FIX_TYPE_3D_FIX, _i32(g[0] * 1e7),
+                                             _i32(g[1] * 1e7), _i32(g[2] * 1e3), 80, 120, int(speed * 100),
+                                             cog, 12, _i32(g[2] * 1e3), 500, 800, 200, 0, 0)
+    if msg_id == m.MAVLINK_MSG_ID_HOME_POSITION:
+        return home_position(s, i)
+    raise KeyError(msg_id)
+
+
+def sys_status():
+    return m.MAVLink_sys_status_message(SENSORS, SENSORS, SENSORS | PREARM, 150, 16200, -1, 100, 0, 0, 0, 0,
+                                        0, 0, 0, 0, 0)
+
+
+def home_position(s: Snapshot, i: int):
+    h = s.home_lla[i]
+    return m.MAVLink_home_position_message(_i32(h[0] * 1e7), _i32(h[1] * 1e7), _i32(h[2] * 1e3),
+                                           0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(s.t * 1e6))
+
+
+def autopilot_version(sysid: int):
+    uid = 0x5349_4D00_0000_0000 | sysid  # 'SIM' + sysid: unique per vehicle
+    return m.MAVLink_autopilot_version_message(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8,
+                                               [0] * 8, 0, 0, uid, [0] * 18)
+
+
+def _name(text: str) -> list[int]:
+    b = text.encode()[:32]
+    return list(b) + [0] * (32 - len(b))
+
+
+def camera_information(cams: CameraBank, i: int, ms: int):
+    flags = m.CAMERA_CAP_FLAGS_HAS_BASIC_ZOOM | m.CAMERA_CAP_FLAGS_CAPTURE_IMAGE
+    return m.MAVLink_camera_information_message(ms, _name("coverage"), _name("agent_sim zoom"), 1,
+                                                float(cams.focal[i]), cams.sensor_w, cams.sensor_h, 1280, 960,
+                                                0, flags, 0, b"", 0, 0)
+
+
+def camera_settings(cams: CameraBank, i: int, ms: int):
+    return m.MAVLink_camera_settings_message(ms, m.CAMERA_MODE_IMAGE, cams.percent(i), math.nan, 0)
+
+
+def camera_fov_status(cams: CameraBank, i: int, s: Snapshot):
+    g, home = s.lla[i], s.home_lla[i]
+    # The camera looks straight down: the image centre is on the ground (home altitude) below it.
+    lat, lon = _i32(g[0] * 1e7), _i32(g[1] * 1e7)
+    return m.MAVLink_camera_fov_status_message(s.ms, lat, lon, _i32(g[2] * 1e3), lat, lon,
+                                               _i32(home[2] * 1e3), Q_DOWN, cams.hfov_deg(i),
+                                               cams.vfov_deg(i), 0)
+
+
+def camera_capture_status(ms: int):
+    return m.MAVLink_camera_capture_status_message(ms, 0, 0, 0.0, 0, math.nan, 0, 0)

@@ -1,0 +1,110 @@
+"""PX4-like parameters, stored as one array per parameter (one entry per vehicle) so physics reads them
+vectorised, and the MAVLink parameter protocol over them (PARAM_REQUEST_LIST / _READ / PARAM_SET).
+
+INT32 values travel as their bit pattern inside the float (PX4's 'bytewise' encoding). Python floats
+cannot keep a signalling-NaN bit pattern, so INT32 values whose bits form one are refused; no PX4
+parameter of ours comes near them.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["INT32", "PARAMS", "REAL32", "ParamSpec", "ParamTable", "float_bits_to_int", "int_to_float_bits"]
+
+INT32 = 6  # MAV_PARAM_TYPE_INT32
+REAL32 = 9  # MAV_PARAM_TYPE_REAL32
+
+
+def int_to_float_bits(v: int) -> float:
+    """INT32 value -> the float whose bit pattern it is."""
+    return struct.unpack("<f", struct.pack("<i", int(v)))[0]
+
+
+def float_bits_to_int(raw4: bytes) -> int:
+    """4 little-endian bytes of a param_value field -> INT32 value."""
+    return struct.unpack("<i", raw4)[0]
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    name: str
+    type: int
+    default: float
+    lo: float
+    hi: float
+    writable: bool = True
+    doc: str = ""
+
+
+# Defaults are PX4's (v1.15) unless marked; SIM_* are the simulator's own.
+PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("MIS_TAKEOFF_ALT", REAL32, 2.5, 0.0, 100.0, doc="takeoff altitude above home [m]"),
+    ParamSpec("COM_OF_LOSS_T", REAL32, 1.0, 0.0, 60.0, doc="offboard loss timeout [s]"),
+    ParamSpec("COM_OBL_RC_ACT", INT32, 0, 0, 5,
+              doc="offboard loss action: 0 POSCTL, 1 ALTCTL, 2 MANUAL, 3 RTL, 4 LAND, 5 HOLD"),
+    ParamSpec("COM_DISARM_LAND", REAL32, 2.0, -1.0, 20.0, doc="auto-disarm after landing [s], <= 0 off"),
+    ParamSpec("COM_DISARM_PRFLT", REAL32, 10.0, -1.0, 60.0, doc="auto-disarm if no takeoff [s], <= 0 off"),
+    ParamSpec("MPC_XY_VEL_MAX", REAL32, 12.0, 0.0, 20.0, doc="horizontal speed limit [m/s]"),
+    ParamSpec("MPC_Z_VEL_MAX_UP", REAL32, 3.0, 0.5, 8.0, doc="climb rate limit [m/s]"),
+    ParamSpec("MPC_Z_VEL_MAX_DN", REAL32, 1.5, 0.5, 4.0, doc="descent rate limit [m/s]"),
+    ParamSpec("MPC_ACC_HOR", REAL32, 3.0, 2.0, 15.0, doc="horizontal acceleration limit [m/s^2]"),
+    ParamSpec("MPC_ACC_UP_MAX", REAL32, 4.0, 1.0, 15.0, doc="upward acceleration limit [m/s^2]"),
+    ParamSpec("MPC_ACC_DOWN_MAX", REAL32, 3.0, 1.0, 15.0, doc="downward acceleration limit [m/s^2]"),
+    ParamSpec("MPC_TKO_SPEED", REAL32, 1.5, 1.0, 5.0, doc="takeoff climb rate [m/s]"),
+    ParamSpec("MPC_LAND_SPEED", REAL32, 0.7, 0.6, 4.0, doc="landing descent rate [m/s]"),
+    ParamSpec("MPC_YAWRAUTO_MAX", REAL32, 45.0, 0.0, 360.0, doc="yaw rate limit [deg/s]"),
+    ParamSpec("MAV_SYS_ID", INT32, 1, 1, 254, writable=False, doc="system id (i + 1)"),
+    ParamSpec("MAV_TYPE", INT32, 2, 0, 255, writable=False, doc="MAV_TYPE_QUADROTOR"),
+    ParamSpec("SYS_AUTOSTART", INT32, 10016, 0, 9999999, writable=False, doc="PX4 SITL quadrotor airframe"),
+    ParamSpec("CAL_GYRO0_ID", INT32, 1311244, 0, 2**31 - 1, writable=False, doc="nonzero: calibrated"),
+    ParamSpec("CAL_ACC0_ID", INT32, 1311244, 0, 2**31 - 1, writable=False, doc="nonzero: calibrated"),
+    ParamSpec("CAL_MAG0_ID", INT32, 197388, 0, 2**31 - 1, writable=False, doc="nonzero: calibrated"),
+    ParamSpec("SIM_VEL_TAU", REAL32, 0.15, 0.02, 2.0, doc="(simulator) velocity response time constant [s]"),
+)
+
+
+class ParamTable:
+    """Values of every parameter for N vehicles: `table["MPC_XY_VEL_MAX"]` is shape=(N,) float64."""
+
+    def __init__(self, n: int, overrides: dict[str, float] | None = None):
+        self.specs = {s.name: s for s in PARAMS}
+        self.names = [s.name for s in PARAMS]
+        self.index = {name: k for k, name in enumerate(self.names)}
+        self.values = {s.name: np.full(n, float(s.default)) for s in PARAMS}
+        self.values["MAV_SYS_ID"][:] = np.arange(1, n + 1)
+        for name, v in (overrides or {}).items():
+            self.values[name][:] = v
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.values[name]
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def wire_value(self, name: str, i: int) -> float:
+        """The float that goes into PARAM_VALUE.param_value for vehicle i."""
+        v = self.values[name][i]
+        return int_to_float_bits(int(v)) if self.specs[name].type == INT32 else float(v)
+
+    def set_from_wire(self, name: str, i: int, raw4: bytes, value: float, ptype: int) -> str | None:
+        """Apply a PARAM_SET. Returns None on success, else the reason it was refused (value unchanged)."""
+        spec = self.specs[name]
+        if not spec.writable:
+            return f"{name} is read-only"
+        if ptype != spec.type:
+            return f"{name} is type {spec.type}, PARAM_SET said type {ptype}"
+        if spec.type == INT32:
+            v: float = float_bits_to_int(raw4)
+        else:
+            v = value
+            if not math.isfinite(v):
+                return f"{name} = {v!r} is not finite"
+        if not spec.lo <= v <= spec.hi:
+            return f"{name} = {v} is outside [{spec.lo}, {spec.hi}]"
+        self.values[name][i] = v
+        return None

@@ -1,0 +1,377 @@
+"""The simulator: N vehicles, their links, cameras, clock, faults and control port in one process.
+
+Each tick (1 / tick_hz of sim time): scheduled faults, mode logic and motion of the whole fleet
+(arrays), the cameras' zoom, then the telemetry that is due, then zenoh. Incoming MAVLink is read
+whenever it arrives (real time) or before each tick (lockstep), so in lockstep a setpoint sent before
+a `step` request is always in force during that step.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import selectors
+import signal
+import socket
+import statistics
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from pymavlink.dialects.v20 import common as m
+
+from protocol.geodesy import GeoOrigin
+from protocol.payloads import ZoomState
+
+from . import handlers, messages
+from .camera import CameraBank
+from .control import ControlServer
+from .fleet import Fleet
+from .link import Link, RateLimitedLog
+from .mission import SimMission
+from .params import ParamTable
+from .telemetry import STREAM_IDS, Streams, camera_heartbeat, heartbeat
+
+__all__ = ["Fault", "SimConfig", "Simulator"]
+
+log = logging.getLogger("agent_sim")
+CAMERA_PUBLISH_PERIOD = 1.0  # [s] zoom state keep-alive on zenoh when nothing changes
+CAMERA_MOVING_PERIOD = 0.2  # [s] CAMERA_SETTINGS / FOV_STATUS while the zoom moves
+
+
+@dataclass
+class Fault:
+    sysid: int
+    kind: str  # "silence" | "remove"
+    at: float  # sim time [s]
+
+
+@dataclass
+class SimConfig:
+    mission: SimMission
+    base_port: int = 14540
+    gcs_port: int = 14550  # 0: no ground-station destination
+    local_base_port: int = 0  # 0: each vehicle binds an ephemeral port
+    speed_up: float = 1.0
+    lockstep: bool = False
+    tick_hz: float = 100.0
+    control_port: int = 0  # 0: none (required by lockstep)
+    zenoh_port: int = 0  # 0: no zenoh
+    zenoh_connect: list[str] = field(default_factory=list)
+    origin: GeoOrigin = field(default_factory=GeoOrigin)
+    faults: list[Fault] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.speed_up) and 0 < self.speed_up <= 1000):
+            raise ValueError(f"speed_up must be within (0, 1000], got {self.speed_up}")
+        if not (math.isfinite(self.tick_hz) and 10 <= self.tick_hz <= 1000):
+            raise ValueError(f"tick_hz must be within [10, 1000], got {self.tick_hz}")
+        if self.lockstep and not self.control_port:
+            raise ValueError("lockstep needs a control port (--control-port) to be stepped through")
+        n = self.mission.n
+        for f in self.faults:
+            if not 1 <= f.sysid <= n:
+                raise ValueError(f"fault for sysid {f.sysid}: there are vehicles 1..{n}")
+
+
+class Simulator:
+    def __init__(self, cfg: SimConfig):
+        self.cfg = cfg
+        mis = cfg.mission
+        n = mis.n
+        self.n = n
+        self.t = 0.0
+        self.dt = 1.0 / cfg.tick_hz
+        self.ticks = 0
+        self.origin = cfg.origin
+        self.warn = RateLimitedLog()
+        overrides = {}
+        # The vehicle must be able to fly what the mission's controller asks: raise PX4's limits if needed.
+        if mis.speed is not None and mis.speed > 12.0:
+            overrides["MPC_XY_VEL_MAX"] = min(mis.speed, 20.0)
+        if mis.climb is not None and mis.climb > 3.0:
+            overrides["MPC_Z_VEL_MAX_UP"] = min(mis.climb, 8.0)
+        self.params = ParamTable(n, overrides)
+        self.fleet = Fleet(mis.starts, self.params)
+        self.cams = CameraBank(mis.focal, mis.lens, mis.zoom_rate, mis.r_mm)
+        self.streams = Streams(n)
+        self.pending_after_ack: list[Callable[[], None]] = []
+        self.silenced = np.zeros(n, dtype=bool)
+        self.faults = sorted(cfg.faults, key=lambda f: f.at)
+        self.cam_hb_due = np.zeros(n)
+        self.cam_pub_due = np.zeros(n)
+        self.cam_moving_due = np.zeros(n)
+        self.links: list[Link] = []
+        self.sel = selectors.DefaultSelector()
+        self.stop_requested = False
+        self.lateness: deque[float] = deque(maxlen=200_000)
+        self.tick_cost: deque[float] = deque(maxlen=200_000)
+        self.resyncs = 0
+        try:
+            for i in range(n):
+                port = mis.client_ports[i] if mis.client_ports and mis.client_ports[i] else cfg.base_port + i
+                dests = [("127.0.0.1", port)] + ([("127.0.0.1", cfg.gcs_port)] if cfg.gcs_port else [])
+                local = cfg.local_base_port + i if cfg.local_base_port else 0
+                link = Link(i + 1, dests, local)
+                self.links.append(link)
+                self.sel.register(link.sock, selectors.EVENT_READ, i)
+            self.control = ControlServer(cfg.control_port) if cfg.control_port else None
+            if self.control:
+                self.sel.register(self.control.sock, selectors.EVENT_READ, "control")
+            self._wake_r, self._wake_w = socket.socketpair()
+            self._wake_r.setblocking(False)
+            self._wake_w.setblocking(False)
+            self.sel.register(self._wake_r, selectors.EVENT_READ, "wake")
+            self.zenoh = None
+            if cfg.zenoh_port:
+                from .zenoh_bridge import ZenohBridge
+
+                self.zenoh = ZenohBridge(mis.name, mis.agent_ids, cfg.zenoh_port, cfg.zenoh_connect)
+        except Exception:
+            self.close()
+            raise
+
+    # ----- hooks used by handlers -------------------------------------------------------------------
+    def after_ack(self, fn: Callable[[], None]) -> None:
+        """Run fn after the COMMAND_ACK being prepared has been sent (if the command is accepted)."""
+        self.pending_after_ack.append(fn)
+
+    def snapshot(self) -> messages.Snapshot:
+        return messages.Snapshot.take(self.fleet, self.origin, self.t)
+
+    def send_heartbeat(self, i: int) -> None:
+        f = self.fleet
+        self.links[i].send(heartbeat(f.mode_of(i), bool(f.armed[i]), not bool(f.landed()[i])))
+
+    def on_request(self, i: int, mid: int) -> Callable[[], object] | None:
+        """MAV_CMD_REQUEST_MESSAGE to the autopilot: a builder for message `mid`, or None."""
+        if mid == m.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return lambda: messages.autopilot_version(i + 1)
+        if mid in STREAM_IDS:
+            return lambda: messages.build_stream(mid, self.snapshot(), i)
+        return None
+
+    def on_camera_request(self, i: int, mid: int) -> Callable[[], object] | None:
+        ms = int(self.t * 1000)
+        return {
+            m.MAVLINK_MSG_ID_CAMERA_INFORMATION: lambda: messages.camera_information(self.cams, i, ms),
+            m.MAVLINK_MSG_ID_CAMERA_SETTINGS: lambda: messages.camera_settings(self.cams, i, ms),
+            m.MAVLINK_MSG_ID_CAMERA_FOV_STATUS:
+                lambda: messages.camera_fov_status(self.cams, i, self.snapshot()),
+            m.MAVLINK_MSG_ID_CAMERA_CAPTURE_STATUS: lambda: messages.camera_capture_status(ms),
+            m.MAVLINK_MSG_ID_HEARTBEAT: camera_heartbeat,
+        }.get(mid)
+
+    def send_camera_state(self, i: int, snap: messages.Snapshot | None = None) -> None:
+        """CAMERA_SETTINGS and CAMERA_FOV_STATUS of camera i, and its zoom state on zenoh."""
+        link = self.links[i]
+        ms = int(self.t * 1000)
+        link.send(messages.camera_settings(self.cams, i, ms), camera=True)
+        link.send(messages.camera_fov_status(self.cams, i, snap or self.snapshot()), camera=True)
+        self.publish_zoom(i)
+
+    def publish_zoom(self, i: int) -> None:
+        if self.zenoh is None or self.silenced[i]:
+            return
+        c = self.cams
+        self.zenoh.publish(i, ZoomState(id=self.cfg.mission.agent_ids[i], t=self.t,
+                                        focal_length=float(c.focal[i]),
+                                        target_focal_length=float(c.target[i]),
+                                        focal_min=c.lens.focal_min, focal_max=c.lens.focal_max,
+                                        zoom_rate=c.zoom_rate, hfov_deg=c.hfov_deg(i)))
+        self.cam_pub_due[i] = self.t + CAMERA_PUBLISH_PERIOD
+
+    # ----- faults -----------------------------------------------------------------------------------
+    def apply_fault(self, f: Fault) -> None:
+        i = f.sysid - 1
+        log.warning("fault at t=%.3f s: vehicle %d %s", self.t, f.sysid,
+                    "removed" if f.kind == "remove" else "silenced")
+        self.silenced[i] = True
+        self.links[i].enabled = False
+        if f.kind == "remove":
+            self.fleet.frozen[i] = True
+        if self.zenoh:
+            self.zenoh.set_alive(i, False)
+
+    def restore(self, sysid: int) -> None:
+        i = sysid - 1
+        if self.fleet.frozen[i]:
+            raise ValueError(f"vehicle {sysid} was removed, not silenced: it cannot come back")
+        self.silenced[i] = False
+        self.links[i].enabled = True
+        if self.zenoh:
+            self.zenoh.set_alive(i, True)
+        log.warning("t=%.3f s: vehicle %d link restored", self.t, sysid)
+
+    # ----- the tick -----------------------------------------------------------------------------------
+    def read_links(self) -> None:
+        for i, link in enumerate(self.links):
+            self._read_link(i, link)
+
+    def _read_link(self, i: int, link: Link) -> None:
+        for msg in link.receive(self.warn):
+            try:
+                handlers.handle(self, i, msg)
+            except Exception as e:  # hostile input must never stop the simulator
+                self.pending_after_ack.clear()
+                self.warn.warning((i, "handler", msg.get_type()), "vehicle %d: %s message not handled: %r",
+                                  i + 1, msg.get_type(), e)
+
+    def tick(self) -> None:
+        t0 = time.perf_counter()
+        while self.faults and self.faults[0].at <= self.t + 1e-9:
+            self.apply_fault(self.faults.pop(0))
+        dt = self.dt
+        events = self.fleet.step(self.t, dt)
+        self.t = (self.ticks + 1) * dt
+        self.ticks += 1
+        for ev in events:
+            log.info("t=%.2f s vehicle %d -> %s (%s)", self.t, ev.i + 1, ev.mode.label, ev.reason)
+            if not self.silenced[ev.i]:
+                self.send_heartbeat(ev.i)
+        changed, settled = self.cams.step(dt)
+        live = ~self.silenced
+        due = self.streams.due(self.t, live)
+        snap = self.snapshot() if len(due) or changed.any() else None
+        for i, k in due.tolist():
+            self.links[i].send(messages.build_stream(STREAM_IDS[k], snap, i))
+        # Camera: heartbeat at 1 Hz, state while zooming (5 Hz) and once when the zoom settles.
+        for i in np.flatnonzero(live & (self.cam_hb_due <= self.t + 1e-9)):
+            self.links[i].send(camera_heartbeat(), camera=True)
+            self.cam_hb_due[i] = self.t + 1.0
+        moving_due = changed & (self.cam_moving_due <= self.t + 1e-9)
+        for i in np.flatnonzero(live & (settled | moving_due)):
+            self.send_camera_state(int(i), snap)
+            self.cam_moving_due[i] = self.t + CAMERA_MOVING_PERIOD
+        if self.zenoh is not None:
+            for i in np.flatnonzero(live & (self.cam_pub_due <= self.t + 1e-9)):
+                self.publish_zoom(int(i))
+        self.tick_cost.append(time.perf_counter() - t0)
+
+    # ----- control port --------------------------------------------------------------------------------
+    def control(self, req: dict) -> dict:
+        op = req["op"]
+        if op == "ping":
+            return {"t": self.t, "lockstep": self.cfg.lockstep}
+        if op == "step":
+            if not self.cfg.lockstep:
+                raise ValueError("step: the simulator runs in real time (start it with --lockstep)")
+            end = self.t + req["dt"] - 1e-9
+            n0 = self.ticks
+            while self.t < end:
+                self.read_links()
+                self.tick()
+            return {"t": self.t, "ticks": self.ticks - n0}
+        if op == "status":
+            return {"t": self.t, "lockstep": self.cfg.lockstep, "vehicles": self.n,
+                    "speed_up": self.cfg.speed_up, "tick_hz": self.cfg.tick_hz, "stats": self.stats()}
+        if op == "truth":
+            f, c = self.fleet, self.cams
+            enu_yaw = ((math.pi / 2 - f.yaw) + math.pi) % (2 * math.pi) - math.pi
+            return {"t": self.t, "vehicles": [
+                {"sysid": i + 1, "id": self.cfg.mission.agent_ids[i], "position": f.pos[i].tolist(),
+                 "velocity": f.vel[i].tolist(), "yaw": float(enu_yaw[i]), "focal_length": float(c.focal[i]),
+                 "mode": f.mode_of(i).label, "armed": bool(f.armed[i]),
+                 "link": "removed" if f.frozen[i] else ("silenced" if self.silenced[i] else "up")}
+                for i in range(self.n)]}
+        if op == "fault":
+            sysid = req["sysid"]
+            if not 1 <= sysid <= self.n:
+                raise ValueError(f"fault: no vehicle with sysid {sysid} (1..{self.n})")
+            at = self.t if req.get("at") is None else max(req["at"], self.t)
+            self.faults.append(Fault(sysid, req["kind"], at))
+            self.faults.sort(key=lambda x: x.at)
+            return {"t": self.t, "at": at}
+        if op == "restore":
+            sysid = req["sysid"]
+            if not 1 <= sysid <= self.n:
+                raise ValueError(f"restore: no vehicle with sysid {sysid} (1..{self.n})")
+            self.restore(sysid)
+            return {"t": self.t}
+        raise ValueError(f"unknown op {op!r}")
+
+    def stats(self) -> dict:
+        def pct(xs, q):
+            if not xs:
+                return None
+            s = sorted(xs)
+            return s[min(len(s) - 1, int(q * len(s)))]
+
+        late = list(self.lateness)
+        cost = list(self.tick_cost)
+        return {"ticks": self.ticks, "resyncs": self.resyncs,
+                "lateness_ms": {"median": 1e3 * statistics.median(late) if late else None,
+                                "p99": 1e3 * pct(late, 0.99) if late else None,
+                                "max": 1e3 * max(late) if late else None},
+                "tick_ms": {"median": 1e3 * statistics.median(cost) if cost else None,
+                            "p99": 1e3 * pct(cost, 0.99) if cost else None},
+                "sent": sum(lk.sent for lk in self.links), "received": sum(lk.received for lk in self.links),
+                "bad": sum(lk.bad for lk in self.links)}
+
+    # ----- main loop -------------------------------------------------------------------------------
+    def request_stop(self, *_: object) -> None:
+        self.stop_requested = True
+        try:
+            self._wake_w.send(b"x")
+        except OSError:
+            pass
+
+    def _dispatch(self, timeout: float | None) -> None:
+        for key, _ in self.sel.select(timeout):
+            tag = key.data
+            if tag == "control":
+                self.control.serve(self)
+            elif tag == "wake":
+                try:
+                    self._wake_r.recv(64)
+                except OSError:
+                    pass
+            else:
+                self._read_link(tag, self.links[tag])
+
+    def run(self) -> None:
+        """Run until request_stop() (SIGINT/SIGTERM in the CLI)."""
+        period = self.dt / self.cfg.speed_up
+        start = time.monotonic()
+        k = 0
+        while not self.stop_requested:
+            if self.cfg.lockstep:
+                self._dispatch(None)
+                continue
+            deadline = start + k * period
+            now = time.monotonic()
+            if now < deadline:
+                # epoll rounds its timeout up to whole milliseconds: wait on sockets until about 1 ms
+                # before the deadline, then sleep the rest (nanosleep is accurate to ~0.1 ms).
+                if deadline - now > 0.0015:
+                    self._dispatch(deadline - now - 0.001)
+                else:
+                    time.sleep(deadline - now)
+                continue
+            self._dispatch(0)
+            self.lateness.append(now - deadline)
+            self.tick()
+            k += 1
+            if time.monotonic() - (start + k * period) > 1.0:
+                # More than a second behind: resynchronise instead of bursting through the backlog.
+                self.resyncs += 1
+                self.warn.warning(("behind",), "simulator fell behind real time by over 1 s; resynchronising")
+                start = time.monotonic() - k * period
+
+    def close(self) -> None:
+        for link in self.links:
+            link.close()
+        if getattr(self, "control", None):
+            self.control.close()
+        if getattr(self, "zenoh", None):
+            self.zenoh.close()
+        for s in ("_wake_r", "_wake_w"):
+            if hasattr(self, s):
+                getattr(self, s).close()
+
+
+def install_signal_handlers(sim: Simulator) -> None:
+    signal.signal(signal.SIGINT, sim.request_stop)
+    signal.signal(signal.SIGTERM, sim.request_stop)
