@@ -47,9 +47,9 @@ class ControlServer:
                 self._send(last[1], addr)  # a re-sent request: same answer, not executed twice
                 continue
             try:
-                fields = sim.control(req)
+                fields = sim.handle_control(req)
                 reply = encode_reply(req["id"], True, **fields)
-            except (ValueError, KeyError) as e:
+            except Exception as e:  # a bad request must not stop the simulator
                 reply = encode_reply(req["id"], False, str(e))
             self._last[addr] = (req["id"], reply)
             if len(self._last) > 64:

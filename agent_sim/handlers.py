@@ -235,7 +235,7 @@ def _setpoint(sim: Simulator, i: int, msg) -> None:
 
 def _param_value(sim: Simulator, i: int, name: str):
     P = sim.params
-    return m.MAVLink_param_value_message(name, P.wire_value(name, i), P.specs[name].type, len(P),
+    return m.MAVLink_param_value_message(name.encode(), P.wire_value(name, i), P.specs[name].type, len(P),
                                          P.index[name])
 
 
@@ -288,24 +288,24 @@ def _mission_request_list(sim: Simulator, i: int, msg) -> None:
     if msg.target_component not in (0, AUTOPILOT_COMPID):
         return
     sim.links[i].send(m.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0,
-                                                      msg.mission_type, 0))
+                                                      msg.mission_type))
 
 
 def _mission_clear_all(sim: Simulator, i: int, msg) -> None:
     sim.links[i].send(m.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(),
-                                                    m.MAV_MISSION_ACCEPTED, msg.mission_type, 0))
+                                                    m.MAV_MISSION_ACCEPTED, msg.mission_type))
 
 
 def _mission_count(sim: Simulator, i: int, msg) -> None:
     # Uploads are not supported: an empty one is accepted, anything else refused.
     result = m.MAV_MISSION_ACCEPTED if msg.count == 0 else m.MAV_MISSION_UNSUPPORTED
     sim.links[i].send(m.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(), result,
-                                                    msg.mission_type, 0))
+                                                    msg.mission_type))
 
 
 def _timesync(sim: Simulator, i: int, msg) -> None:
     if msg.tc1 == 0:
-        sim.links[i].send(m.MAVLink_timesync_message(int(sim.t * 1e9), msg.ts1, 0, 0))
+        sim.links[i].send(m.MAVLink_timesync_message(int(sim.t * 1e9), msg.ts1))
 
 
 _HANDLERS = {

@@ -251,7 +251,7 @@ class Simulator:
         self.tick_cost.append(time.perf_counter() - t0)
 
     # ----- control port --------------------------------------------------------------------------------
-    def control(self, req: dict) -> dict:
+    def handle_control(self, req: dict) -> dict:
         op = req["op"]
         if op == "ping":
             return {"t": self.t, "lockstep": self.cfg.lockstep}

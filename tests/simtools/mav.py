@@ -1,0 +1,95 @@
+"""A small pymavlink ground-station client for the tests (MAVLink 2, system id 255)."""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import struct
+import time
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as m
+
+from protocol.px4 import Px4Mode
+
+
+class MavClient:
+    """Listens on udpin:127.0.0.1:PORT, where the simulator's vehicles send; keeps the last message of
+    each (sysid, compid, type) and every message in `log` for the tests to inspect."""
+
+    def __init__(self, port: int):
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255,
+                                               source_component=190, dialect="common")
+        self.log: list = []
+        self.pending: list = []
+
+    def _fill(self) -> None:
+        while True:
+            msg = self.conn.recv_match(blocking=False)
+            if msg is None:
+                return
+            if msg.get_type() != "BAD_DATA":
+                self.pending.append(msg)
+                self.log.append(msg)
+
+    def drain(self) -> list:
+        """Every message not yet consumed (waiting in the socket or read earlier), without blocking."""
+        self._fill()
+        got, self.pending = self.pending, []
+        return got
+
+    def wait(self, pred, timeout: float = 5.0, step=None):
+        """Wait for a message satisfying pred, consuming messages up to it (later ones stay pending).
+        `step()` (lockstep) advances the sim between polls."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self._fill()
+            while self.pending:
+                msg = self.pending.pop(0)
+                if pred(msg):
+                    return msg
+            if step is not None:
+                step()
+            else:
+                time.sleep(0.005)
+        raise TimeoutError("no matching message")
+
+    def command(self, sysid: int, compid: int, cmd: int, *params: float, step=None, timeout: float = 3.0):
+        p = list(params) + [0.0] * (7 - len(params))
+        self.conn.mav.command_long_send(sysid, compid, cmd, 0, *p)
+        ack = self.wait(lambda msg: msg.get_type() == "COMMAND_ACK" and msg.command == cmd
+                        and msg.get_srcSystem() == sysid, timeout, step)
+        return ack
+
+    def set_mode(self, sysid: int, mode: Px4Mode, step=None):
+        return self.command(sysid, 1, 176, 1, mode.main, mode.sub, step=step)
+
+    def setpoint_velocity_ned(self, sysid: int, vn: float, ve: float, vd: float, mask: int = 3527, frame: int = 1):
+        self.conn.mav.set_position_target_local_ned_send(0, sysid, 1, frame, mask, 0, 0, 0, vn, ve, vd,
+                                                         0, 0, 0, 0, 0)
+
+    def mode_of(self, hb) -> Px4Mode:
+        return Px4Mode.from_custom_mode(hb.custom_mode)
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+def int_bits(f: float) -> int:
+    return struct.unpack("<i", struct.pack("<f", f))[0]
+
+
+def raw_socket_to(ports: list[int], data: bytes) -> None:
+    """Send one datagram to each of the vehicles' own ports (what a careless peer or an attacker does)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for p in ports:
+            s.sendto(data, ("127.0.0.1", p))
+
+
+def packer(sysid: int = 255, compid: int = 190):
+    return m.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+
+
+NAN = math.nan

@@ -1,0 +1,301 @@
+"""agent_sim with pymavlink, raw MAVLink messages, in lockstep (deterministic and fast)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from protocol.camera import hfov_rad, sensor_size_mm
+from protocol.px4 import Px4Mode
+from tests.simtools.mav import MavClient, int_bits, packer, raw_socket_to
+from tests.simtools.process import SimProcess
+
+DT = 0.02
+
+
+def _hb(msg, sysid=1):
+    return msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == sysid and msg.get_srcComponent() == 1
+
+
+@pytest.fixture
+def sim1():
+    with SimProcess(1, lockstep=True) as sim:
+        cli = MavClient(sim.base_port)
+        step = lambda: sim.ctl.step(DT)  # noqa: E731
+        # pymavlink's udpin answers the last sender: hear the vehicle before talking to it.
+        cli.wait(lambda m: _hb(m), 2, step)
+        yield sim, cli, step
+        cli.close()
+
+
+def _airborne(sim, cli, step, sysid=1):
+    assert cli.command(sysid, 1, 400, 1, step=step).result == 0
+    assert cli.command(sysid, 1, 22, 0, 0, 0, math.nan, math.nan, math.nan, math.nan, step=step).result == 0
+    cli.wait(lambda m: _hb(m, sysid) and cli.mode_of(m) is Px4Mode.AUTO_LOITER, 10, step)
+
+
+def test_takeoff_offboard_velocity_land(sim1):
+    sim, cli, step = sim1
+    hb = cli.wait(lambda m: _hb(m), 2, step)
+    assert hb.type == 2 and hb.autopilot == 12 and not hb.base_mode & 128
+    ack = cli.command(1, 1, 400, 1, step=step)
+    assert ack.result == 0 and ack.get_srcComponent() == 1
+    # A heartbeat follows the ACK at once (same step), already armed.
+    assert cli.wait(lambda m: _hb(m), 0.5).base_mode & 128
+    assert cli.command(1, 1, 22, 0, 0, 0, math.nan, math.nan, math.nan, math.nan, step=step).result == 0
+    cli.wait(lambda m: _hb(m) and cli.mode_of(m) is Px4Mode.AUTO_LOITER, 10, step)
+    lp = cli.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED", 1, step)
+    assert lp.z == pytest.approx(-2.5, abs=0.1)  # MIS_TAKEOFF_ALT default 2.5 m (param7 NaN)
+    # Offboard with velocity north 0.5, east 1.0 (NED); stream one setpoint per step.
+    vn, ve = 0.5, 1.0
+
+    def sp_step():
+        cli.setpoint_velocity_ned(1, vn, ve, 0.0)
+        sim.ctl.step(DT)
+
+    for _ in range(5):
+        sp_step()
+    assert cli.set_mode(1, Px4Mode.OFFBOARD, step=sp_step).result == 0
+    cli.wait(lambda m: _hb(m) and cli.mode_of(m) is Px4Mode.OFFBOARD, 1, sp_step)
+    for _ in range(int(1.5 / DT)):  # let the first-order response settle (tau 0.15 s)
+        sp_step()
+    samples = []
+    for _ in range(int(2.0 / DT)):
+        sp_step()
+        samples += [m for m in cli.drain() if m.get_type() == "LOCAL_POSITION_NED"]
+    t = np.array([s.time_boot_ms for s in samples]) / 1000.0
+    x = np.array([s.x for s in samples])
+    y = np.array([s.y for s in samples])
+    # Position must move at the commanded velocity (slope of a least-squares line, over 2 s).
+    assert np.polyfit(t, x, 1)[0] == pytest.approx(vn, rel=0.02)
+    assert np.polyfit(t, y, 1)[0] == pytest.approx(ve, rel=0.02)
+    assert samples[-1].vx == pytest.approx(vn, abs=0.02)
+    assert abs(samples[-1].z + 2.5) < 0.1  # holds altitude
+    # Land, touch down, disarm.
+    assert cli.command(1, 1, 21, step=step).result == 0
+    cli.wait(lambda m: m.get_type() == "EXTENDED_SYS_STATE" and m.landed_state == 1, 15, step)
+    ack = cli.command(1, 1, 400, 0, step=step)
+    assert ack.result == 0
+    assert not cli.wait(lambda m: _hb(m), 2, step).base_mode & 128
+
+
+def test_offboard_refused_without_setpoints(sim1):
+    sim, cli, step = sim1
+    _airborne(sim, cli, step)
+    ack = cli.set_mode(1, Px4Mode.OFFBOARD, step=step)
+    assert ack.result != 0  # TEMPORARILY_REJECTED in PX4
+    assert cli.mode_of(cli.wait(lambda m: _hb(m), 2, step)) is Px4Mode.AUTO_LOITER
+    assert "OFFBOARD refused" in sim.log()
+
+
+@pytest.mark.parametrize("loss_t,action,mode", [(0.5, 4, Px4Mode.AUTO_LAND), (1.0, 0, Px4Mode.POSCTL)])
+def test_failsafe_after_setpoints_stop(sim1, loss_t, action, mode):
+    sim, cli, step = sim1
+    P = packer()
+    # COM_OF_LOSS_T is REAL32, COM_OBL_RC_ACT is INT32 (bits in the float).
+    cli.conn.mav.param_set_send(1, 1, b"COM_OF_LOSS_T", loss_t, 9)
+    cli.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "COM_OF_LOSS_T", 1, step)
+    cli.conn.mav.param_set_send(1, 1, b"COM_OBL_RC_ACT", struct_float(action), 6)
+    pv = cli.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "COM_OBL_RC_ACT", 1, step)
+    assert int_bits(pv.param_value) == action
+    del P
+    _airborne(sim, cli, step)
+
+    def sp_step():
+        cli.setpoint_velocity_ned(1, 0.2, 0.0, 0.0)
+        sim.ctl.step(DT)
+
+    for _ in range(5):
+        sp_step()
+    assert cli.set_mode(1, Px4Mode.OFFBOARD, step=sp_step).result == 0
+    for _ in range(25):
+        sp_step()
+    t_stop = sim.ctl.ping()["t"]  # the last setpoint went in before this instant
+    hb = cli.wait(lambda m: _hb(m) and cli.mode_of(m) is not Px4Mode.OFFBOARD, 5, step)
+    elapsed = hb_time(sim) - t_stop
+    assert cli.mode_of(hb) is mode
+    # The failsafe must come after COM_OF_LOSS_T, and within one tick plus one step of it.
+    assert loss_t - DT <= elapsed <= loss_t + 0.05, elapsed
+
+
+def hb_time(sim) -> float:
+    return sim.ctl.ping()["t"]
+
+
+def struct_float(v: int) -> float:
+    import struct
+
+    return struct.unpack("<f", struct.pack("<i", v))[0]
+
+
+def test_params_list_complete_and_int32_exact(sim1):
+    sim, cli, step = sim1
+    cli.conn.mav.param_request_list_send(1, 1)
+    step()
+    got = {m.param_id: m for m in cli.drain() if m.get_type() == "PARAM_VALUE"}
+    count = next(iter(got.values())).param_count
+    assert len(got) == count >= 5
+    assert sorted(m.param_index for m in got.values()) == list(range(count))
+    for name in ("MIS_TAKEOFF_ALT", "COM_OF_LOSS_T", "COM_OBL_RC_ACT", "MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP"):
+        assert name in got
+    assert got["MIS_TAKEOFF_ALT"].param_value == pytest.approx(2.5) and got["MIS_TAKEOFF_ALT"].param_type == 9
+    assert got["COM_OBL_RC_ACT"].param_type == 6 and int_bits(got["COM_OBL_RC_ACT"].param_value) == 0
+    assert int_bits(got["SYS_AUTOSTART"].param_value) == 10016
+    assert int_bits(got["MAV_SYS_ID"].param_value) == 1
+    # Set an INT32 and a REAL32, read them back by name and by index.
+    cli.conn.mav.param_set_send(1, 1, b"COM_OBL_RC_ACT", struct_float(5), 6)
+    cli.conn.mav.param_set_send(1, 1, b"MIS_TAKEOFF_ALT", 7.25, 9)
+    step()
+    cli.drain()
+    cli.conn.mav.param_request_read_send(1, 1, b"COM_OBL_RC_ACT", -1)
+    cli.conn.mav.param_request_read_send(1, 1, b"", got["MIS_TAKEOFF_ALT"].param_index)
+    step()
+    back = {m.param_id: m for m in cli.drain() if m.get_type() == "PARAM_VALUE"}
+    assert int_bits(back["COM_OBL_RC_ACT"].param_value) == 5
+    assert back["MIS_TAKEOFF_ALT"].param_value == 7.25
+    # Refused sets leave the value alone and are answered with the value in force.
+    cli.conn.mav.param_set_send(1, 1, b"MIS_TAKEOFF_ALT", math.nan, 9)
+    cli.conn.mav.param_set_send(1, 1, b"MAV_SYS_ID", struct_float(9), 6)
+    cli.conn.mav.param_set_send(1, 1, b"COM_OBL_RC_ACT", struct_float(99), 6)
+    step()
+    back = {m.param_id: m for m in cli.drain() if m.get_type() == "PARAM_VALUE"}
+    assert back["MIS_TAKEOFF_ALT"].param_value == 7.25
+    assert int_bits(back["MAV_SYS_ID"].param_value) == 1
+    assert int_bits(back["COM_OBL_RC_ACT"].param_value) == 5
+    assert "PARAM_SET refused" in sim.log()
+    # The takeoff then climbs to the new MIS_TAKEOFF_ALT.
+    _airborne(sim, cli, step)
+    lp = cli.wait(lambda m: m.get_type() == "LOCAL_POSITION_NED", 1, step)
+    assert lp.z == pytest.approx(-7.25, abs=0.1)
+
+
+def test_requests_rates_mission_and_unsupported(sim1):
+    sim, cli, step = sim1
+    assert cli.command(1, 1, 512, 148, step=step).result == 0
+    av = cli.wait(lambda m: m.get_type() == "AUTOPILOT_VERSION", 1, step)
+    assert av.capabilities & 8192 and av.capabilities & 16  # MAVLink 2, bytewise param encoding
+    assert cli.command(1, 1, 512, 242, step=step).result == 0
+    cli.wait(lambda m: m.get_type() == "HOME_POSITION", 1, step)
+    assert cli.command(1, 1, 512, 9999, step=step).result == 3
+    assert cli.command(1, 1, 183, 1, 1, step=step).result == 3  # DO_SET_SERVO: not implemented
+    cli.conn.mav.mission_request_list_send(1, 1, 0)
+    assert cli.wait(lambda m: m.get_type() == "MISSION_COUNT", 1, step).count == 0
+    # 511: LOCAL_POSITION_NED at 50 Hz, counted over 2 s of sim time; then stopped.
+    assert cli.command(1, 1, 511, 32, 20000, step=step).result == 0
+    cli.drain()
+    for _ in range(int(2.0 / DT)):
+        step()
+    n = sum(1 for m in cli.drain() if m.get_type() == "LOCAL_POSITION_NED")
+    assert 99 <= n <= 101
+    assert cli.command(1, 1, 511, 32, -1, step=step).result == 0
+    cli.drain()
+    for _ in range(20):
+        step()
+    assert not [m for m in cli.drain() if m.get_type() == "LOCAL_POSITION_NED"]
+    assert cli.command(1, 1, 511, 12345, 1000, step=step).result == 3
+
+
+MISSION = """
+[mission]
+name = "zoomtest"
+[sensing]
+r = 5.0
+[limits]
+focal_min = 4.0
+focal_max = 12.0
+zoom_rate = 2.0
+speed = 2.0
+climb = 1.0
+[[agents]]
+id = 7
+position = [10.0, -5.0, 20.0]
+focal_length = 4.0
+mavlink = "udpin:127.0.0.1:{port}"
+[[agents]]
+id = 8
+position = [-3.0, 4.0, 20.0]
+focal_length = 6.0
+mavlink = "udpin:127.0.0.1:{port}"
+"""
+
+
+@pytest.fixture
+def sim2(tmp_path):
+    from tests.simtools.ports import free_udp_ports
+
+    port = free_udp_ports(1)[0]
+    path = tmp_path / "m.toml"
+    path.write_text(MISSION.format(port=port))
+    # Both vehicles send to the same client port: two vehicles behind one client.
+    with SimProcess(2, lockstep=True, mission=str(path), base_port=port) as sim:
+        cli = MavClient(port)
+        step = lambda: sim.ctl.step(DT)  # noqa: E731
+        cli.wait(lambda m: _hb(m, 2), 2, step)
+        yield sim, cli, step
+        cli.close()
+
+
+def test_zoom_focal_length_settings_and_hfov(sim2):
+    sim, cli, step = sim2
+    w, _ = sensor_size_mm(5.0)  # 8 mm wide
+    ack = cli.command(1, 100, 531, 3, 10.0, step=step)
+    assert ack.result == 0 and ack.get_srcComponent() == 100
+    t0 = sim.ctl.ping()["t"]
+    # 4 -> 10 mm at 2 mm/s: 3 s; then zoomLevel = (10-4)/(12-4) = 75 %, hfov = 2 atan(8/20).
+    st = cli.wait(lambda m: m.get_type() == "CAMERA_SETTINGS" and m.get_srcSystem() == 1
+                  and abs(m.zoomLevel - 75.0) < 1e-3, 10, step)
+    assert st.get_srcComponent() == 100
+    assert sim.ctl.ping()["t"] - t0 == pytest.approx(3.0, abs=0.1)
+    fov = cli.wait(lambda m: m.get_type() == "CAMERA_FOV_STATUS" and m.get_srcSystem() == 1, 1, step)
+    fovs = [m for m in cli.log if m.get_type() == "CAMERA_FOV_STATUS" and m.get_srcSystem() == 1]
+    assert fovs[-1].hfov == pytest.approx(math.degrees(hfov_rad(w, 10.0)), abs=1e-3)
+    del fov
+    # Vehicle 2's camera did not move; CAMERA_INFORMATION has the lens and the 4:3 sensor.
+    assert cli.command(2, 100, 512, 259, step=step).result == 0
+    info = cli.wait(lambda m: m.get_type() == "CAMERA_INFORMATION" and m.get_srcSystem() == 2, 1, step)
+    assert (info.sensor_size_h, info.sensor_size_v) == (pytest.approx(8.0), pytest.approx(6.0))
+    assert info.focal_length == pytest.approx(6.0)
+    # Range zoom (type 2) and a NaN value (refused).
+    assert cli.command(2, 100, 531, 2, 50.0, step=step).result == 0
+    assert cli.command(2, 100, 531, 3, math.nan, step=step).result == 2
+    truth = sim.ctl.advance(3.0, 0.1)
+    del truth
+    v = sim.ctl.truth()["vehicles"]
+    assert v[1]["focal_length"] == pytest.approx(8.0)  # 50 % of 4..12 mm
+    assert v[0]["position"] == [10.0, -5.0, 0.0] and v[1]["id"] == 8  # on the ground below the agent
+
+
+def test_two_vehicles_each_obey_only_their_target_system(sim2):
+    sim, cli, step = sim2
+    ports = sim.ready["local_ports"]
+    P = packer()
+    # One peer sends every message to both vehicles' sockets; each must act only on its own.
+    raw_socket_to(ports, P.command_long_encode(2, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(P))
+    P.seq += 1
+    step()
+    step()
+    acks = [m for m in cli.drain() if m.get_type() == "COMMAND_ACK"]
+    assert [m.get_srcSystem() for m in acks] == [2]
+    v = sim.ctl.truth()["vehicles"]
+    assert [x["armed"] for x in v] == [False, True]
+    raw_socket_to(ports, P.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(P))
+    step()
+    raw_socket_to(ports, P.command_long_encode(1, 1, 22, 0, 0, 0, 0, 0, math.nan, math.nan, math.nan).pack(P))
+    for _ in range(int(3.0 / DT)):
+        step()
+    v = sim.ctl.truth()["vehicles"]
+    assert v[0]["position"][2] == pytest.approx(2.5, abs=0.1) and v[1]["position"][2] == 0.0
+    # A setpoint for vehicle 2 only: vehicle 1 (in AUTO.LOITER) must not move.
+    for _ in range(int(1.0 / DT)):
+        raw_socket_to(ports, P.set_position_target_local_ned_encode(0, 2, 1, 1, 3527, 0, 0, 0, 1, 0, 0,
+                                                                    0, 0, 0, 0, 0).pack(P))
+        step()
+    v2 = sim.ctl.truth()["vehicles"]
+    # (1 m/s north for 1 s would have moved it about 1 m; it holds within millimetres.)
+    assert v2[0]["position"][:2] == pytest.approx(v[0]["position"][:2], abs=5e-3)
+    assert v2[0]["mode"] == "AUTO.LOITER"
+    # GLOBAL_POSITION_INT sits about the configured home: vehicle 2 spawned 4 m north of the origin.
+    g = cli.wait(lambda m: m.get_type() == "GLOBAL_POSITION_INT" and m.get_srcSystem() == 2, 2, step)
+    assert (g.lat / 1e7 - 47.397742) * math.pi / 180 * 6371000.0 == pytest.approx(4.0, abs=0.02)
