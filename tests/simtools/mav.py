@@ -66,7 +66,8 @@ class MavClient:
     def set_mode(self, sysid: int, mode: Px4Mode, step=None):
         return self.command(sysid, 1, 176, 1, mode.main, mode.sub, step=step)
 
-    def setpoint_velocity_ned(self, sysid: int, vn: float, ve: float, vd: float, mask: int = 3527, frame: int = 1):
+    def setpoint_velocity_ned(self, sysid: int, vn: float, ve: float, vd: float, mask: int = 3527,
+                              frame: int = 1):
         self.conn.mav.set_position_target_local_ned_send(0, sysid, 1, frame, mask, 0, 0, 0, vn, ve, vd,
                                                          0, 0, 0, 0, 0)
 

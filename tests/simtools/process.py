@@ -22,7 +22,8 @@ class SimProcess:
     optionally a zenoh port. stderr goes to a file (`sim.log()`), so warnings can be asserted on.
     """
 
-    def __init__(self, n: int = 1, *, lockstep: bool = False, speed_up: float | None = None, zenoh: bool = False,
+    def __init__(self, n: int = 1, *, lockstep: bool = False, speed_up: float | None = None,
+                 zenoh: bool = False,
                  mission: str | None = None, extra: list[str] | None = None, base_port: int | None = None,
                  gcs: bool = False):
         self.n = n

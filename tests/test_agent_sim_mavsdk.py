@@ -1,0 +1,81 @@
+"""agent_sim flown by the real MAVSDK library (mavsdk 4.1.0, ctypes binding, no mavsdk_server), real time."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from tests.simtools.process import SimProcess
+
+mavsdk = pytest.importorskip("mavsdk")
+from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
+from mavsdk.plugins.action import Action  # noqa: E402
+from mavsdk.plugins.camera import Camera  # noqa: E402
+from mavsdk.plugins.offboard import Offboard, VelocityNedYaw  # noqa: E402
+from mavsdk.plugins.telemetry import Telemetry  # noqa: E402
+
+
+def _until(pred, timeout: float, what: str):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.mark.timeout(90)
+def test_mavsdk_flies_and_zooms():
+    with SimProcess(1, zenoh=False) as sim:
+        cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        sdk = Mavsdk(cfg)
+        try:
+            sdk.add_any_connection(f"udpin://127.0.0.1:{sim.base_port}")
+            system = sdk.first_autopilot(10.0)
+            assert system is not None, "MAVSDK found no autopilot"
+            assert system.get_system_id() == 1
+            tel, action, offboard, camera = Telemetry(system), Action(system), Offboard(system), Camera(system)
+            _until(lambda: tel.health().is_armable and tel.health().is_home_position_ok, 15, "armable")
+            h = tel.health()
+            assert h.is_gyrometer_calibration_ok and h.is_local_position_ok and h.is_global_position_ok
+            action.arm()
+            _until(tel.armed, 3, "armed")
+            action.takeoff()
+            _until(lambda: tel.position_velocity_ned().position.down_m < -2.3, 10, "takeoff")
+            # Velocity setpoint before start, as PX4 requires; MAVSDK keeps re-sending it at 20 Hz.
+            vn, ve = 1.0, -0.5
+            offboard.set_velocity_ned(VelocityNedYaw(vn, ve, 0.0, 0.0))
+            offboard.start()
+            time.sleep(1.5)  # first-order response settles
+            samples = []
+            end = time.monotonic() + 2.0
+            while time.monotonic() < end:
+                pv = tel.position_velocity_ned()
+                samples.append((time.monotonic(), pv.position.north_m, pv.position.east_m))
+                time.sleep(0.05)
+            s = np.array(samples)
+            # Real time: the wall-clock slope of the reported position is the commanded velocity.
+            assert np.polyfit(s[:, 0], s[:, 1], 1)[0] == pytest.approx(vn, abs=0.1)
+            assert np.polyfit(s[:, 0], s[:, 2], 1)[0] == pytest.approx(ve, abs=0.1)
+            offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+            offboard.stop()
+            action.land()
+            _until(lambda: not tel.in_air(), 15, "landed")
+            try:
+                action.disarm()
+            except Exception:
+                pass  # PX4 may have auto-disarmed after COM_DISARM_LAND already
+            _until(lambda: not tel.armed(), 5, "disarmed")
+            # The camera (component 100) is found through CAMERA_INFORMATION and zooms.
+            cams = _until(lambda: camera.camera_list().cameras, 15, "camera in camera_list")
+            assert cams[0].component_id == 100
+            assert cams[0].horizontal_sensor_size_mm == pytest.approx(6.4)  # default r = 4 mm, 4:3
+            camera.zoom_range(100, 50.0)
+            truth = _until(lambda: abs(sim.ctl.truth()["vehicles"][0]["focal_length"] - 22.0) < 1e-6, 10,
+                           "zoom to 50 % of 4..40 mm")
+            assert truth
+        finally:
+            sdk.destroy()
