@@ -33,7 +33,8 @@ M = {mode: k for k, mode in enumerate(MODES)}
 # COM_OBL_RC_ACT value -> mode (PX4: 0 Position, 1 Altitude, 2 Manual, 3 Return, 4 Land, 5 Hold).
 FAILSAFE_MODES = [Px4Mode.POSCTL, Px4Mode.ALTCTL, Px4Mode.MANUAL, Px4Mode.AUTO_RTL, Px4Mode.AUTO_LAND,
                   Px4Mode.AUTO_LOITER]
-HOLD_MODES = [M[Px4Mode.POSCTL], M[Px4Mode.ALTCTL], M[Px4Mode.MANUAL], M[Px4Mode.AUTO_LOITER]]
+HOLD_LUT = np.zeros(len(MODES), dtype=bool)  # mode index -> holds position
+HOLD_LUT[[M[Px4Mode.POSCTL], M[Px4Mode.ALTCTL], M[Px4Mode.MANUAL], M[Px4Mode.AUTO_LOITER]]] = True
 
 KP_POS = 1.0  # [1/s] position hold gain
 KP_YAW = 2.0  # [1/s]
@@ -71,6 +72,7 @@ class Fleet:
         self.flown = np.zeros(n, dtype=bool)  # took off since the last arming
         self.frozen = np.zeros(n, dtype=bool)  # removed by a fault: motion stops
         self._was_landed = np.ones(n, dtype=bool)
+        self._landed: np.ndarray | None = None
         # Latest valid offboard setpoint, already converted to world ENU; NaN where not given.
         self.sp_time = np.full(n, -math.inf)
         self.sp_pos = np.full((n, 3), np.nan)
@@ -83,7 +85,10 @@ class Fleet:
         return MODES[int(self.mode[i])]
 
     def landed(self) -> np.ndarray:
-        return (self.pos[:, 2] <= LANDED_Z) & (self.vel[:, 2] <= 0.05)
+        """shape=(N,) bool: on the ground. Cached until the next physics step changes the state."""
+        if self._landed is None:
+            self._landed = (self.pos[:, 2] <= LANDED_Z) & (self.vel[:, 2] <= 0.05)
+        return self._landed
 
     def local_ned(self) -> tuple[np.ndarray, np.ndarray]:
         """Position and velocity in each vehicle's local NED frame (origin at its spawn point, as PX4's
@@ -171,14 +176,14 @@ class Fleet:
         armed = self.armed
         # Offboard loss: no setpoint for COM_OF_LOSS_T -> the COM_OBL_RC_ACT mode.
         lost = armed & (self.mode == M[Px4Mode.OFFBOARD]) & (t - self.sp_time > P["COM_OF_LOSS_T"])
-        for i in np.flatnonzero(lost):
+        for i in np.flatnonzero(lost) if lost.any() else ():
             act = int(P["COM_OBL_RC_ACT"][i])
             mode = FAILSAFE_MODES[act] if 0 <= act < len(FAILSAFE_MODES) else Px4Mode.AUTO_LAND
             self.set_mode(i, mode, t)
             ev.append(ModeEvent(int(i), mode, f"offboard setpoints lost for > {P['COM_OF_LOSS_T'][i]:g} s"))
         # Takeoff reached its altitude -> Hold (AUTO.LOITER), as PX4 does.
         done = (self.mode == M[Px4Mode.AUTO_TAKEOFF]) & armed & (self.pos[:, 2] >= self.takeoff_z - 0.05)
-        for i in np.flatnonzero(done):
+        for i in np.flatnonzero(done) if done.any() else ():
             self.set_mode(i, Px4Mode.AUTO_LOITER, t)
             ev.append(ModeEvent(int(i), Px4Mode.AUTO_LOITER, "takeoff altitude reached"))
         airborne = ~landed
@@ -190,7 +195,7 @@ class Fleet:
         since = np.maximum(self.landed_since, self.arm_time)
         auto_disarm = (armed & landed & (self.mode != M[Px4Mode.AUTO_TAKEOFF]) & (limit > 0)
                        & (t - since > limit) & ~self.frozen)
-        for i in np.flatnonzero(auto_disarm):
+        for i in np.flatnonzero(auto_disarm) if auto_disarm.any() else ():
             self.disarm(i)
             if self.mode[i] in (M[Px4Mode.AUTO_LAND], M[Px4Mode.AUTO_RTL]):
                 self.set_mode(i, Px4Mode.AUTO_LOITER, t)
@@ -198,39 +203,42 @@ class Fleet:
         return ev
 
     def velocity_command(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Commanded velocity shape=(N, 3) world ENU [m/s] and yaw rate shape=(N,) [rad/s] by mode."""
+        """Commanded velocity shape=(N, 3) world ENU [m/s] and yaw rate shape=(N,) [rad/s] by mode.
+
+        Each mode's branch runs only if some vehicle is in that mode: with few vehicles the cost of a
+        tick is the number of numpy calls, not their size."""
         P = self.params
         mode = self.mode
         v = np.zeros((self.n, 3))
-        hold_err = self.hold - self.pos
-        hold_v = KP_POS * hold_err
-        hold = np.isin(mode, HOLD_MODES)
-        v[hold] = hold_v[hold]
-        # Takeoff: climb at MPC_TKO_SPEED, slowing near the target; hold horizontally.
+        hold_v = KP_POS * (self.hold - self.pos)
+        hold = HOLD_LUT[mode]
+        if hold.any():
+            v[hold] = hold_v[hold]
         tko = mode == M[Px4Mode.AUTO_TAKEOFF]
-        v[tko, :2] = hold_v[tko, :2]
-        v[tko, 2] = np.minimum(P["MPC_TKO_SPEED"][tko], 1.5 * (self.takeoff_z[tko] - self.pos[tko, 2]) + 0.2)
-        # Land: descend at MPC_LAND_SPEED, hold horizontally.
+        if tko.any():  # climb at MPC_TKO_SPEED, slowing near the target; hold horizontally
+            v[tko, :2] = hold_v[tko, :2]
+            v[tko, 2] = np.minimum(P["MPC_TKO_SPEED"][tko], 1.5 * (self.takeoff_z[tko] - self.pos[tko, 2]) + 0.2)
         land = mode == M[Px4Mode.AUTO_LAND]
-        v[land, :2] = hold_v[land, :2]
-        v[land, 2] = -P["MPC_LAND_SPEED"][land]
-        # RTL (simplified): fly back above the spawn point at the current altitude, then land there.
+        if land.any():  # descend at MPC_LAND_SPEED, hold horizontally
+            v[land, :2] = hold_v[land, :2]
+            v[land, 2] = -P["MPC_LAND_SPEED"][land]
         rtl = mode == M[Px4Mode.AUTO_RTL]
-        home_err = self.spawn[:, :2] - self.pos[:, :2]
-        far = np.hypot(home_err[:, 0], home_err[:, 1]) > 0.5
-        v[rtl, :2] = KP_POS * home_err[rtl]
-        v[rtl, 2] = np.where(far[rtl], 0.0, -P["MPC_LAND_SPEED"][rtl])
-        # Offboard: velocity setpoint, plus a P term toward any position setpoint.
+        if rtl.any():  # simplified RTL: back above the spawn point at the current altitude, then land
+            home_err = self.spawn[:, :2] - self.pos[:, :2]
+            far = np.hypot(home_err[:, 0], home_err[:, 1]) > 0.5
+            v[rtl, :2] = KP_POS * home_err[rtl]
+            v[rtl, 2] = np.where(far[rtl], 0.0, -P["MPC_LAND_SPEED"][rtl])
         off = mode == M[Px4Mode.OFFBOARD]
-        sp_v = np.where(np.isnan(self.sp_vel), 0.0, self.sp_vel)
-        sp_p = np.where(np.isnan(self.sp_pos), 0.0, KP_POS * (self.sp_pos - self.pos))
-        v[off] = sp_v[off] + sp_p[off]
-        # Yaw: offboard yaw rate, or a P term toward the yaw setpoint.
-        yaw_err = (self.sp_yaw - self.yaw + math.pi) % (2 * math.pi) - math.pi
-        yr = np.where(np.isnan(self.sp_yaw_rate), np.where(np.isnan(self.sp_yaw), 0.0, KP_YAW * yaw_err),
-                      self.sp_yaw_rate)
-        ymax = np.radians(P["MPC_YAWRAUTO_MAX"])
-        yr = np.where(off, np.clip(yr, -ymax, ymax), 0.0)
+        yr = np.zeros(self.n)
+        if off.any():  # velocity setpoint plus a P term toward any position setpoint; yaw or yaw rate
+            sp_v = np.where(np.isnan(self.sp_vel), 0.0, self.sp_vel)
+            sp_p = np.where(np.isnan(self.sp_pos), 0.0, KP_POS * (self.sp_pos - self.pos))
+            v[off] = sp_v[off] + sp_p[off]
+            yaw_err = (self.sp_yaw - self.yaw + math.pi) % (2 * math.pi) - math.pi
+            yr = np.where(np.isnan(self.sp_yaw_rate), np.where(np.isnan(self.sp_yaw), 0.0, KP_YAW * yaw_err),
+                          self.sp_yaw_rate)
+            ymax = np.radians(P["MPC_YAWRAUTO_MAX"])
+            yr = np.where(off, np.clip(yr, -ymax, ymax), 0.0)
         v[~self.armed] = 0.0
         return v, yr
 
@@ -245,6 +253,7 @@ class Fleet:
         v_cmd, yaw_rate = self.velocity_command(t)
         self.pos, self.vel, self.acc = dynamics.step(self.pos, self.vel, v_cmd, self.armed, self.frozen,
                                                      self.limits(), dt)
+        self._landed = None
         self.yaw_rate = np.where(self.frozen | self.landed(), 0.0, yaw_rate)
         self.yaw = (self.yaw + self.yaw_rate * dt + math.pi) % (2 * math.pi) - math.pi
         return ev

@@ -7,7 +7,6 @@ lists, so that building each of thousands of messages per second is cheap.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from pymavlink.dialects.v20 import common as m
@@ -16,7 +15,7 @@ from protocol.geodesy import GeoOrigin, enu_to_geodetic
 
 from . import dynamics
 from .camera import CameraBank
-from .fleet import Fleet
+from .fleet import MODES, Fleet
 from .telemetry import PREARM, SENSORS, heartbeat
 
 __all__ = ["Snapshot", "build_stream", "autopilot_version", "camera_information", "camera_settings",
@@ -30,30 +29,55 @@ CAPABILITIES = (m.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | m.MAV_PROTOCOL_CAPABILITY_C
 Q_DOWN = [math.cos(-math.pi / 4), 0.0, math.sin(-math.pi / 4), 0.0]
 
 
-@dataclass
 class Snapshot:
-    t: float
-    ms: int
-    lpos: list  # (N, 3) local NED [m]
-    lvel: list  # (N, 3) local NED [m/s]
-    lla: list  # (N, 3) lat, lon [deg], alt [m AMSL]
-    home_lla: list  # (N, 3)
-    att: list  # (N, 3) roll, pitch, yaw [rad]
-    yaw_rate: list
-    in_air: list
-    armed: list
-    mode: list
+    """The fleet's state at one instant, converted lazily (each piece at most once per tick) to lists."""
+
+    def __init__(self, fleet: Fleet, origin: GeoOrigin, t: float, home_lla: list):
+        self.fleet, self.origin, self.t = fleet, origin, t
+        self.ms = int(t * 1000.0) & 0xFFFFFFFF
+        self.home_lla = home_lla  # (N, 3) spawn points, lat, lon [deg], alt [m AMSL]: fixed
+        self.mode = [MODES[k] for k in fleet.mode.tolist()]
+        self.armed = fleet.armed.tolist()
+        self.in_air = (~fleet.landed()).tolist()
+        self._lpos = self._lla = self._att = None
 
     @classmethod
-    def take(cls, fleet: Fleet, origin: GeoOrigin, t: float) -> Snapshot:
-        lp, lv = fleet.local_ned()
-        roll, pitch = dynamics.tilt_from_accel(fleet.acc, fleet.yaw)
-        return cls(t=t, ms=int(t * 1000.0) & 0xFFFFFFFF, lpos=lp.tolist(), lvel=lv.tolist(),
-                   lla=enu_to_geodetic(fleet.pos, origin).tolist(),
-                   home_lla=enu_to_geodetic(fleet.spawn, origin).tolist(),
-                   att=np.stack([roll, pitch, fleet.yaw], axis=1).tolist(), yaw_rate=fleet.yaw_rate.tolist(),
-                   in_air=(~fleet.landed()).tolist(), armed=fleet.armed.tolist(),
-                   mode=[fleet.mode_of(i) for i in range(fleet.n)])
+    def take(cls, fleet: Fleet, origin: GeoOrigin, t: float, home_lla: list | None = None) -> Snapshot:
+        return cls(fleet, origin, t, home_lla or enu_to_geodetic(fleet.spawn, origin).tolist())
+
+    def _local(self):
+        if self._lpos is None:
+            lp, lv = self.fleet.local_ned()
+            self._lpos, self._lvel = lp.tolist(), lv.tolist()
+        return self._lpos, self._lvel
+
+    @property
+    def lpos(self) -> list:  # (N, 3) local NED [m]
+        return self._local()[0]
+
+    @property
+    def lvel(self) -> list:  # (N, 3) local NED [m/s]
+        return self._local()[1]
+
+    @property
+    def lla(self) -> list:  # (N, 3) lat, lon [deg], alt [m AMSL]
+        if self._lla is None:
+            self._lla = enu_to_geodetic(self.fleet.pos, self.origin).tolist()
+        return self._lla
+
+    @property
+    def att(self) -> list:  # (N, 3) roll, pitch, yaw [rad]
+        if self._att is None:
+            f = self.fleet
+            roll, pitch = dynamics.tilt_from_accel(f.acc, f.yaw)
+            self._att = np.stack([roll, pitch, f.yaw], axis=1).tolist()
+            self._yaw_rate = f.yaw_rate.tolist()
+        return self._att
+
+    @property
+    def yaw_rate(self) -> list:
+        self.att  # noqa: B018  (computes both)
+        return self._yaw_rate
 
 
 def _i32(x: float) -> int:

@@ -98,6 +98,7 @@ class Simulator:
         self.cams = CameraBank(mis.focal, mis.lens, mis.zoom_rate, mis.r_mm)
         self.streams = Streams(n)
         self.pending_after_ack: list[Callable[[], None]] = []
+        self._home_lla: list | None = None
         self.silenced = np.zeros(n, dtype=bool)
         self.faults = sorted(cfg.faults, key=lambda f: f.at)
         self.cam_hb_due = np.zeros(n)
@@ -139,7 +140,9 @@ class Simulator:
         self.pending_after_ack.append(fn)
 
     def snapshot(self) -> messages.Snapshot:
-        return messages.Snapshot.take(self.fleet, self.origin, self.t)
+        if self._home_lla is None:
+            self._home_lla = messages.Snapshot.take(self.fleet, self.origin, self.t).home_lla
+        return messages.Snapshot.take(self.fleet, self.origin, self.t, self._home_lla)
 
     def send_heartbeat(self, i: int) -> None:
         f = self.fleet
