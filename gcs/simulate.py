@@ -166,3 +166,33 @@ def simulate(mission: Mission, cbf: bool | None = None, duration: float | None =
     return SimResult(mission, use_cbf, np.arange(steps) * mission.dt, ids, out["states"], out["grad"],
                      out["u_nom"], out["u"], scal["H"], scal["H_C"], scal["H_O"], holes, scal["h_min"],
                      fallbacks, events)
+
+
+@dataclass
+class Evaluation:
+    """The core's view of one team configuration (n agents, mission order).
+
+    cost: H, H_C, H_O; grad: (n, 4) dH/dp_i; holes: count; hole_area [m^2]; h_min: least h_ijk (None
+    without triangles); barriers: agent id -> ((j, k, h_ijk), ...); edges: agent id -> its ids in G.
+    """
+
+    cost: Any
+    grad: np.ndarray
+    holes: int
+    hole_area: float
+    h_min: float | None
+    barriers: dict[int, tuple[tuple[int, int, float], ...]]
+    edges: dict[int, frozenset[int]]
+
+
+def evaluate(mission: Mission, states: np.ndarray | None = None, resolution: float | None = None) -> Evaluation:
+    """H, gradients, holes and barriers for any team states (n, 4) (default: the mission's start)."""
+    from gcs.holes import find_holes
+
+    states = mission.initial_states() if states is None else np.asarray(states, float).reshape(mission.n, 4)
+    cfg = ControllerConfig.from_mission(mission)
+    grid = mission_grid(mission, resolution)
+    ts = Team(mission.ids, cfg, grid).step(states, np.ones(mission.n, dtype=bool))
+    holes = find_holes(states[:, :2], cfg.model.r * states[:, 2] / states[:, 3], grid)
+    return Evaluation(coverage_cost(states, grid, cfg.model), ts.grad, holes.count, holes.area, ts.h_min,
+                      ts.barriers, ts.edges)
