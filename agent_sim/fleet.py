@@ -217,7 +217,8 @@ class Fleet:
         tko = mode == M[Px4Mode.AUTO_TAKEOFF]
         if tko.any():  # climb at MPC_TKO_SPEED, slowing near the target; hold horizontally
             v[tko, :2] = hold_v[tko, :2]
-            v[tko, 2] = np.minimum(P["MPC_TKO_SPEED"][tko], 1.5 * (self.takeoff_z[tko] - self.pos[tko, 2]) + 0.2)
+            slow_down = 1.5 * (self.takeoff_z[tko] - self.pos[tko, 2]) + 0.2
+            v[tko, 2] = np.minimum(P["MPC_TKO_SPEED"][tko], slow_down)
         land = mode == M[Px4Mode.AUTO_LAND]
         if land.any():  # descend at MPC_LAND_SPEED, hold horizontally
             v[land, :2] = hold_v[land, :2]

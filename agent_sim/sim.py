@@ -111,6 +111,8 @@ class Simulator:
         self.tick_cost: deque[float] = deque(maxlen=200_000)
         self.resyncs = 0
         try:
+            # The control port first: the vehicles' ephemeral ports must not take a port chosen for it.
+            self.control = ControlServer(cfg.control_port) if cfg.control_port else None
             for i in range(n):
                 port = mis.client_ports[i] if mis.client_ports and mis.client_ports[i] else cfg.base_port + i
                 dests = [("127.0.0.1", port)] + ([("127.0.0.1", cfg.gcs_port)] if cfg.gcs_port else [])
@@ -118,7 +120,6 @@ class Simulator:
                 link = Link(i + 1, dests, local)
                 self.links.append(link)
                 self.sel.register(link.sock, selectors.EVENT_READ, i)
-            self.control = ControlServer(cfg.control_port) if cfg.control_port else None
             if self.control:
                 self.sel.register(self.control.sock, selectors.EVENT_READ, "control")
             self._wake_r, self._wake_w = socket.socketpair()

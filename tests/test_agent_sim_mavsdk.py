@@ -37,7 +37,8 @@ def test_mavsdk_flies_and_zooms():
             system = sdk.first_autopilot(10.0)
             assert system is not None, "MAVSDK found no autopilot"
             assert system.get_system_id() == 1
-            tel, action, offboard, camera = Telemetry(system), Action(system), Offboard(system), Camera(system)
+            tel, action = Telemetry(system), Action(system)
+            offboard, camera = Offboard(system), Camera(system)
             _until(lambda: tel.health().is_armable and tel.health().is_home_position_ok, 15, "armable")
             h = tel.health()
             assert h.is_gyrometer_calibration_ok and h.is_local_position_ok and h.is_global_position_ok

@@ -34,7 +34,8 @@ def test_bad_input_is_logged_and_survived():
         port = sim.ready["local_ports"]
         assert cli.command(1, 1, 400, 1, step=step).result == 0
         assert cli.command(1, 1, 22, 0, 0, 0, math.nan, math.nan, math.nan, math.nan, step=step).result == 0
-        cli.wait(lambda m: _hb(m) and Px4Mode.from_custom_mode(m.custom_mode) is Px4Mode.AUTO_LOITER, 10, step)
+        cli.wait(lambda m: _hb(m) and Px4Mode.from_custom_mode(m.custom_mode) is Px4Mode.AUTO_LOITER, 10,
+                 step)
 
         def sp_step(vn=0.5):
             cli.setpoint_velocity_ned(1, vn, 0.0, 0.0)

@@ -22,7 +22,8 @@ def free_udp_block(n: int, tries: int = 200) -> int:
     import random
 
     for _ in range(tries):
-        base = random.randint(20000, 60000 - n)
+        # Below Linux's ephemeral range (32768+), where the simulator's own sockets are bound.
+        base = random.randint(20000, 32000 - n)
         socks = []
         try:
             for k in range(n):

@@ -1,0 +1,239 @@
+"""Benchmark of agent_sim: how many vehicles one process holds in real time, and how fast lockstep runs.
+
+1. Real time: N vehicles, LOCAL_POSITION_NED set to 50 Hz each (MAV_CMD_SET_MESSAGE_INTERVAL), while
+   this client sends 20 Hz velocity setpoints to every vehicle. The simulator is pinned to one core and
+   the client to the other. Reported: sim/wall clock ratio, median received LOCAL_POSITION_NED rate per
+   vehicle, the simulator's tick lateness (median, p99: its step jitter) and tick cost, and the gaps
+   between one vehicle's LOCAL_POSITION_NED as the client sees them. 'holds' = ratio within 1 %,
+   median rate >= 49 Hz, no resynchronisation.
+2. Lockstep: 4 vehicles, 50 Hz LOCAL_POSITION_NED, stepped by 0.02 s with a setpoint to each vehicle
+   per step; reported: simulated seconds per wall second (target >= 50).
+
+    python tools/bench_sim.py [--sizes 25,50,100,150] [--seconds 8] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import selectors
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from pymavlink.dialects.v20 import common as m  # noqa: E402
+
+from protocol.simctl import SimControlClient  # noqa: E402
+
+LPOS = m.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+
+
+def _free_block(n: int) -> int:
+    import random
+
+    for _ in range(500):
+        base = random.randint(20000, 32000 - n)  # below Linux's ephemeral range: the sim binds those
+        socks = []
+        try:
+            for k in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free port block")
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start(n: int, lockstep: bool, tick_hz: float = 100.0) -> tuple[subprocess.Popen, int, dict]:
+    base, ctl = _free_block(n), _free_port()
+    args = [sys.executable, "-m", "agent_sim", "-n", str(n), "--base-port", str(base), "--gcs-port", "0",
+            "--control-port", str(ctl), "--log-level", "WARNING", "--tick-hz", str(tick_hz)]
+    args += ["--lockstep"] if lockstep else []
+    cpus = sorted(os.sched_getaffinity(0))
+    # Real time: the simulator gets one core, this client the other. Lockstep alternates between the two
+    # processes, so pinning would only add cross-core wake-ups.
+    pin = len(cpus) > 1 and not lockstep
+    pre = (lambda: os.sched_setaffinity(0, {cpus[0]})) if pin else None
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
+                            preexec_fn=pre)
+    line = proc.stdout.readline()
+    if not line.startswith("agent-sim ready "):
+        proc.kill()
+        raise RuntimeError(f"simulator did not start: {line!r}")
+    if pin:
+        os.sched_setaffinity(0, set(cpus[1:]))
+    return proc, ctl, json.loads(line[len("agent-sim ready "):])
+
+
+def _sockets(ready: dict) -> list[socket.socket]:
+    socks = []
+    for port in ready["client_ports"]:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+        s.bind(("127.0.0.1", port))
+        s.setblocking(False)
+        socks.append(s)
+    return socks
+
+
+def _frames(ready: dict):
+    mav = m.MAVLink(None, srcSystem=255, srcComponent=190)
+    rate = [mav.command_long_encode(i + 1, 1, 511, 0, LPOS, 20000, 0, 0, 0, 0, 0).pack(mav) for i in
+            range(ready["vehicles"])]
+    sp = [mav.set_position_target_local_ned_encode(0, i + 1, 1, 1, 3527, 0, 0, 0, 0.5, 0.2, 0, 0, 0, 0, 0, 0)
+          .pack(mav) for i in range(ready["vehicles"])]
+    return rate, sp
+
+
+def _msgid(d: bytes) -> int:
+    return d[7] | d[8] << 8 | d[9] << 16 if d[0] == 0xFD and len(d) >= 12 else (d[5] if len(d) > 6 else -1)
+
+
+def real_time(n: int, seconds: float) -> dict:
+    proc, ctl_port, ready = _start(n, lockstep=False)
+    try:
+        socks = _sockets(ready)
+        dests = [("127.0.0.1", p) for p in ready["local_ports"]]
+        rate, sp = _frames(ready)
+        sel = selectors.DefaultSelector()
+        for k, s in enumerate(socks):
+            sel.register(s, selectors.EVENT_READ, k)
+        for k, s in enumerate(socks):
+            s.sendto(rate[k], dests[k])
+        counts = [0] * n
+        gaps: list[float] = []
+        last0 = None
+        ctl = SimControlClient(ctl_port, timeout=5.0)
+        warm = time.monotonic() + 1.0
+        t_end = warm + seconds
+        next_sp = time.monotonic()
+        started = False
+        t0 = w0 = 0.0
+        while True:
+            now = time.monotonic()
+            if now >= t_end:
+                break
+            if not started and now >= warm:
+                started, counts = True, [0] * n
+                t0, w0 = ctl.ping()["t"], time.monotonic()
+            if now >= next_sp:
+                for k, s in enumerate(socks):
+                    s.sendto(sp[k], dests[k])
+                next_sp += 0.05
+            for key, _ in sel.select(max(0.0, min(next_sp, t_end) - time.monotonic())):
+                s = key.fileobj
+                while True:
+                    try:
+                        d = s.recv(2048)
+                    except BlockingIOError:
+                        break
+                    if _msgid(d) == LPOS:
+                        counts[key.data] += 1
+                        if key.data == 0 and started:
+                            t = time.monotonic()
+                            if last0 is not None:
+                                gaps.append(t - last0)
+                            last0 = t
+        t1, w1 = ctl.ping()["t"], time.monotonic()
+        st = ctl.status()["stats"]
+        ctl.close()
+        wall = w1 - w0
+        rates = sorted(c / wall for c in counts)
+        gaps.sort()
+        ratio = (t1 - t0) / wall
+        med_rate = statistics.median(rates)
+        return {"vehicles": n, "sim_per_wall": ratio, "lpos_hz_median": med_rate, "lpos_hz_min": rates[0],
+                "tick_late_ms_median": st["lateness_ms"]["median"],
+                "tick_late_ms_p99": st["lateness_ms"]["p99"],
+                "tick_cost_ms_median": st["tick_ms"]["median"], "tick_cost_ms_p99": st["tick_ms"]["p99"],
+                "lpos_gap_ms_median": 1e3 * statistics.median(gaps) if gaps else None,
+                "lpos_gap_ms_p99": 1e3 * gaps[int(0.99 * (len(gaps) - 1))] if gaps else None,
+                "resyncs": st["resyncs"],
+                "holds": abs(ratio - 1) < 0.01 and med_rate >= 49.0 and st["resyncs"] == 0}
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+        os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
+
+
+def lockstep(n: int, sim_seconds: float, dt: float = 0.02, tick_hz: float = 100.0) -> dict:
+    proc, ctl_port, ready = _start(n, lockstep=True, tick_hz=tick_hz)
+    try:
+        socks = _sockets(ready)
+        dests = [("127.0.0.1", p) for p in ready["local_ports"]]
+        rate, sp = _frames(ready)
+        for k, s in enumerate(socks):
+            s.sendto(rate[k], dests[k])
+        ctl = SimControlClient(ctl_port, timeout=5.0)
+        received = 0
+        steps = round(sim_seconds / dt)
+        w0 = time.perf_counter()
+        t = 0.0
+        for _ in range(steps):
+            for k, s in enumerate(socks):
+                s.sendto(sp[k], dests[k])
+            t = ctl.step(dt)
+            for s in socks:
+                while True:
+                    try:
+                        d = s.recv(2048)
+                    except BlockingIOError:
+                        break
+                    received += _msgid(d) == LPOS
+        wall = time.perf_counter() - w0
+        ctl.close()
+        return {"vehicles": n, "sim_seconds": t, "wall_seconds": wall, "speed_up": t / wall, "step_dt": dt,
+                "tick_hz": tick_hz,
+                "lpos_per_vehicle_hz": received / n / t}
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+        os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="25,50,100,150,200")
+    ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--json", help="write the results to this file")
+    a = ap.parse_args()
+    rt = [real_time(int(n), a.seconds) for n in a.sizes.split(",")]
+    ls = [lockstep(4, 20.0, 0.02), lockstep(4, 20.0, 0.1), lockstep(4, 20.0, 0.02, 50.0),
+          lockstep(4, 40.0, 0.1, 50.0)]
+    print("Real time, 50 Hz LOCAL_POSITION_NED per vehicle, 20 Hz setpoints to all, simulator on one core")
+    print(f"{'vehicles':>8} {'sim/wall':>8} {'LPOS Hz med':>11} {'min':>6} {'late med ms':>11} "
+          f"{'late p99 ms':>11} {'tick med ms':>11} {'tick p99 ms':>11} {'gap p99 ms':>10} {'holds':>6}")
+    for r in rt:
+        print(f"{r['vehicles']:>8} {r['sim_per_wall']:>8.3f} {r['lpos_hz_median']:>11.1f} "
+              f"{r['lpos_hz_min']:>6.1f} {r['tick_late_ms_median']:>11.2f} {r['tick_late_ms_p99']:>11.2f} "
+              f"{r['tick_cost_ms_median']:>11.2f} {r['tick_cost_ms_p99']:>11.2f} "
+              f"{r['lpos_gap_ms_p99']:>10.1f} {('yes' if r['holds'] else 'no'):>6}")
+    print("\nLockstep, 4 vehicles, 50 Hz LOCAL_POSITION_NED, one setpoint per vehicle per step")
+    print(f"{'tick Hz':>7} {'step dt s':>9} {'sim s':>6} {'wall s':>7} {'x real time':>11} {'LPOS Hz':>8}")
+    for r in ls:
+        print(f"{r['tick_hz']:>7.0f} {r['step_dt']:>9.2f} {r['sim_seconds']:>6.1f} {r['wall_seconds']:>7.2f} "
+              f"{r['speed_up']:>11.1f} {r['lpos_per_vehicle_hz']:>8.1f}")
+    if a.json:
+        Path(a.json).write_text(json.dumps({"real_time": rt, "lockstep": ls}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
