@@ -11,8 +11,6 @@ agents picks the same diagonal.
 
 from __future__ import annotations
 
-from itertools import combinations
-
 import numpy as np
 
 _TIE = 1e-7  # m^2
@@ -23,6 +21,11 @@ def tie_break(ids: np.ndarray) -> np.ndarray:
     """The per-id weight perturbation [m^2], in [1e-7, 2e-7), not affine in the id."""
     ids = np.asarray(ids, dtype=float)
     return _TIE * (1.0 + np.mod(ids * 0.6180339887498949 + ids**2 * 0.41421356237, 1.0))
+
+
+def _all_pairs(m: int) -> np.ndarray:
+    a, b = np.triu_indices(m, 1)
+    return np.stack([a, b], axis=1)
 
 
 def _weights(radii: np.ndarray, ids: np.ndarray) -> np.ndarray:
@@ -36,11 +39,9 @@ def power_edges(centres: np.ndarray, radii: np.ndarray, ids: np.ndarray,
     c = np.asarray(centres, float).reshape(-1, 2)
     m = len(c)
     w = _weights(radii, ids)
-    if pairs is None:
-        pairs = list(combinations(range(m), 2))
-    if not pairs or m < 2:
+    if m < 2 or (pairs is not None and not pairs):
         return set()
-    ab = np.array(pairs, dtype=int)
+    ab = np.array(pairs, dtype=int) if pairs is not None else _all_pairs(m)
     a, b = ab[:, 0], ab[:, 1]
     n = c[b] - c[a]  # (P, 2)
     nn = np.sum(n * n, axis=1)
@@ -53,18 +54,21 @@ def power_edges(centres: np.ndarray, radii: np.ndarray, ids: np.ndarray,
     d = np.stack([-n[:, 1], n[:, 0]], axis=1) / np.sqrt(nn)[:, None]
     # Every other circle k must have no smaller power than a along the edge:
     # g_k(P(t)) = alpha t + beta >= 0 with g_k(P) = pow_k(P) - pow_a(P) (linear in P).
-    e = c[None, :, :] - c[a][:, None, :]  # (P, m, 2)
-    alpha = -2.0 * np.einsum("pi,pki->pk", d, e)
-    beta = -2.0 * np.einsum("pi,pki->pk", p0, e) + (sq[None, :] - sq[a][:, None]) - w[None, :] + w[a][:, None]
+    ex = c[None, :, 0] - c[a][:, None, 0]  # (P, m): c_k - c_a
+    ey = c[None, :, 1] - c[a][:, None, 1]
+    alpha = -2.0 * (d[:, 0:1] * ex + d[:, 1:2] * ey)
+    beta = -2.0 * (p0[:, 0:1] * ex + p0[:, 1:2] * ey) + (sq[None, :] - sq[a][:, None]) - w[None, :] + w[a][:, None]
     other = np.ones((len(ab), m), dtype=bool)
-    other[np.arange(len(ab)), a] = False
-    other[np.arange(len(ab)), b] = False
+    rows = np.arange(len(ab))
+    other[rows, a] = False
+    other[rows, b] = False
     flat = np.abs(alpha) <= 1e-15
     blocked = np.any(other & flat & (beta < -_TOL * (1.0 + np.abs(beta))), axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         t = -beta / alpha
-    lo = np.max(np.where(other & ~flat & (alpha > 0), t, -np.inf), axis=1)
-    hi = np.min(np.where(other & ~flat & (alpha < 0), t, np.inf), axis=1)
+    use = other & ~flat
+    lo = np.max(np.where(use & (alpha > 0), t, -np.inf), axis=1)
+    hi = np.min(np.where(use & (alpha < 0), t, np.inf), axis=1)
     keep = ok & ~blocked & (hi - lo > _TOL)
     return {(int(x), int(y)) for x, y in ab[keep]}
 

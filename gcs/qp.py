@@ -23,9 +23,12 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-# Tight enough that solver slack stays far below any barrier's margin (checked after each solve).
-SETTINGS = {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": False, "max_iter": 20000,
+# A first pass at moderate tolerance usually finds the active set, which `refine` then solves exactly;
+# only when it does not is the problem solved again at tolerances far below any barrier's margin.
+SETTINGS = {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": False, "max_iter": 20000,
             "verbose": False, "warm_starting": True}
+TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-10}
+LOOSE = {"eps_abs": 1e-6, "eps_rel": 1e-6}
 # A returned u is accepted only if no row is violated by more than this (rows of unit norm in v).
 ACCEPT = 1e-7
 INF = math.inf
@@ -103,16 +106,31 @@ class FilterQP:
         if np.any(lo_n > hi_n):
             return QPResult(np.asarray(safe, float), "fallback: contradictory bounds", INF)
         self._solver.update(q=-(self.scale * u_nom), l=lo_n, u=hi_n, Ax=full.T.ravel())
-        res = self._solver.solve(raise_error=False)
-        v = np.asarray(res.x, dtype=float)
-        status = res.info.status_val
-        if status != osqp.SolverStatus.OSQP_SOLVED or not np.all(np.isfinite(v)):
-            return QPResult(np.asarray(safe, float), f"fallback: OSQP {res.info.status}", INF)
+        v0 = self.scale * u_nom
+        v, status_text = self._run()
+        if v is not None:
+            exact = refine(v0, full[:k], lo_n[:k], hi_n[:k], v)
+            if exact is not None:
+                return QPResult(exact / self.scale, "solved", _violation(full[:k] @ v, lo_n[:k], hi_n[:k]), True)
+        self._solver.update_settings(**TIGHT)
+        try:
+            v, status_text = self._run()
+        finally:
+            self._solver.update_settings(**LOOSE)
+        if v is None:
+            return QPResult(np.asarray(safe, float), f"fallback: OSQP {status_text}", INF)
         violation = _violation(full[:k] @ v, lo_n[:k], hi_n[:k])
-        exact = refine(self.scale * u_nom, full[:k], lo_n[:k], hi_n[:k], v)
+        exact = refine(v0, full[:k], lo_n[:k], hi_n[:k], v)
         if exact is not None:
             return QPResult(exact / self.scale, "solved", violation, True)
         if violation > ACCEPT:
             return QPResult(np.asarray(safe, float), f"fallback: answer violates a row by {violation:.2e}",
                             violation)
         return QPResult(v / self.scale, "solved", violation)
+
+    def _run(self) -> tuple[np.ndarray | None, str]:
+        res = self._solver.solve(raise_error=False)
+        v = np.asarray(res.x, dtype=float)
+        if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED or not np.all(np.isfinite(v)):
+            return None, str(res.info.status)
+        return v, "solved"

@@ -39,8 +39,9 @@ def test_with_barrier_no_hole_at_any_step(paper_runs):
     run, _ = paper_runs[True]
     assert run.holes.max() == 0
     assert run.fallbacks == 0
-    # Assumption 1 does not hold exactly in discrete time; the dip of the least h stays far inside the
-    # margin M^2 = 0.04 m^2 that separates h < 0 from an actual hole.
+    # Assumption 1 does not hold exactly in discrete time, so h can dip below 0. The radical centre
+    # leaves F_i only when h < (Delta - M)^2 - Delta^2 = -M (2 Delta - M), about -0.5 m^2 for
+    # M = 0.2 m and Delta >= 1.3 m; the dip must stay well inside that.
     assert np.nanmin(run.h_min) > -0.1
     assert np.all(np.isfinite(run.h_min))
 
