@@ -1,0 +1,203 @@
+"""One agent's controller on the paper mission: perceive + decide, hole constraints, limits, alpha."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs.barrier import h_ijk
+from gcs.controller import ControllerConfig, decide, perceive
+from gcs.grid import mission_grid
+from gcs.mission import load_mission
+
+PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
+
+
+@pytest.fixture(scope="module")
+def mission():
+    return load_mission(PAPER).with_section("domain", resolution=0.1)
+
+
+@pytest.fixture(scope="module")
+def grid(mission):
+    return mission_grid(mission)
+
+
+def _states(mission, case):
+    s = mission.initial_states()
+    if case == "zoomed":
+        s[:, 3] *= 1.03  # Delta 3 -> 2.91 m: the four still meet in the middle, with less margin
+    elif case == "perturbed":
+        rng = np.random.default_rng(31)
+        s[:, :2] += rng.uniform(-0.25, 0.25, (4, 2))
+        s[:, 2] += rng.uniform(-0.2, 0.2, 4)
+        s[:, 3] += rng.uniform(-0.1, 0.1, 4)
+    return s
+
+
+def _run_team(mission, grid, cfg, states):
+    ids = mission.ids
+    per = {}
+    for a in range(len(ids)):
+        o = np.arange(len(ids)) != a
+        per[int(ids[a])] = perceive(int(ids[a]), states[a], ids[o], states[o], grid, cfg)
+    edges = {k: v.edges for k, v in per.items()}
+    out = {}
+    for a in range(len(ids)):
+        o = np.arange(len(ids)) != a
+        out[int(ids[a])] = decide(int(ids[a]), states[a], per[int(ids[a])], ids[o], states[o], edges, cfg,
+                                  cfg.make_qp())
+    return per, out
+
+
+def _limits(cfg, p):
+    """vz and dlambda/dt bounds, typed from the controller's documented rule: the climb and zoom-rate
+    boxes intersected with the linear altitude / focal-length barriers, gain gamma = min(limits_gain, 1/dt)."""
+    gamma = min(cfg.limits_gain, 1.0 / cfg.dt)
+    lz = max(-cfg.climb, min(cfg.climb, -gamma * (p[2] - cfg.z_min)))
+    hz = max(-cfg.climb, min(cfg.climb, gamma * (cfg.z_max - p[2])))
+    ll = max(-cfg.zoom_rate, min(cfg.zoom_rate, -gamma * (p[3] - cfg.focal_min)))
+    hl = max(-cfg.zoom_rate, min(cfg.zoom_rate, gamma * (cfg.focal_max - p[3])))
+    return (lz, hz), (ll, hl)
+
+
+@pytest.mark.parametrize("case", ["initial", "zoomed", "perturbed"])
+def test_filtered_input_meets_every_constraint(mission, grid, case):
+    cfg = ControllerConfig.from_mission(mission)
+    states = _states(mission, case)
+    per, out = _run_team(mission, grid, cfg, states)
+    by_id = {int(i): states[k] for k, i in enumerate(mission.ids)}
+    n_barriers = 0
+    for i, d in out.items():
+        p = by_id[i]
+        assert d.status == "solved"
+        u = d.u
+        # Limits: horizontal speed, climb, zoom rate.
+        assert math.hypot(u[0], u[1]) <= cfg.speed + 1e-9
+        assert abs(u[2]) <= cfg.climb + 1e-9
+        assert abs(u[3]) <= cfg.zoom_rate + 1e-9
+        (lz, hz), (ll, hl) = _limits(cfg, p)
+        assert lz - 1e-9 <= u[2] <= hz + 1e-9 and ll - 1e-9 <= u[3] <= hl + 1e-9
+        # Hole constraints: grad h . u >= -alpha(h) for every barrier, to 1e-8.
+        for j, k, h in d.barriers:
+            b = h_ijk(p, by_id[j], by_id[k], cfg.model.r, cfg.M)
+            assert b.h == pytest.approx(h, rel=1e-12)
+            assert b.grad @ u >= -cfg.alpha(b.h) - 1e-8
+            n_barriers += 1
+        if d.barriers:
+            assert d.h_min == min(h for _, _, h in d.barriers)
+    assert n_barriers >= 6  # two triangles, each seen by its three agents
+
+
+def test_paper_square_has_two_triangles_seen_by_all_members(mission, grid):
+    cfg = ControllerConfig.from_mission(mission)
+    per, _ = _run_team(mission, grid, cfg, mission.initial_states())
+    tris = {}
+    for i, pc in per.items():
+        for j, k in pc.triangles:
+            tris.setdefault(frozenset((i, j, k)), set()).add(i)
+    assert len(tris) == 2
+    for t, seen_by in tris.items():
+        assert seen_by == set(t)  # every member of a triangle reports it
+    a, b = tris
+    assert len(a & b) == 2  # they share one diagonal of the square
+    # Edges are symmetric: j in edges(i) iff i in edges(j).
+    for i, pc in per.items():
+        for j in pc.edges:
+            assert i in per[j].edges
+
+
+def test_a_barrier_is_active_somewhere(mission, grid):
+    # Not vacuous: in the paper's start the filter changes some agent's nominal input, and there the
+    # binding constraint is a hole barrier (grad h . u = -alpha(h)).
+    cfg = ControllerConfig.from_mission(mission)
+    states = mission.initial_states()
+    _, out = _run_team(mission, grid, cfg, states)
+    by_id = {int(i): states[k] for k, i in enumerate(mission.ids)}
+    active = 0
+    for i, d in out.items():
+        for j, k, h in d.barriers:
+            g = h_ijk(by_id[i], by_id[j], by_id[k], cfg.model.r, cfg.M).grad
+            active += abs(g @ d.u + cfg.alpha(h)) <= 1e-7
+    assert active >= 1
+
+
+@pytest.mark.parametrize("case", ["initial", "perturbed"])
+def test_without_cbf_u_is_the_clipped_nominal(mission, grid, case):
+    cfg = ControllerConfig.from_mission(mission, cbf=False)
+    assert not cfg.cbf_enabled
+    states = _states(mission, case)
+    _, out = _run_team(mission, grid, cfg, states)
+    by_id = {int(i): states[k] for k, i in enumerate(mission.ids)}
+    for i, d in out.items():
+        p = by_id[i]
+        # Preconditions for "no limit active" on the horizontal part: inside the octagon's incircle, and
+        # the geofence (1 m/s at gain 1/s) more than 1 m away.
+        assert math.hypot(*d.u_nom[:2]) < cfg.speed * math.cos(math.pi / 8)
+        assert np.all(np.abs(p[:2]) < 6.0 - 1.0)
+        (lz, hz), (ll, hl) = _limits(cfg, p)
+        want = np.array([d.u_nom[0], d.u_nom[1], np.clip(d.u_nom[2], lz, hz), np.clip(d.u_nom[3], ll, hl)])
+        np.testing.assert_allclose(d.u, want, rtol=1e-9, atol=1e-10)
+        assert d.status == "solved"
+
+
+def test_nominal_is_gain_times_gradient(mission, grid):
+    cfg = ControllerConfig.from_mission(mission, cbf=False)
+    states = mission.initial_states()
+    per, out = _run_team(mission, grid, cfg, states)
+    for i, d in out.items():
+        g = per[i].grad
+        np.testing.assert_allclose(d.u_nom, [cfg.gain * g[0], cfg.gain * g[1], cfg.gain * g[2], cfg.zoom_gain * g[3]])
+
+
+def test_speed_limit_binds_with_a_large_gain(mission, grid):
+    # With 25x the gain the nominal horizontal speed exceeds the limit; the answer lies on the octagon
+    # inscribed in the speed circle: cos(pi/8) speed <= |u_xy| <= speed.
+    cfg = dataclasses.replace(ControllerConfig.from_mission(mission, cbf=False), gain=5e-3)
+    _, out = _run_team(mission, grid, cfg, mission.initial_states())
+    bound = 0
+    for d in out.values():
+        sp = math.hypot(d.u[0], d.u[1])
+        assert sp <= cfg.speed + 1e-9
+        if math.hypot(*d.u_nom[:2]) > cfg.speed:
+            bound += 1
+            assert sp >= cfg.speed * math.cos(math.pi / 8) - 1e-9
+    assert bound >= 1
+
+
+def test_alpha_is_an_extended_class_k_function(mission):
+    cfg = ControllerConfig.from_mission(mission)
+    assert cfg.alpha(0.0) == 0.0
+    hs = np.linspace(-3.0, 3.0, 601)
+    a = np.array([cfg.alpha(float(h)) for h in hs])
+    assert np.all(np.diff(a) > 0)  # strictly increasing
+    assert np.all(np.sign(a) == np.sign(hs))
+    pos = hs > 0
+    assert np.all(a[pos] <= hs[pos] / cfg.dt + 1e-12)
+    # alpha_gain = 1 in the paper mission: alpha(h) = h^3 while h^3 <= h / dt (h <= sqrt(20) = 4.47).
+    assert cfg.alpha(0.5) == pytest.approx(0.125)
+    # The cap: with a large gain alpha(h) = h / dt.
+    big = dataclasses.replace(cfg, alpha_gain=1e6)
+    assert big.alpha(0.5) == pytest.approx(0.5 / cfg.dt)
+
+
+@pytest.mark.parametrize("z", [3.0, 9.0])
+def test_lone_agent(mission, grid, z):
+    # No neighbours: no edges, no triangles, no barriers; u is the nominal clipped to the vz / zoom bounds.
+    # At z = 9 m (z_max + 1 m) both vz bounds are -climb: the altitude barrier forces a descent at 0.5 m/s.
+    cfg = ControllerConfig.from_mission(mission)
+    p = np.array([0.0, 0.0, z, 4.0])
+    none_i, none_s = np.zeros(0, dtype=int), np.zeros((0, 4))
+    pc = perceive(0, p, none_i, none_s, grid, cfg)
+    assert pc.edges == frozenset() and pc.triangles == ()
+    d = decide(0, p, pc, none_i, none_s, {}, cfg, cfg.make_qp())
+    assert d.barriers == () and d.h_min is None and d.status == "solved"
+    (lz, hz), (ll, hl) = _limits(cfg, p)
+    if z == 9.0:
+        assert lz == hz == -cfg.climb
+    want = [d.u_nom[0], d.u_nom[1], np.clip(d.u_nom[2], lz, hz), np.clip(d.u_nom[3], ll, hl)]
+    np.testing.assert_allclose(d.u, want, rtol=1e-9, atol=1e-10)

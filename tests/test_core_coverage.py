@@ -1,0 +1,143 @@
+"""The cost H = H_C - H_O (eqs. 5-7) and the gradient of eq. (13)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gcs.coverage import FieldCache, coverage_cost, coverage_gradients, local_coverage, local_gradient_reference
+from tests.core_cases import PAPER_MODEL, f_paper, square_grid
+
+MODEL = PAPER_MODEL
+GAUSS = [(3000.0, np.array([0.5, 0.8]), np.array([[4.0, 1.0], [1.0, 3.0]]))]
+
+
+@pytest.fixture(scope="module")
+def grid():
+    # 5 m x 5 m, 2 cm cells, a density with a strong bump so that the x and y gradients do not vanish.
+    return square_grid(2.5, 0.02, 10.0, GAUSS)
+
+
+def _fields(states, grid):
+    X, Y = np.meshgrid(grid.x, grid.y)
+    return np.array([f_paper(p, X, Y, MODEL) for p in states])
+
+
+THREE = np.array([[-0.6, -0.3, 2.9, 6.5], [0.7, 0.2, 3.1, 7.0], [0.1, 1.0, 2.8, 6.0]])
+
+
+def test_cost_matches_pointwise_integrand(grid):
+    # Integrand of H is (2 max f - sum f) phi: H_C counts the best camera, H_O the others (eqs. 5-7).
+    F = _fields(THREE, grid)
+    assert np.any((F > 0).sum(axis=0) == 3)  # a triple overlap exists, where the integrand can go negative
+    best, tot = F.max(axis=0), F.sum(axis=0)
+    cost = coverage_cost(THREE, grid, MODEL)
+    w = grid.weight
+    assert cost.H_C == pytest.approx(np.sum(w * best), rel=1e-10)
+    assert cost.H_O == pytest.approx(np.sum(w * (tot - best)), rel=1e-10)
+    assert cost.H == pytest.approx(np.sum(w * (2 * best - tot)), rel=1e-10)
+    assert cost.H == pytest.approx(cost.H_C - cost.H_O, rel=1e-12)
+    assert cost.H_O > 0
+
+
+def test_single_agent_has_no_overlap_cost(grid):
+    p = np.array([0.2, -0.4, 3.0, 7.0])
+    cost = coverage_cost(p[None], grid, MODEL)
+    assert cost.H_O == 0.0
+    X, Y = np.meshgrid(grid.x, grid.y)
+    assert cost.H_C == pytest.approx(np.sum(grid.weight * f_paper(p, X, Y, MODEL)), rel=1e-10)
+    assert cost.H == cost.H_C
+
+
+def test_disjoint_fovs_are_additive(grid):
+    # Delta = 4 * 2.5 / 10 = 1 m each; centres 2.4 m apart: disjoint.
+    a, b = np.array([-1.2, 0.0, 2.5, 10.0]), np.array([1.2, 0.3, 2.5, 10.0])
+    both = coverage_cost(np.array([a, b]), grid, MODEL)
+    ha, hb = coverage_cost(a[None], grid, MODEL).H, coverage_cost(b[None], grid, MODEL).H
+    assert both.H_O == 0.0
+    assert both.H == pytest.approx(ha + hb, rel=1e-12)
+
+
+def test_weight_is_zero_outside_q():
+    # Q a triangle inside its bounding box: cells outside Q carry no weight, so a camera outside Q adds 0.
+    from gcs.grid import make_grid
+
+    g = make_grid(np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 4.0]]), 0.05, 2.0, [])
+    assert np.all(g.weight[~g.inside] == 0.0)
+    assert np.allclose(g.weight[g.inside], 2.0 * 0.05**2)
+    # Area of the triangle (8 m^2) from the weights: sum(weight)/base, up to the cells on the hypotenuse.
+    assert np.sum(g.weight) / 2.0 == pytest.approx(8.0, rel=0.02)
+    out = coverage_cost(np.array([[3.5, 3.5, 2.0, 16.0]]), g, MODEL)  # Delta = 0.5 m, all beyond x + y = 4
+    assert out.H == 0.0
+
+
+CONFIGS = [
+    THREE,
+    np.array([[-0.5, 0.1, 3.0, 8.0], [0.6, -0.2, 2.7, 6.0]]),
+    np.array([[0.3, 0.4, 3.2, 6.5]]),
+    # FOV (Delta 1.6 m) crossing the edge of Q at x = 2.5: cells outside Q weigh nothing.
+    np.array([[1.9, -0.2, 3.0, 7.5], [0.6, 0.5, 2.9, 6.0]]),
+]
+
+
+@pytest.mark.parametrize("states", CONFIGS)
+def test_gradient_matches_central_differences_of_H(grid, states):
+    """Eq. (13) against central differences of H on the same grid.
+
+    Step 5 mm (x, y, z) and 0.01 mm (lambda): the z truncation error (h^2/6) d^3H/dz^3 is ~1e-4 relative
+    with sigma = 0.3 m at this step (2e-2 m gave 0.5 %). The grid sum of H is piecewise smooth in p (cells
+    enter and leave the FOV where f = 0), and 2 cm cells give a discretisation error of order 1e-3 of the
+    largest component (a 1 cm grid halves it). So: |error| <= 4e-3 * max |grad| per component.
+    """
+    G = coverage_gradients(states, grid, MODEL)
+    steps = [0.005, 0.005, 0.005, 0.01]
+    for i in range(len(states)):
+        fd = np.empty(4)
+        for c in range(4):
+            e = np.zeros_like(states)
+            e[i, c] = steps[c]
+            up, down = coverage_cost(states + e, grid, MODEL).H, coverage_cost(states - e, grid, MODEL).H
+            fd[c] = (up - down) / (2 * steps[c])
+        scale = np.abs(fd).max()
+        assert scale > 100.0  # a real gradient, not a vanishing one
+        np.testing.assert_allclose(G[i], fd, rtol=0, atol=4e-3 * scale)
+
+
+def test_compiled_gradient_equals_numpy_reference(grid):
+    for i in range(len(THREE)):
+        others = np.delete(THREE, i, axis=0)
+        lc = local_coverage(THREE[i], others, grid, MODEL)
+        ref = local_gradient_reference(THREE[i], others, grid, MODEL)
+        np.testing.assert_allclose(lc.grad, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+        # Same answer with a shared cache (filled by the other agents first).
+        cache = FieldCache(grid, MODEL)
+        for p in others:
+            cache.field(p)
+        np.testing.assert_array_equal(local_coverage(THREE[i], others, grid, MODEL, cache).grad, lc.grad)
+
+
+def test_far_agents_do_not_change_the_gradient(grid):
+    p = np.array([-1.0, -1.0, 3.0, 8.0])  # Delta 1.5
+    far = np.array([[1.8, 1.8, 2.0, 16.0]])  # Delta 0.5, 4 m away
+    alone = local_coverage(p, np.empty((0, 4)), grid, MODEL)
+    with_far = local_coverage(p, far, grid, MODEL)
+    np.testing.assert_array_equal(alone.grad, with_far.grad)
+    assert with_far.conic_neighbours == ()
+
+
+def test_conic_neighbours_hand_built(grid):
+    # Agents 0 and 1 overlap (centres 1.6 m apart, Delta 1.2 m each); agent 2 is far from both.
+    p_i = np.array([-0.8, 0.0, 3.0, 10.0])
+    others = np.array([[0.8, 0.0, 3.0, 10.0], [1.8, 2.0, 2.0, 20.0]])
+    lc = local_coverage(p_i, others, grid, MODEL)
+    assert lc.conic_neighbours == (0,)
+    # Symmetric: seen from agent 1, agent 0 (index 0 of its others) is a neighbour.
+    lc1 = local_coverage(others[0], np.array([p_i, others[1]]), grid, MODEL)
+    assert lc1.conic_neighbours == (0,)
+
+
+def test_conic_neighbours_touching_only_across_a_gap(grid):
+    # FOVs that overlap nowhere (centres 2.2 m apart, Delta 1 m): not neighbours.
+    p_i = np.array([-1.1, 0.0, 2.5, 10.0])
+    lc = local_coverage(p_i, np.array([[1.1, 0.0, 2.5, 10.0]]), grid, MODEL)
+    assert lc.conic_neighbours == ()
