@@ -134,3 +134,78 @@ def touching(mine: np.ndarray, owner: np.ndarray, inside: np.ndarray, count: int
                     if 0 <= ii < nx and mine[jj, ii]:
                         out[k] = True
     return out
+
+
+@njit(cache=True)
+def power_edges(c: np.ndarray, w: np.ndarray, pairs: np.ndarray, tol: float) -> np.ndarray:
+    """(P,) bool: the power cells of pairs[p] = (a, b) share a segment longer than tol.
+
+    Along the radical axis P(t) = P0 + t d of a and b, every other circle k needs
+    pow_k - pow_a = alpha_k t + beta_k >= 0; the feasible t form an interval [lo, hi].
+    """
+    m = c.shape[0]
+    out = np.zeros(pairs.shape[0], dtype=np.bool_)
+    for p in range(pairs.shape[0]):
+        a, b = pairs[p, 0], pairs[p, 1]
+        nx, ny = c[b, 0] - c[a, 0], c[b, 1] - c[a, 1]
+        nn = nx * nx + ny * ny
+        if nn == 0.0:
+            continue
+        sqa = c[a, 0] ** 2 + c[a, 1] ** 2
+        rhs = c[b, 0] ** 2 + c[b, 1] ** 2 - sqa - w[b] + w[a]
+        p0x, p0y = nx * rhs / (2.0 * nn), ny * rhs / (2.0 * nn)
+        inv = 1.0 / math.sqrt(nn)
+        dx, dy = -ny * inv, nx * inv
+        lo, hi = -np.inf, np.inf
+        ok = True
+        for k in range(m):
+            if k == a or k == b:
+                continue
+            ex, ey = c[k, 0] - c[a, 0], c[k, 1] - c[a, 1]
+            alpha = -2.0 * (dx * ex + dy * ey)
+            beta = -2.0 * (p0x * ex + p0y * ey) + (c[k, 0] ** 2 + c[k, 1] ** 2 - sqa) - w[k] + w[a]
+            if abs(alpha) <= 1e-15:
+                if beta < -tol * (1.0 + abs(beta)):
+                    ok = False
+                    break
+                continue
+            t = -beta / alpha
+            if alpha > 0:
+                lo = max(lo, t)
+            else:
+                hi = min(hi, t)
+            if hi - lo <= tol:
+                ok = False
+                break
+        out[p] = ok and hi - lo > tol
+    return out
+
+
+@njit(cache=True)
+def power_vertices(c: np.ndarray, w: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """(T,) bool: the radical centre of tris[t] = (a, b, k) exists (centres not collinear) and no other
+    circle has a smaller power there (it is a vertex of the power diagram)."""
+    m = c.shape[0]
+    out = np.zeros(tris.shape[0], dtype=np.bool_)
+    for t in range(tris.shape[0]):
+        a, b, k = tris[t, 0], tris[t, 1], tris[t, 2]
+        m1x, m1y = 2.0 * (c[b, 0] - c[a, 0]), 2.0 * (c[b, 1] - c[a, 1])
+        m2x, m2y = 2.0 * (c[k, 0] - c[a, 0]), 2.0 * (c[k, 1] - c[a, 1])
+        det = m1x * m2y - m1y * m2x
+        scale = max(abs(m1x), abs(m1y), abs(m2x), abs(m2y)) ** 2
+        if abs(det) <= 1e-12 * scale:
+            continue
+        sqa = c[a, 0] ** 2 + c[a, 1] ** 2
+        rb = c[b, 0] ** 2 + c[b, 1] ** 2 - sqa - w[b] + w[a]
+        rk = c[k, 0] ** 2 + c[k, 1] ** 2 - sqa - w[k] + w[a]
+        vx = (rb * m2y - m1y * rk) / det
+        vy = (m1x * rk - rb * m2x) / det
+        pa = (c[a, 0] - vx) ** 2 + (c[a, 1] - vy) ** 2 - w[a]
+        limit = pa - 1e-9 * (1.0 + abs(pa))
+        ok = True
+        for q in range(m):
+            if (c[q, 0] - vx) ** 2 + (c[q, 1] - vy) ** 2 - w[q] < limit:
+                ok = False
+                break
+        out[t] = ok
+    return out
