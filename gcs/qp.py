@@ -64,8 +64,10 @@ def refine(v0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np.
     bs = np.where(at_lo[act], lo[act], hi[act])
     mu, *_ = np.linalg.lstsq(As @ As.T, As @ v0 - bs, rcond=None)
     cand = v0 - As.T @ mu
-    # Lower-bound rows need mu <= 0, upper-bound rows mu >= 0 (v = v0 + A^T y with y >= 0 on lower rows).
-    sign_ok = np.all(np.where(at_lo[act], -mu, mu) >= -1e-9 * (1.0 + np.abs(mu).max()))
+    # Lower-bound rows need mu <= 0, upper-bound rows mu >= 0 (v = v0 + A^T y with y >= 0 on lower rows);
+    # an equality row (at both bounds) may have either sign.
+    signed = np.where(at_lo[act] & at_hi[act], np.abs(mu), np.where(at_lo[act], -mu, mu))
+    sign_ok = np.all(signed >= -1e-9 * (1.0 + np.abs(mu).max()))
     if sign_ok and _violation(A @ cand, lo, hi) <= 1e-10:
         return cand
     return None

@@ -169,9 +169,6 @@ def test_equality_row_is_refined_exactly_from_either_side(u_nom):
     np.testing.assert_allclose(res.u, [1.0, 0.0, 0.0, 0.0], atol=1e-8)
 
 
-@pytest.mark.xfail(strict=True, reason="gcs/qp.py refine(): a row with lo == hi is classed as a lower-bound row "
-                   "and its multiplier must have the lower-bound sign, so a valid KKT point is rejected "
-                   "(exact=False) when u_nom lies above the equality")
 def test_equality_row_reports_exact_when_approached_from_above():
     # Equality rows occur in the controller: outside the altitude band both vz bounds clip to -climb.
     qp = FilterQP(2, 1e5)
