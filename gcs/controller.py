@@ -25,7 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from gcs.barrier import h_ijk
+from gcs import kernels
 from gcs.coverage import FieldCache, local_coverage
 from gcs.grid import Grid
 from gcs.mission import Mission
@@ -196,20 +196,21 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
     lo: list[float] = []
     hi: list[float] = []
     e = perception.edges
-    for j, k in perception.triangles:
-        if not (j in e and k in e and k in nbr_edges.get(j, ()) and j in nbr_edges.get(k, ())):
-            continue
-        if j not in by_id or k not in by_id:
-            continue
-        try:
-            b = h_ijk(p_i, by_id[j], by_id[k], cfg.model.r, cfg.M)
-        except ValueError:
-            continue  # collinear centres: no radical centre, no triangle (Assumption 2)
-        barriers.append((j, k, b.h))
-        if cfg.cbf_enabled and len(barriers) <= MAX_HOLE_ROWS:
-            rows.append(b.grad)
-            lo.append(-cfg.alpha(b.h))
-            hi.append(math.inf)
+    tris = [(j, k) for j, k in perception.triangles
+            if j in e and k in e and k in nbr_edges.get(j, ()) and j in nbr_edges.get(k, ())
+            and j in by_id and k in by_id]
+    if tris:
+        pj = np.array([by_id[j] for j, _ in tris])
+        pk = np.array([by_id[k] for _, k in tris])
+        hs, grads, ok = kernels.hole_barriers(p_i, pj, pk, cfg.model.r, cfg.M)
+        for (j, k), h, gh, good in zip(tris, hs, grads, ok, strict=True):
+            if not good:
+                continue  # collinear centres: no radical centre, no triangle (Assumption 2)
+            barriers.append((j, k, float(h)))
+            if cfg.cbf_enabled and len(barriers) <= MAX_HOLE_ROWS:
+                rows.append(gh)
+                lo.append(-cfg.alpha(float(h)))
+                hi.append(math.inf)
     lim_A, lim_lo, lim_hi = _limit_rows(p_i, nbr_states, cfg)
     A = np.vstack([lim_A, *rows]) if rows else lim_A
     lo_a, hi_a = np.concatenate([lim_lo, lo]), np.concatenate([lim_hi, hi])

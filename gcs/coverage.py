@@ -95,7 +95,7 @@ def local_coverage(p_i: np.ndarray, others: np.ndarray, grid: Grid, model: Sensi
     others = np.asarray(others, dtype=float).reshape(-1, 4)
     if cache is None:
         cache = FieldCache(grid, model)
-    sy, sx = cache.window(p_i)
+    sy, sx, f_own = cache.field(p_i)
     ny, nx = sy.stop - sy.start, sx.stop - sx.start
     if ny == 0 or nx == 0:
         return LocalCoverage(np.zeros(4), ())
@@ -111,7 +111,7 @@ def local_coverage(p_i: np.ndarray, others: np.ndarray, grid: Grid, model: Sensi
     # eq. (13): + on V_i (i sees q best), - on V_bar_i (i sees q, another sees it better).
     mine = np.empty((ny, nx), dtype=np.bool_)
     grad = kernels.gradient(*(float(v) for v in p_i), model.r, model.kappa, model.R, model.sigma,
-                            grid.x[sx], grid.y[sy], grid.weight[sy, sx], best_other, mine)
+                            grid.x[sx], grid.y[sy], grid.weight[sy, sx], f_own, best_other, mine)
     # Conic Voronoi neighbours: agents owning a cell of Q 8-adjacent to a cell of V_i.
     near = np.flatnonzero(kernels.touching(mine, owner, grid.inside[sy, sx], len(others)))
     return LocalCoverage(grad, tuple(int(k) for k in near))

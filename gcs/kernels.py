@@ -42,23 +42,28 @@ def field(x: float, y: float, z: float, lam: float, r: float, kappa: float, R: f
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def gradient(x: float, y: float, z: float, lam: float, r: float, kappa: float, R: float, sigma: float,
-             qx: np.ndarray, qy: np.ndarray, weight: np.ndarray, best_other: np.ndarray,
+             qx: np.ndarray, qy: np.ndarray, weight: np.ndarray, f_own: np.ndarray, best_other: np.ndarray,
              mine: np.ndarray) -> np.ndarray:
     """Eq. (13) on a window: sum of +-weight * df/dp over the cells agent p sees, + where its f is at
     least best_other, - where another agent sees the cell better. Returns (4,); fills mine (ny, nx) with
-    the cells of V_i (f > 0 and f >= best_other)."""
+    the cells of V_i (f > 0 and f >= best_other).
+
+    f_own is the agent's own field on the window, from `field`: the cells are assigned by comparing values
+    that all come from `field`, so equal fields tie exactly, and this loop may be compiled with fastmath.
+    """
     ny, nx = qy.size, qx.size
     s = math.sqrt(lam * lam + r * r)
     B = lam / s
-    one_b = 1.0 - B
+    inv_one_b = 1.0 / (1.0 - B)
     Bk = B**kappa
     Bk1 = B ** (kappa - 1.0)
     dB = r * r / (s * s * s)
-    delta2 = (r * z / lam) ** 2
+    dpers_lam = dB * inv_one_b * inv_one_b
+    dres_lam = kappa * Bk1 * dB
     inv_s2 = 1.0 / (sigma * sigma)
-    two_s2 = 2.0 * sigma * sigma
+    half_inv_s2 = 0.5 * inv_s2
     gx = 0.0
     gy = 0.0
     gz = 0.0
@@ -66,31 +71,28 @@ def gradient(x: float, y: float, z: float, lam: float, r: float, kappa: float, R
     for j in range(ny):
         dy = qy[j] - y
         for i in range(nx):
-            mine[j, i] = False
-            dx = qx[i] - x
-            rho2 = dx * dx + dy * dy
-            if rho2 > delta2:
-                continue
-            d = math.sqrt(rho2 + z * z)
-            inv_d = 1.0 / d
-            zd = z * inv_d
-            f_pers = (zd - B) / one_b
-            g = math.exp(-((d - R) ** 2) / two_s2)
-            f_res = Bk * g
-            f = f_pers * f_res
+            f = f_own[j, i]
             if f <= 0.0:
+                mine[j, i] = False
                 continue
             w = weight[j, i]
             if f >= best_other[j, i]:
                 mine[j, i] = True
             else:
+                mine[j, i] = False
                 w = -w
+            dx = qx[i] - x
+            d = math.sqrt(dx * dx + dy * dy + z * z)
+            inv_d = 1.0 / d
+            zd = z * inv_d
+            f_pers = (zd - B) * inv_one_b
+            g = math.exp(-((d - R) ** 2) * half_inv_s2)
+            f_res = Bk * g
             inv_d3 = inv_d * inv_d * inv_d
-            A = z * inv_d3 / one_b
             C = f_res * (d - R) * inv_d * inv_s2
-            k_xy = A * f_res + f_pers * C
-            k_z = (inv_d - z * z * inv_d3) / one_b * f_res - f_pers * C * z
-            k_l = (zd - 1.0) * dB / (one_b * one_b) * f_res + f_pers * kappa * Bk1 * dB * g
+            k_xy = z * inv_d3 * inv_one_b * f_res + f_pers * C
+            k_z = (inv_d - z * z * inv_d3) * inv_one_b * f_res - f_pers * C * z
+            k_l = (zd - 1.0) * dpers_lam * f_res + f_pers * dres_lam * g
             gx += w * k_xy * dx
             gy += w * k_xy * dy
             gz += w * k_z
@@ -209,3 +211,48 @@ def power_vertices(c: np.ndarray, w: np.ndarray, tris: np.ndarray) -> np.ndarray
                 break
         out[t] = ok
     return out
+
+
+@njit(cache=True)
+def hole_barriers(p_i: np.ndarray, pj: np.ndarray, pk: np.ndarray, r: float, M: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """h_ijk (T,) and dh/dp_i (T, 4) for triangles (i, pj[t], pk[t]); ok (T,) False where the centres
+    are collinear (no radical centre). What `gcs.barrier.h_ijk` computes, one triangle at a time."""
+    T = pj.shape[0]
+    h = np.zeros(T)
+    grad = np.zeros((T, 4))
+    ok = np.zeros(T, dtype=np.bool_)
+    x, y, z, lam = p_i[0], p_i[1], p_i[2], p_i[3]
+    di = r * z / lam
+    for t in range(T):
+        dj = r * pj[t, 2] / pj[t, 3]
+        dk = r * pk[t, 2] / pk[t, 3]
+        sq = x * x + y * y - di * di
+        a_ij, b_ij = 2.0 * (pj[t, 0] - x), 2.0 * (pj[t, 1] - y)
+        c_ij = sq - pj[t, 0] ** 2 - pj[t, 1] ** 2 + dj * dj
+        a_ik, b_ik = 2.0 * (pk[t, 0] - x), 2.0 * (pk[t, 1] - y)
+        c_ik = sq - pk[t, 0] ** 2 - pk[t, 1] ** 2 + dk * dk
+        det = a_ij * b_ik - b_ij * a_ik
+        scale = max(abs(a_ij), abs(b_ij), abs(a_ik), abs(b_ik), 1e-300) ** 2
+        if abs(det) <= 1e-12 * scale:
+            continue
+        vx = (b_ij * c_ik - c_ij * b_ik) / det
+        vy = (c_ij * a_ik - a_ij * c_ik) / det
+        # dv/dp_i = -M^-1 [1, 1]^T row, row = d(C + A vx + B vy)/dp_i (the same for both axes).
+        row0 = 2.0 * x - 2.0 * vx
+        row1 = 2.0 * y - 2.0 * vy
+        row2 = -2.0 * di * r / lam
+        row3 = 2.0 * di * r * z / (lam * lam)
+        ix = (b_ik - b_ij) / det
+        iy = (a_ij - a_ik) / det
+        rx, ry = vx - x, vy - y
+        m = di - M
+        h[t] = m * m - (rx * rx + ry * ry)
+        # dh = 2 (Delta - M) dDelta - 2 rel . (dv - dc_i)
+        s = rx * ix + ry * iy  # rel . M^-1 [1, 1]
+        grad[t, 0] = 2.0 * s * row0 + 2.0 * rx
+        grad[t, 1] = 2.0 * s * row1 + 2.0 * ry
+        grad[t, 2] = 2.0 * m * (r / lam) + 2.0 * s * row2
+        grad[t, 3] = 2.0 * m * (-r * z / (lam * lam)) + 2.0 * s * row3
+        ok[t] = True
+    return h, grad, ok

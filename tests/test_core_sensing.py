@@ -129,7 +129,9 @@ def test_numba_gradient_matches_integrate_gradient():
             # best_other: half the cells beaten by another agent, half not.
             best_other = np.where(rng.random(t.f.shape) < 0.5, t.f * 1.5 + 0.01, t.f * 0.5)
             mine = np.empty(t.f.shape, dtype=np.bool_)
-            got = kernels.gradient(*p, model.r, model.kappa, model.R, model.sigma, qx, qy, weight, best_other, mine)
+            f_own = kernels.field(*p, model.r, model.kappa, model.R, model.sigma, qx, qy)
+            got = kernels.gradient(*p, model.r, model.kappa, model.R, model.sigma, qx, qy, weight, f_own, best_other,
+                                   mine)
             seen = t.f > 0
             expect_mine = seen & (t.f >= best_other)
             signed = np.where(expect_mine, weight, np.where(seen, -weight, 0.0))
