@@ -13,7 +13,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.frames import ned_to_enu
 from protocol.mavlink import (
     MAV_FRAME_BODY_NED,
     MAV_FRAME_BODY_OFFSET_NED,
@@ -41,6 +40,12 @@ KP_YAW = 2.0  # [1/s]
 LANDED_Z = 0.02  # [m] below this a vehicle counts as on the ground
 MAX_ABS_POSITION = 1e5  # [m] setpoints beyond this are absurd and refused
 MAX_ABS_VELOCITY = 100.0  # [m/s] setpoints beyond this are absurd and refused
+
+_POS_BITS = (int(TypeMask.X_IGNORE), int(TypeMask.Y_IGNORE), int(TypeMask.Z_IGNORE))
+_VEL_BITS = (int(TypeMask.VX_IGNORE), int(TypeMask.VY_IGNORE), int(TypeMask.VZ_IGNORE))
+_YAW_BIT = int(TypeMask.YAW_IGNORE)
+_YAW_RATE_BIT = int(TypeMask.YAW_RATE_IGNORE)
+_FRAMES = (MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_OFFSET_NED, MAV_FRAME_BODY_NED, MAV_FRAME_BODY_OFFSET_NED)
 
 
 @dataclass
@@ -123,44 +128,40 @@ class Fleet:
 
     def accept_setpoint(self, i: int, t: float, frame: int, mask: int, pos_ned: tuple, vel_ned: tuple,
                         yaw: float, yaw_rate: float) -> str | None:
-        """Store a SET_POSITION_TARGET_LOCAL_NED. Returns None if accepted, else why it was refused."""
-        tm = TypeMask(mask & 0xFFF)
-        use_pos = [not (tm & b) for b in (TypeMask.X_IGNORE, TypeMask.Y_IGNORE, TypeMask.Z_IGNORE)]
-        use_vel = [not (tm & b) for b in (TypeMask.VX_IGNORE, TypeMask.VY_IGNORE, TypeMask.VZ_IGNORE)]
-        use_yaw = not (tm & TypeMask.YAW_IGNORE)
-        use_rate = not (tm & TypeMask.YAW_RATE_IGNORE)
-        if frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_OFFSET_NED, MAV_FRAME_BODY_NED,
-                         MAV_FRAME_BODY_OFFSET_NED):
+        """Store a SET_POSITION_TARGET_LOCAL_NED. Returns None if accepted, else why it was refused.
+
+        Plain floats and int bit tests: this runs for every setpoint of every vehicle, and numpy or
+        IntFlag on 3-vectors costs more than the arithmetic."""
+        use_pos = [not mask & bit for bit in _POS_BITS]
+        use_vel = [not mask & bit for bit in _VEL_BITS]
+        use_yaw = not mask & _YAW_BIT
+        use_rate = not mask & _YAW_RATE_BIT
+        if frame not in _FRAMES:
             return f"coordinate_frame {frame} is not supported (1, 7, 8, 9 are)"
         if not any(use_pos) and not any(use_vel) and not use_yaw and not use_rate:
             return f"type_mask {mask} ignores position, velocity and yaw: nothing to track"
-        p = np.array([pos_ned[k] if use_pos[k] else 0.0 for k in range(3)])
-        v = np.array([vel_ned[k] if use_vel[k] else 0.0 for k in range(3)])
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))
+        p = [float(pos_ned[k]) if use_pos[k] else 0.0 for k in range(3)]
+        v = [float(vel_ned[k]) if use_vel[k] else 0.0 for k in range(3)]
+        if not (all(map(math.isfinite, p)) and all(map(math.isfinite, v))
                 and (not use_yaw or math.isfinite(yaw)) and (not use_rate or math.isfinite(yaw_rate))):
             return "non-finite value in a field the type_mask uses"
-        if np.any(np.abs(p) > MAX_ABS_POSITION) or np.any(np.abs(v) > MAX_ABS_VELOCITY):
+        if max(map(abs, p)) > MAX_ABS_POSITION or max(map(abs, v)) > MAX_ABS_VELOCITY:
             return (f"absurd setpoint (|position| > {MAX_ABS_POSITION:g} m or "
                     f"|velocity| > {MAX_ABS_VELOCITY:g} m/s)")
         if frame in (MAV_FRAME_BODY_NED, MAV_FRAME_BODY_OFFSET_NED):
             # Body frame: x forward, y right, z down, rotated by the vehicle's yaw into NED.
-            c, s = math.cos(self.yaw[i]), math.sin(self.yaw[i])
-            rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-            p, v = rot @ p, rot @ v
-        pos_w = ned_to_enu(p)  # world offsets
-        vel_w = ned_to_enu(v)
-        if frame == MAV_FRAME_LOCAL_NED:
-            pos_w = pos_w + self.spawn[i]  # local NED is relative to the vehicle's own origin
-        else:
-            pos_w = pos_w + self.pos[i]  # offset frames are relative to where the vehicle is now
+            c, sn = math.cos(self.yaw[i]), math.sin(self.yaw[i])
+            p = [c * p[0] - sn * p[1], sn * p[0] + c * p[1], p[2]]
+            v = [c * v[0] - sn * v[1], sn * v[0] + c * v[1], v[2]]
+        # NED (north, east, down) -> world ENU (east, north, up): NED axis k is world axis (1, 0, 2)[k].
+        origin = self.spawn[i] if frame == MAV_FRAME_LOCAL_NED else self.pos[i]  # local vs offset frames
         pw = np.full(3, np.nan)
         vw = np.full(3, np.nan)
-        # Axis k of NED maps to world axis (1, 0, 2)[k].
-        for k, wk in enumerate((1, 0, 2)):
+        for k, (wk, sign) in enumerate(((1, 1.0), (0, 1.0), (2, -1.0))):
             if use_pos[k]:
-                pw[wk] = pos_w[wk]
+                pw[wk] = sign * p[k] + origin[wk]
             if use_vel[k]:
-                vw[wk] = vel_w[wk]
+                vw[wk] = sign * v[k]
         self.sp_pos[i], self.sp_vel[i] = pw, vw
         self.sp_yaw[i] = yaw if use_yaw else np.nan
         self.sp_yaw_rate[i] = yaw_rate if use_rate else np.nan
