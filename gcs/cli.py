@@ -1,4 +1,5 @@
-"""The `gcs` command: offline simulation and figures (the supervisor's MAVLink commands join here)."""
+"""The `gcs` command: offline simulation, figures, the MAVLink supervisor (`run`) and one agent's controller
+(`agent`)."""
 
 from __future__ import annotations
 
@@ -79,6 +80,71 @@ def _cmd_plot(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace, console: Console) -> int:
+    import shlex
+
+    import numpy as np
+
+    from gcs.run import MissionRunner, RunOptions
+
+    mission = load_mission(args.mission)
+    if args.speed_up is not None and not (0 < args.speed_up <= 1000):
+        raise MissionError(f"--speed-up = {args.speed_up!r}: must be within (0, 1000]")
+    sim_args = [a for arg in (args.sim_arg or []) for a in shlex.split(arg)]
+    log = Path(args.log) if args.log else Path("runs") / f"{mission.name}-run"
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  console=console, transient=True, disable=args.quiet) as bar:
+        task = bar.add_task(f"flying {mission.name}", total=None)
+
+        def progress(k: int, total: int) -> None:
+            bar.update(task, completed=k, total=total)
+
+        def say(text: str) -> None:
+            if not args.quiet:
+                console.print(text, highlight=False, markup=False)
+
+        opts = RunOptions(sim=args.sim, lockstep=args.speed_up is None, speed_up=args.speed_up, sim_args=sim_args,
+                          duration=args.duration, log_dir=log, cbf=False if args.no_cbf else None,
+                          external_agents=args.external_agents, agents_timeout=args.agents_timeout,
+                          zenoh_port=args.zenoh_port, progress=progress)
+        s = MissionRunner(mission, opts, say=say).run()
+    table = Table(title=f"gcs run {s.mission}: {s.reason}", show_header=False)
+    rows = [("flown", f"{s.duration:.2f} s of mission time, {s.steps} steps, {s.wall:.1f} s wall")]
+    if s.H_initial is not None:
+        rows.append(("H initial -> final", f"{s.H_initial:.1f} -> {s.H_final:.1f}"))
+    rows += [("steps with holes", str(s.steps_with_holes)),
+             ("least h_ijk", "no triangle" if s.h_min is None else f"{s.h_min:.4f} m^2"),
+             ("QP fallbacks / missing commands", f"{s.qp_fallbacks} / {s.missing_commands}"),
+             ("lost", ", ".join(map(str, s.lost)) or "none"),
+             ("landed", ", ".join(map(str, s.landed)) or "none"),
+             ("not landed", ", ".join(map(str, s.not_landed)) or "none")]
+    if s.latency_ms:
+        lat = np.array(s.latency_ms)
+        rows.append(("telemetry -> setpoint", f"median {np.median(lat):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms"))
+    rows.append(("log", f"{log / 'mission.jsonl'}, {log / 'mission.tlog'}"))
+    for k, v in rows:
+        table.add_row(k, v)
+    console.print(table)
+    return s.exit_code
+
+
+def _cmd_agent(args: argparse.Namespace, console: Console) -> int:
+    from gcs.run.agent import run_agent
+    from gcs.run.settings import run_settings
+
+    mission = load_mission(args.mission)
+    st = run_settings(mission)
+    connect = args.connect or [f"tcp/{st.zenoh_host}:{st.zenoh_port or 7447}"]
+    for ep in connect:
+        if not ep.startswith("tcp/"):
+            raise MissionError(f"--connect = {ep!r}: expected tcp/HOST:PORT")
+    try:
+        return run_agent(mission, args.id, connect, cbf=False if args.no_cbf else None, stale_age=st.stale_age,
+                         wait=st.exchange_timeout or 2.0, start_timeout=args.start_timeout)
+    except ValueError as exc:
+        raise MissionError(str(exc)) from exc
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="gcs", description="Coverage supervisor for teams of camera quadcopters.")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -95,6 +161,35 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--times", help="Fig. 4 times in seconds, comma-separated (default: start, first hole or "
                       "middle, end)")
     plot.set_defaults(func=_cmd_plot)
+    run = sub.add_parser("run", help="fly a mission over MAVLink (per-agent controllers on zenoh), then land")
+    run.add_argument("mission", help="mission file (TOML)")
+    run.add_argument("--sim", action="store_true", help="start the built-in simulator (agent-sim) as a child on "
+                     "free loopback ports, fly it, stop it")
+    run.add_argument("--speed-up", type=float, help="with --sim: run the simulator K times faster than real time "
+                     "instead of lockstep")
+    run.add_argument("--sim-arg", action="append", metavar="ARGS", help="with --sim: extra agent-sim options, "
+                     "e.g. --sim-arg='--silence 2@8' (repeatable)")
+    run.add_argument("--duration", type=float, help="override [mission] duration [s]")
+    run.add_argument("--log", help="log directory (mission.jsonl, mission.tlog; default runs/<mission>-run)")
+    run.add_argument("--no-cbf", action="store_true", help="plain gradient ascent, no hole barrier")
+    run.add_argument("--external-agents", action="store_true", help="do not run the controllers here: wait for "
+                     "one `gcs agent` process per agent on the zenoh router")
+    run.add_argument("--agents-timeout", type=float, default=60.0, help="with --external-agents: seconds to wait "
+                     "for every controller (default 60)")
+    run.add_argument("--zenoh-port", type=int, help="the zenoh router's port on 127.0.0.1 (default: "
+                     "[network] zenoh_port, 0 = a free port)")
+    run.add_argument("--quiet", action="store_true", help="no progress bar or event lines")
+    run.set_defaults(func=_cmd_run)
+    agent = sub.add_parser("agent", help="run one agent's controller as its own process, on the zenoh bus of "
+                           "`gcs run --external-agents`")
+    agent.add_argument("mission", help="mission file (TOML), the same as the supervisor's")
+    agent.add_argument("--id", type=int, required=True, help="the agent's id ([[agents]] id)")
+    agent.add_argument("--connect", action="append", metavar="tcp/HOST:PORT", help="the supervisor's zenoh "
+                       "router (default tcp/[network] zenoh_host:zenoh_port); repeatable")
+    agent.add_argument("--no-cbf", action="store_true", help="plain gradient ascent, no hole barrier")
+    agent.add_argument("--start-timeout", type=float, default=60.0, help="seconds to wait for the supervisor "
+                       "(default 60)")
+    agent.set_defaults(func=_cmd_agent)
     return ap
 
 

@@ -12,11 +12,20 @@ Public API (import from `protocol`):
 - camera:   `ZoomType`, `encode_zoom`, `decode_zoom`, `LensRange`, `sensor_size_mm`, `hfov_rad`, `vfov_rad`
 - zenoh:    keys (`agent_state_key`, `camera_zoom_key`, `alive_key`, `camera_alive_key`, `id_from_key`),
             payloads (`AgentState`, `ZoomState`, `encode`, `decode_agent_state`, `decode_zoom_state`,
-            `PayloadError`), config (`loopback_config`, `config_dict`, `endpoint`)
+            `PayloadError`), the controllers' exchange (`AgentEdges`, `AgentCommand`, `encode_exchange`,
+            `decode_agent_edges`, `decode_agent_command`, keys `agent_edges_key`, `agent_command_key`),
+            config (`loopback_config`, `config_dict`, `endpoint`)
 - sim control: `SimControlClient`, `SimControlError` (wire format in `protocol.simctl`)
 """
 
 from .camera import LensRange, ZoomType, decode_zoom, encode_zoom, hfov_rad, sensor_size_mm, vfov_rad
+from .exchange import (
+    AgentCommand,
+    AgentEdges,
+    decode_agent_command,
+    decode_agent_edges,
+    encode_exchange,
+)
 from .frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned, yaw_ned_to_enu
 from .geodesy import GeoOrigin, enu_to_geodetic, geodetic_to_enu
 from .mavlink import (
@@ -38,11 +47,21 @@ from .payloads import AgentState, PayloadError, ZoomState, decode_agent_state, d
 from .px4 import Px4Mode, decode_custom_mode, encode_custom_mode
 from .simctl import SimControlClient, SimControlError
 from .zenoh_config import config_dict, endpoint, loopback_config
-from .zenoh_keys import agent_state_key, alive_key, camera_alive_key, camera_zoom_key, id_from_key
+from .zenoh_keys import (
+    agent_command_key,
+    agent_edges_key,
+    agent_state_key,
+    alive_key,
+    camera_alive_key,
+    camera_zoom_key,
+    id_from_key,
+)
 
 __all__ = [
     "AUTOPILOT_COMPID", "CAMERA_COMPID", "DEFAULT_BASE_PORT", "DEFAULT_GCS_PORT", "TYPE_MASK_VELOCITY",
-    "TYPE_MASK_VELOCITY_YAW", "AgentState", "GeoOrigin", "LensRange", "MavCmd", "MavResult", "PayloadError",
+    "TYPE_MASK_VELOCITY_YAW", "AgentCommand", "AgentEdges", "AgentState", "agent_command_key", "agent_edges_key",
+    "decode_agent_command", "decode_agent_edges", "encode_exchange", "GeoOrigin", "LensRange", "MavCmd",
+    "MavResult", "PayloadError",
     "Px4Mode", "SimControlClient", "SimControlError", "TypeMask", "ZoomState", "ZoomType", "agent_state_key",
     "alive_key", "camera_alive_key", "camera_zoom_key", "client_port", "config_dict", "decode_agent_state",
     "decode_custom_mode", "decode_zoom", "decode_zoom_state", "encode", "encode_custom_mode", "encode_zoom",

@@ -1,6 +1,8 @@
 """zenoh key expressions of a mission. One place, so publishers and subscribers cannot drift apart.
 
-    coverage/<mission>/agent/<id>/state    AgentState, published by each agent's controller
+    coverage/<mission>/agent/<id>/state    AgentState, published by the supervisor from agent <id>'s telemetry
+    coverage/<mission>/agent/<id>/edges    AgentEdges (protocol.exchange), agent <id>'s neighbour data
+    coverage/<mission>/agent/<id>/command  AgentCommand (protocol.exchange), agent <id>'s controller output
     coverage/<mission>/camera/<id>/zoom    ZoomState, published by the camera (the simulator's or a bridge)
     coverage/<mission>/alive/<id>          liveliness token of agent <id>'s controller
     coverage/<mission>/camera/<id>/alive   liveliness token of camera <id>
@@ -12,7 +14,8 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["ROOT", "agent_state_key", "alive_key", "camera_alive_key", "camera_zoom_key", "chunk",
+__all__ = ["ROOT", "agent_command_key", "agent_edges_key", "agent_state_key", "alive_key", "camera_alive_key",
+           "camera_zoom_key", "chunk",
            "id_from_key"]
 
 ROOT = "coverage"
@@ -34,6 +37,14 @@ def chunk(value: str | int, what: str = "key chunk") -> str:
 
 def agent_state_key(mission: str, agent_id: str | int = "*") -> str:
     return f"{ROOT}/{chunk(mission, 'mission')}/agent/{chunk(agent_id, 'agent id')}/state"
+
+
+def agent_edges_key(mission: str, agent_id: str | int = "*") -> str:
+    return f"{ROOT}/{chunk(mission, 'mission')}/agent/{chunk(agent_id, 'agent id')}/edges"
+
+
+def agent_command_key(mission: str, agent_id: str | int = "*") -> str:
+    return f"{ROOT}/{chunk(mission, 'mission')}/agent/{chunk(agent_id, 'agent id')}/command"
 
 
 def camera_zoom_key(mission: str, agent_id: str | int = "*") -> str:

@@ -1,0 +1,264 @@
+"""One agent's controller on the zenoh bus: the same core as `gcs simulate` (perceive, then decide).
+
+Per control step t (the supervisor publishes every active agent's state with time t):
+1. wait until this agent's own state of step t has arrived, and the states of step t of the agents
+   heard from recently (at most `wait` seconds of wall time);
+2. `perceive` from the neighbours' states (only what came over zenoh; states older than `stale_age`
+   against t, or marked inactive, are dropped and an event says so), publish the edges (AgentEdges);
+3. wait for the edges of step t of the neighbours in this agent's triangles, `decide`, publish the
+   command (AgentCommand: u, u_nom, grad, h_min, status).
+No lag when every message of the step arrives in time (then the result is the offline simulator's for
+the same states); a neighbour's data that is late is replaced by its newest data younger than
+`stale_age`, and anything older is left out.
+
+`AgentController` runs inside `gcs run` (all agents in the supervisor's session) or alone in
+`gcs agent MISSION --id K` (`run_agent`), against the supervisor's zenoh router.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from gcs.controller import ControllerConfig, Perception, decide, perceive
+from gcs.grid import Grid, mission_grid
+from gcs.mission import Mission
+from protocol.exchange import AgentCommand, AgentEdges, decode_agent_edges, encode_exchange
+from protocol.payloads import AgentState, decode_agent_state
+from protocol.zenoh_keys import agent_command_key, agent_edges_key, agent_state_key, alive_key, id_from_key
+
+from .bus import Bus, open_config
+
+SUPERVISOR_TOKEN = "gcs"  # alive_key(mission, "gcs"): the supervisor's liveliness token
+EventSink = Callable[..., None]
+
+
+@dataclass
+class _Pending:
+    t: float
+    p: np.ndarray
+    perception: Perception
+    nbr_ids: np.ndarray
+    nbr_states: np.ndarray
+
+
+class AgentController:
+    """Agent `agent_id`'s controller on `bus`. `step(t)` = `perceive_step(t)` then `decide_step(t)`."""
+
+    def __init__(self, agent_id: int, mission: Mission, cfg: ControllerConfig, grid: Grid, bus: Bus, *,
+                 stale_age: float, wait: float, events: EventSink):
+        self.id = int(agent_id)
+        self.mission, self.cfg, self.grid, self.bus = mission, cfg, grid, bus
+        self.stale_age, self.wait = float(stale_age), float(wait)
+        self.events = events
+        self.qp = cfg.make_qp()
+        self.states: dict[int, AgentState] = {}
+        self.edges: dict[int, AgentEdges] = {}
+        self.cond = threading.Condition()
+        self._pending: _Pending | None = None
+        self._dropped: set[tuple[str, int]] = set()
+        self.last_command: AgentCommand | None = None
+        name = mission.name
+        self._edges_key = agent_edges_key(name, self.id)
+        self._command_key = agent_command_key(name, self.id)
+        bus.subscribe(agent_state_key(name), decode_agent_state, self._on_state)
+        bus.subscribe(agent_edges_key(name), decode_agent_edges, self._on_edges)
+        self.token = bus.token(alive_key(name, self.id))
+
+    # --- inbox (zenoh threads) --------------------------------------------------------------------------
+    def _on_state(self, s: AgentState) -> None:
+        if not isinstance(s.id, int):
+            return
+        with self.cond:
+            old = self.states.get(s.id)
+            if old is None or s.t >= old.t:
+                self.states[s.id] = s
+                self.cond.notify_all()
+
+    def _on_edges(self, e: AgentEdges) -> None:
+        with self.cond:
+            old = self.edges.get(e.id)
+            if old is None or e.t >= old.t:
+                self.edges[e.id] = e
+                self.cond.notify_all()
+
+    def _wait_for(self, ready: Callable[[], bool], deadline: float) -> bool:
+        with self.cond:
+            while not ready():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self.cond.wait(left)
+            return True
+
+    def _drop(self, what: str, j: int, t: float, why: str) -> None:
+        if (what, j) not in self._dropped:
+            self._dropped.add((what, j))
+            self.events(f"stale_{what}", f"agent {self.id}: {what} of agent {j} dropped ({why})", agent=self.id,
+                        neighbour=j, step_t=t)
+
+    def _fresh(self, what: str, j: int, t_msg: float, t: float) -> bool:
+        if t - t_msg <= self.stale_age + 1e-9:
+            self._dropped.discard((what, j))
+            return True
+        self._drop(what, j, t, f"{t - t_msg:.3f} s old, limit {self.stale_age} s")
+        return False
+
+    # --- the two phases ----------------------------------------------------------------------------------
+    def own_state(self, t: float) -> AgentState | None:
+        with self.cond:
+            s = self.states.get(self.id)
+        return s if s is not None and s.t >= t - 1e-9 else None
+
+    def perceive_step(self, t: float) -> bool:
+        """Phase 1 of step t: gather states, perceive, publish the edges. False if the own state is missing."""
+        deadline = time.monotonic() + self.wait
+        eps = 1e-9
+
+        def recent() -> list[int]:
+            return [j for j, s in self.states.items() if s.active and t - s.t <= self.stale_age + eps]
+
+        def ready() -> bool:
+            own = self.states.get(self.id)
+            return own is not None and own.t >= t - eps and all(self.states[j].t >= t - eps for j in recent())
+
+        self._wait_for(ready, deadline)
+        with self.cond:
+            states = dict(self.states)
+        own = states.get(self.id)
+        if own is None or own.t < t - eps or not own.active:
+            self._pending = None
+            return False
+        ids, rows = [], []
+        for j, s in sorted(states.items()):
+            if j == self.id:
+                continue
+            if not s.active:
+                self._drop("state", j, t, "inactive")
+                continue
+            if self._fresh("state", j, s.t, t):
+                ids.append(j)
+                rows.append([*s.position, s.focal_length])
+        p = np.array([*own.position, own.focal_length])
+        nbr_ids = np.array(ids, dtype=int)
+        nbr_states = np.array(rows, dtype=float).reshape(-1, 4)
+        perception = perceive(self.id, p, nbr_ids, nbr_states, self.grid, self.cfg)
+        self._pending = _Pending(t, p, perception, nbr_ids, nbr_states)
+        self.bus.put(self._edges_key, encode_exchange(AgentEdges(self.id, t, tuple(perception.edges))))
+        return True
+
+    def decide_step(self, t: float) -> AgentCommand | None:
+        """Phase 2 of step t: wait for the neighbours' edges, decide, publish the command."""
+        pend = self._pending
+        if pend is None or abs(pend.t - t) > 1e-9:
+            return None
+        needed = {j for tri in pend.perception.triangles for j in tri}
+        eps = 1e-9
+
+        def ready() -> bool:
+            return all(j in self.edges and self.edges[j].t >= t - eps for j in needed)
+
+        self._wait_for(ready, time.monotonic() + self.wait)
+        with self.cond:
+            edges = dict(self.edges)
+        nbr_edges = {}
+        for j in pend.nbr_ids:
+            e = edges.get(int(j))
+            if e is not None and self._fresh("edges", int(j), e.t, t):
+                nbr_edges[int(j)] = frozenset(e.edges)
+        d = decide(self.id, pend.p, pend.perception, pend.nbr_ids, pend.nbr_states, nbr_edges, self.cfg, self.qp)
+        if d.status != "solved":
+            self.events("qp_fallback", d.status, agent=self.id)
+        cmd = AgentCommand(self.id, t, tuple(map(float, d.u)), tuple(map(float, d.u_nom)),  # type: ignore[arg-type]
+                           tuple(map(float, pend.perception.grad)), d.h_min, d.status)  # type: ignore[arg-type]
+        self.bus.put(self._command_key, encode_exchange(cmd))
+        self.last_command = cmd
+        self._pending = None
+        return cmd
+
+    def step(self, t: float) -> AgentCommand | None:
+        return self.decide_step(t) if self.perceive_step(t) else None
+
+    def close(self) -> None:
+        try:
+            self.token.undeclare()
+        except Exception:
+            pass
+
+
+def _stderr_events(kind: str, message: str, agent: int | None = None, **extra) -> None:
+    print(json.dumps({"t_wall": time.time(), "kind": kind, "agent": agent, "message": message, **extra},
+                     default=str), file=sys.stderr, flush=True)
+
+
+def run_agent(mission: Mission, agent_id: int, connect: list[str], *, cbf: bool | None = None,
+              stale_age: float = 0.25, wait: float = 2.0, start_timeout: float = 60.0,
+              events: EventSink = _stderr_events) -> int:
+    """`gcs agent`: run agent `agent_id`'s controller against the supervisor's router until the
+    supervisor's token goes away, the agent is marked inactive, or SIGINT/SIGTERM. Returns an exit code."""
+    if agent_id not in set(int(i) for i in mission.ids):
+        raise ValueError(f"--id {agent_id}: not an agent of mission {mission.name!r} "
+                         f"(ids: {', '.join(map(str, mission.ids))})")
+    cfg = ControllerConfig.from_mission(mission, cbf=cbf)
+    grid = mission_grid(mission)
+    stop = threading.Event()
+    supervisor = {"seen": False, "alive": False}
+
+    def on_signal(signum, frame) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with Bus(open_config("client", connect=connect), events) as bus:
+            ctl = AgentController(agent_id, mission, cfg, grid, bus, stale_age=stale_age, wait=wait,
+                                  events=events)
+
+            def on_alive(key: str, alive: bool) -> None:
+                if id_from_key(key) == SUPERVISOR_TOKEN:
+                    supervisor["alive"] = alive
+                    supervisor["seen"] = supervisor["seen"] or alive
+                    with ctl.cond:
+                        ctl.cond.notify_all()
+
+            bus.liveliness(alive_key(mission.name, SUPERVISOR_TOKEN), on_alive)
+            events("agent_ready", f"agent {agent_id} controller up, connected to {', '.join(connect)}",
+                   agent=agent_id)
+            t_last = -1.0
+            started = time.monotonic()
+            steps = 0
+            def woken(after: float) -> bool:
+                own = ctl.states.get(agent_id)
+                return stop.is_set() or (supervisor["seen"] and not supervisor["alive"]) or (
+                    own is not None and own.t > after + 1e-9)
+
+            while not stop.is_set():
+                with ctl.cond:
+                    ctl.cond.wait_for(lambda after=t_last: woken(after), timeout=0.5)
+                    own = ctl.states.get(agent_id)
+                if supervisor["seen"] and not supervisor["alive"]:
+                    events("agent_done", f"agent {agent_id}: supervisor gone after {steps} steps", agent=agent_id)
+                    break
+                if own is None or own.t <= t_last + 1e-9:
+                    if not supervisor["seen"] and time.monotonic() - started > start_timeout:
+                        events("agent_timeout", f"agent {agent_id}: no supervisor within {start_timeout} s",
+                               agent=agent_id)
+                        return 1
+                    continue
+                if not own.active:
+                    events("agent_done", f"agent {agent_id}: marked inactive by the supervisor", agent=agent_id)
+                    break
+                t_last = own.t
+                if ctl.step(own.t) is not None:
+                    steps += 1
+            ctl.close()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    return 0

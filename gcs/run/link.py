@@ -1,0 +1,296 @@
+"""Vehicle links over MAVLink (pymavlink), one per vehicle, for a whole team in one process.
+
+Each vehicle is reached through a link string: `udpin:HOST:PORT` (PX4 SITL: the vehicle sends to
+14540 + i, we listen), `udpout:HOST:PORT`, `tcp:HOST:PORT`, or `serial:DEVICE[:BAUD]` (a telemetry radio).
+Vehicles that share a link string share one connection; messages are sorted by system id.
+
+Telemetry is parsed into `Telemetry` with NaN/inf rejection (the previous value stays, the rejection
+is reported once per message type and then every 100th time). Every frame sent and received goes to
+the tlog. Commands wait for the COMMAND_ACK of the right system and component, with retries.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mav
+
+from protocol.camera import LensRange, ZoomType, encode_zoom
+from protocol.frames import ned_to_enu
+from protocol.geodesy import GeoOrigin, geodetic_to_enu
+from protocol.mavlink import GCS_SYSID, MavCmd, MavResult, velocity_setpoint
+from protocol.px4 import Px4Mode
+
+from .tlog import TlogWriter
+
+GCS_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER, what ground stations use
+LANDED_ON_GROUND = mav.MAV_LANDED_STATE_ON_GROUND
+LANDED_IN_AIR = mav.MAV_LANDED_STATE_IN_AIR
+# SYS_STATUS bits a vehicle needs healthy to fly a coverage mission: gyro, accel, mag, baro, GPS.
+REQUIRED_SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                    | mav.MAV_SYS_STATUS_SENSOR_3D_MAG | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+                    | mav.MAV_SYS_STATUS_SENSOR_GPS)
+
+EventSink = Callable[..., None]  # (kind, message, agent=None, **extra)
+
+
+class LinkError(RuntimeError):
+    """A vehicle that cannot be reached or refuses what the mission needs; the message names it."""
+
+
+def open_connection(url: str):
+    """A pymavlink connection for a link string (see the module docstring)."""
+    if url.startswith("serial:"):
+        rest = url[len("serial:"):]
+        device, _, baud = rest.rpartition(":") if rest.rsplit(":", 1)[-1].isdigit() else (rest, "", "57600")
+        return mavutil.mavlink_connection(device, baud=int(baud), source_system=GCS_SYSID,
+                                          source_component=GCS_COMPID, dialect="common")
+    if not url.startswith(("udpin:", "udpout:", "udp:", "tcp:", "tcpin:")):
+        raise LinkError(f"mavlink = {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or "
+                        "serial:DEVICE[:BAUD]")
+    try:
+        return mavutil.mavlink_connection(url, source_system=GCS_SYSID, source_component=GCS_COMPID,
+                                          dialect="common")
+    except OSError as exc:
+        raise LinkError(f"mavlink = {url!r}: cannot open: {exc}") from exc
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+@dataclass
+class Telemetry:
+    """The newest telemetry of one vehicle. Times `t_*` on the run's clock [s], `wall_*` time.monotonic()."""
+
+    heartbeat_t: float | None = None
+    mode: Px4Mode | None = None
+    custom_mode: int = 0
+    armed: bool = False
+    sensors_ok: bool | None = None
+    landed_state: int | None = None
+    local_ned: np.ndarray | None = None  # (6,) x, y, z, vx, vy, vz in the vehicle's local NED [m, m/s]
+    local_t: float | None = None
+    local_wall: float = 0.0
+    local_seq: int = 0
+    global_lla: np.ndarray | None = None  # (3,) lat, lon [deg], alt [m AMSL]
+    camera_focal: float | None = None  # [mm] from CAMERA_INFORMATION / CAMERA_SETTINGS
+    camera_t: float | None = None
+    sensor_size: tuple[float, float] | None = None  # [mm] from CAMERA_INFORMATION
+    camera_info: bool = False
+    rejected: dict[str, int] = field(default_factory=dict)
+
+
+class Vehicle:
+    """One vehicle: its telemetry, its command acks, and the messages we send it."""
+
+    def __init__(self, index: int, agent_id: int, sysid: int, url: str, conn, *, autopilot: int, camera: int,
+                 lens: LensRange, origin: GeoOrigin, events: EventSink):
+        self.index, self.agent_id, self.sysid, self.url, self.conn = index, agent_id, sysid, url, conn
+        self.autopilot, self.camera = autopilot, camera
+        self.lens, self.origin, self.events = lens, origin, events
+        self.tel = Telemetry()
+        self.acks: dict[tuple[int, int], tuple[int, int]] = {}  # (compid, command) -> (result, serial)
+        self._ack_serial = 0
+        self.offset: np.ndarray | None = None  # world ENU of the local NED origin [m]
+        self.active = True  # part of the formation
+
+    # --- receiving ---------------------------------------------------------------------------------
+    def _reject(self, kind: str, why: str) -> None:
+        n = self.tel.rejected.get(kind, 0) + 1
+        self.tel.rejected[kind] = n
+        if n == 1 or n % 100 == 0:
+            self.events("bad_telemetry", f"{kind} from system {self.sysid} rejected ({why}); {n} so far",
+                        agent=self.agent_id, count=n)
+
+    def on_message(self, msg, t: float) -> None:
+        kind = msg.get_type()
+        comp = msg.get_srcComponent()
+        tel = self.tel
+        if comp == self.autopilot:
+            if kind == "HEARTBEAT":
+                tel.heartbeat_t = t
+                tel.armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+                tel.custom_mode = msg.custom_mode
+                try:
+                    tel.mode = Px4Mode.from_custom_mode(msg.custom_mode)
+                except ValueError:
+                    tel.mode = None
+            elif kind == "LOCAL_POSITION_NED":
+                v = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+                if not _finite(*v):
+                    self._reject(kind, "non-finite position or velocity")
+                    return
+                tel.local_ned = np.array(v, dtype=float)
+                tel.local_t, tel.local_wall = t, time.monotonic()
+                tel.local_seq += 1
+            elif kind == "GLOBAL_POSITION_INT":
+                tel.global_lla = np.array([msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3])
+            elif kind == "SYS_STATUS":
+                present, health = msg.onboard_control_sensors_present, msg.onboard_control_sensors_health
+                tel.sensors_ok = (present & REQUIRED_SENSORS) == REQUIRED_SENSORS and \
+                    (health & REQUIRED_SENSORS) == REQUIRED_SENSORS
+            elif kind == "EXTENDED_SYS_STATE":
+                tel.landed_state = msg.landed_state
+        if comp == self.camera:
+            if kind == "CAMERA_INFORMATION":
+                if not _finite(msg.focal_length, msg.sensor_size_h, msg.sensor_size_v) or msg.focal_length <= 0:
+                    self._reject(kind, "non-finite or non-positive focal length or sensor size")
+                    return
+                tel.camera_focal, tel.camera_t, tel.camera_info = float(msg.focal_length), t, True
+                tel.sensor_size = (float(msg.sensor_size_h), float(msg.sensor_size_v))
+            elif kind == "CAMERA_SETTINGS":
+                if not _finite(msg.zoomLevel):
+                    self._reject(kind, "non-finite zoomLevel")
+                    return
+                tel.camera_focal, tel.camera_t = self.lens.from_percent(float(msg.zoomLevel)), t
+        if kind == "COMMAND_ACK":
+            self._ack_serial += 1
+            self.acks[(comp, msg.command)] = (msg.result, self._ack_serial)
+
+    # --- derived state -----------------------------------------------------------------------------
+    def calibrate(self) -> bool:
+        """Fix the world position of the local NED origin from GLOBAL_POSITION_INT about the world origin."""
+        if self.tel.local_ned is None or self.tel.global_lla is None:
+            return False
+        self.offset = geodetic_to_enu(self.tel.global_lla, self.origin) - ned_to_enu(self.tel.local_ned[:3])
+        return True
+
+    def world(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(position, velocity) in world ENU [m, m/s], or None before the first valid telemetry."""
+        if self.tel.local_ned is None or self.offset is None:
+            return None
+        return self.offset + ned_to_enu(self.tel.local_ned[:3]), ned_to_enu(self.tel.local_ned[3:])
+
+    def heartbeat_age(self, t: float) -> float:
+        return math.inf if self.tel.heartbeat_t is None else t - self.tel.heartbeat_t
+
+    # --- sending -----------------------------------------------------------------------------------
+    def ack_marker(self, compid: int, cmd: int) -> int:
+        return self.acks.get((compid, cmd), (0, 0))[1]
+
+    def send_command(self, cmd: int, params: Iterable[float] = (), compid: int | None = None,
+                     confirmation: int = 0) -> None:
+        p = [float(x) for x in params] + [0.0] * 7
+        self.conn.mav.command_long_send(self.sysid, self.autopilot if compid is None else compid, int(cmd),
+                                        confirmation, *p[:7])
+
+    def send_velocity(self, v_enu: np.ndarray, time_boot_ms: int = 0) -> None:
+        """One velocity-only SET_POSITION_TARGET_LOCAL_NED (world ENU in, NED on the wire)."""
+        sp = velocity_setpoint(v_enu)
+        self.conn.mav.set_position_target_local_ned_send(time_boot_ms & 0xFFFFFFFF, self.sysid, self.autopilot,
+                                                         **sp.as_kwargs())
+
+    def send_zoom(self, focal: float) -> None:
+        """MAV_CMD_SET_CAMERA_ZOOM with a focal length [mm] (zoom type 3) to the camera component."""
+        p1, p2 = encode_zoom(ZoomType.FOCAL_LENGTH, self.lens.clamp(float(focal)))
+        self.send_command(MavCmd.SET_CAMERA_ZOOM, (p1, p2), compid=self.camera)
+
+
+class Links:
+    """All vehicle links of a run. `poll()` drains every connection without blocking."""
+
+    def __init__(self, specs: list[tuple[int, int, str]], *, tlog: TlogWriter | None, autopilot: int, camera: int,
+                 lens: LensRange, origin: GeoOrigin, events: EventSink):
+        """specs: (agent id, system id, link string) per agent, in mission order."""
+        self.tlog = tlog
+        self.events = events
+        self.conns: dict[str, object] = {}
+        self.by_conn: dict[str, dict[int, Vehicle]] = {}
+        self.vehicles: list[Vehicle] = []
+        try:
+            for k, (agent_id, sysid, url) in enumerate(specs):
+                if url not in self.conns:
+                    conn = open_connection(url)
+                    if tlog is not None:
+                        conn.mav.set_send_callback(self._sent)
+                    self.conns[url] = conn
+                    self.by_conn[url] = {}
+                v = Vehicle(k, agent_id, sysid, url, self.conns[url], autopilot=autopilot, camera=camera, lens=lens,
+                            origin=origin, events=events)
+                self.by_conn[url][sysid] = v
+                self.vehicles.append(v)
+        except BaseException:
+            self.close()
+            raise
+        self.received = 0
+
+    def _sent(self, msg) -> None:
+        if self.tlog is not None:
+            self.tlog.write(msg.get_msgbuf())
+
+    def poll(self, t: float) -> int:
+        """Read everything waiting on every connection; returns the number of messages."""
+        n = 0
+        for url, conn in self.conns.items():
+            table = self.by_conn[url]
+            while True:
+                try:
+                    msg = conn.recv_msg()
+                except (OSError, ValueError) as exc:  # a refused datagram, a garbled frame
+                    self.events("link_error", f"{url}: {exc}")
+                    break
+                if msg is None:
+                    break
+                if msg.get_type() == "BAD_DATA":
+                    continue
+                n += 1
+                if self.tlog is not None:
+                    self.tlog.write(msg.get_msgbuf())
+                v = table.get(msg.get_srcSystem())
+                if v is not None:
+                    v.on_message(msg, t)
+        self.received += n
+        return n
+
+    def close(self) -> None:
+        for conn in self.conns.values():
+            try:
+                conn.close()
+            except OSError:
+                pass
+        self.conns = {}
+
+
+def command_all(links: Links, clock, vehicles: list[Vehicle], cmd: int, params: Iterable[float] = (), *,
+                compid: int | None = None, timeout: float = 0.5, retries: int = 3, what: str = "",
+                accept: Iterable[int] = (MavResult.ACCEPTED,), poll_dt: float = 0.01) -> dict[int, int | None]:
+    """Send a COMMAND_LONG to each vehicle and wait for its COMMAND_ACK from (sysid, compid), retrying up
+    to `retries` attempts of `timeout` [s] each (run clock). Returns sysid -> MAV_RESULT (None: no answer).
+    Vehicles whose ack is not in `accept` are retried too (e.g. OFFBOARD TEMPORARILY_REJECTED)."""
+    params = list(params)
+    accept = set(accept)
+    results: dict[int, int | None] = {v.sysid: None for v in vehicles}
+    pending = list(vehicles)
+    for attempt in range(retries):
+        markers = {}
+        for v in pending:
+            c = v.autopilot if compid is None else compid
+            markers[v.sysid] = v.ack_marker(c, cmd)
+            v.send_command(cmd, params, compid=c, confirmation=min(attempt, 255))
+        end = clock.now() + timeout
+        waiting = {v.sysid for v in pending}
+        while waiting:
+            links.poll(clock.now())
+            for v in pending:
+                c = v.autopilot if compid is None else compid
+                result, serial = v.acks.get((c, cmd), (None, 0))
+                if v.sysid in waiting and serial > markers[v.sysid]:
+                    results[v.sysid] = result
+                    waiting.discard(v.sysid)
+            if not waiting or clock.now() >= end:
+                break
+            clock.wait(poll_dt)
+        pending = [v for v in pending if results[v.sysid] not in accept]
+        if not pending:
+            break
+        clock.wait(poll_dt)
+    return results

@@ -1,0 +1,107 @@
+"""gcs run end to end: the paper mission on a real agent-sim child (lockstep), 4 vehicles, in-process
+controllers on a real zenoh router; checked against the offline run and the tlog read by mavlogdump.py."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs import load_mission, read_log, simulate
+from gcs.grid import mission_grid
+from gcs.holes import count_holes
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "missions" / "paper.toml"
+DURATION = 12.0
+
+
+def gcs(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONUNBUFFERED="1", COLUMNS="200")
+    return subprocess.run([sys.executable, "-m", "gcs.cli", *args], capture_output=True, text=True, timeout=timeout,
+                          cwd=ROOT, env=env)
+
+
+def mavlogdump(tlog: Path, *types: str) -> list[str]:
+    tool = Path(sys.executable).parent / "mavlogdump.py"
+    out = subprocess.run([sys.executable, str(tool), "--types", ",".join(types), str(tlog)], capture_output=True,
+                         text=True, timeout=120, env=dict(os.environ, MAVLINK20="1"))
+    assert out.returncode == 0, out.stderr
+    return out.stdout.splitlines()
+
+
+@pytest.fixture(scope="module")
+def flown(tmp_path_factory):
+    log = tmp_path_factory.mktemp("run") / "paper"
+    proc = gcs("run", str(PAPER), "--sim", "--duration", str(DURATION), "--log", str(log), "--quiet")
+    return proc, log
+
+
+def test_run_completes_and_lands(flown):
+    proc, log = flown
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "mission complete" in proc.stdout
+    kinds = Counter(e["kind"] for e in read_log(log).events)
+    for k in ("sim_started", "zenoh_up", "connected", "arm", "offboard", "at_start", "mission_start", "mission_end",
+              "hold", "land", "landed", "sim_stopped"):
+        assert kinds[k] >= 1, (k, kinds)
+    assert kinds["connected"] == 4
+    assert kinds["vehicle_lost"] == 0 and kinds["no_command"] == 0 and kinds["error"] == 0
+
+
+def test_coverage_matches_the_offline_run(flown):
+    _, log = flown
+    run = read_log(log)
+    m = load_mission(PAPER)
+    offline = simulate(m, duration=DURATION)
+    steps = int(round(DURATION / m.dt)) + 1
+    assert run.t.size == steps and np.allclose(run.t, np.arange(steps) * m.dt)
+    assert run.active.all()
+    # No hole at any step: the logged count, and recounted from the logged states on a coarser grid.
+    assert not run.holes.any()
+    grid = mission_grid(m, 0.1)
+    for k in range(0, steps, 40):
+        assert count_holes(run.states[k], grid, m.r) == 0
+    # H rises to within 10 % of the offline run's final value (both start at the same configuration).
+    assert run.H[-1] > run.H[0] * 1.3
+    assert abs(run.H[-1] - offline.H[-1]) <= 0.10 * offline.H[-1], (run.H[-1], offline.H[-1])
+    # The flown start is the mission's start within the start tolerance.
+    assert np.abs(run.states[0, :, :3] - m.initial_states()[:, :3]).max() < 0.16
+    # The inputs respect the limits the QP enforces.
+    assert np.hypot(run.u[..., 0], run.u[..., 1]).max() <= m.speed + 1e-6
+    assert np.abs(run.u[..., 3]).max() <= m.zoom_rate + 1e-6
+
+
+def test_tlog_has_setpoints_positions_and_landing(flown):
+    _, log = flown
+    tlog = log / "mission.tlog"
+    lines = mavlogdump(tlog, "SET_POSITION_TARGET_LOCAL_NED", "LOCAL_POSITION_NED")
+    sp = [ln for ln in lines if "SET_POSITION_TARGET_LOCAL_NED" in ln]
+    lp = [ln for ln in lines if "LOCAL_POSITION_NED" in ln and "SET_POSITION" not in ln]
+    steps = int(round(DURATION / 0.05)) + 1
+    assert len(sp) >= 4 * steps, len(sp)
+    masks = Counter(re.search(r"type_mask : (\d+)", ln).group(1) for ln in sp)
+    assert set(masks) == {"3527"}
+    frames = Counter(re.search(r"coordinate_frame : (\d+)", ln).group(1) for ln in sp)
+    assert set(frames) == {"1"}
+    assert len(lp) >= 4 * steps * 0.5  # 30 Hz per vehicle, 20 Hz control
+    # Every vehicle's last landed state in the tlog is ON_GROUND (1), read independently with pymavlink.
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    mlog = mavutil.mavlink_connection(str(tlog), dialect="common")
+    last: dict[int, int] = {}
+    zoom = Counter()
+    while (msg := mlog.recv_match(type=["EXTENDED_SYS_STATE", "COMMAND_LONG"])) is not None:
+        if msg.get_type() == "EXTENDED_SYS_STATE":
+            last[msg.get_srcSystem()] = msg.landed_state
+        elif msg.command == 531:
+            zoom[msg.target_system] += 1
+    assert last == {1: 1, 2: 1, 3: 1, 4: 1}
+    assert all(zoom[s] >= steps for s in (1, 2, 3, 4)), zoom

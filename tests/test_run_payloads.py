@@ -1,0 +1,131 @@
+"""The controllers' exchange payloads (both ways, rejections), the run settings, the tlog format."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+
+import pytest
+
+import protocol as p
+from gcs import load_mission
+from gcs.mission import MissionError
+from gcs.run.settings import run_settings
+from gcs.run.tlog import TlogWriter
+
+
+def _cmd(**kw):
+    base = dict(id=3, t=1.25, u=(0.1, -0.2, 0.0, 0.5), u_nom=(0.2, -0.2, 0.1, 0.5), grad=(1e3, -1e3, 5e2, 2.5e3),
+                h_min=0.37, status="solved")
+    base.update(kw)
+    return p.AgentCommand(**base)
+
+
+def test_keys_of_the_exchange():
+    assert p.agent_edges_key("paper", 2) == "coverage/paper/agent/2/edges"
+    assert p.agent_command_key("paper") == "coverage/paper/agent/*/command"
+    assert p.id_from_key(p.agent_command_key("m", 7)) == "7"
+
+
+def test_round_trips():
+    e = p.AgentEdges(2, 0.5, (4, 1))
+    assert p.decode_agent_edges(p.encode_exchange(e)) == p.AgentEdges(2, 0.5, (1, 4))
+    c = _cmd()
+    assert p.decode_agent_command(p.encode_exchange(c)) == c
+    assert p.decode_agent_command(p.encode_exchange(_cmd(h_min=None))).h_min is None
+
+
+@pytest.mark.parametrize("mutate,reason", [
+    (lambda d: d.update(edges=[1, 1]), "repeated"),
+    (lambda d: d.update(edges=[2]), "own neighbour"),
+    (lambda d: d.update(edges=[-1]), "non-negative"),
+    (lambda d: d.update(edges=[True]), "integer"),
+    (lambda d: d.update(edges="1,2"), "list"),
+    (lambda d: d.update(id="a"), "integer"),
+    (lambda d: d.pop("t"), "missing"),
+    (lambda d: d.update(v=2), "version"),
+])
+def test_edges_rejections(mutate, reason):
+    d = json.loads(p.encode_exchange(p.AgentEdges(2, 0.5, (1,))))
+    mutate(d)
+    with pytest.raises(p.PayloadError, match=reason):
+        p.decode_agent_edges(json.dumps(d))
+
+
+@pytest.mark.parametrize("mutate,reason", [
+    (lambda d: d.update(u=[0, 0, 0]), "u"),
+    (lambda d: d.update(grad=[0, 0, 0, "x"]), "grad"),
+    (lambda d: d.update(h_min="0"), "h_min"),
+    (lambda d: d.update(status=5), "status"),
+    (lambda d: d.update(extra=1), "unexpected"),
+    (lambda d: d.update(schema="coverage.agent_edges"), "schema"),
+])
+def test_command_rejections(mutate, reason):
+    d = json.loads(p.encode_exchange(_cmd()))
+    mutate(d)
+    with pytest.raises(p.PayloadError, match=reason):
+        p.decode_agent_command(json.dumps(d))
+
+
+def test_command_refuses_nan_both_ways():
+    with pytest.raises(p.PayloadError, match="finite"):
+        p.encode_exchange(_cmd(u=(math.nan, 0, 0, 0)))
+    good = p.encode_exchange(_cmd()).decode()
+    with pytest.raises(p.PayloadError):
+        p.decode_agent_command(good.replace('"t":1.25', '"t":NaN'))
+    with pytest.raises(p.PayloadError):
+        p.decode_agent_command(b"\xff\x00garbage")
+
+
+def _mission(**sections):
+    d = load_mission("missions/paper.toml").to_dict()
+    d.update(sections)
+    return load_mission(d)
+
+
+def test_settings_defaults_and_overrides():
+    s = run_settings(_mission())
+    assert s.sysids == (1, 2, 3, 4) and s.camera_compid == 100 and s.link_timeout == 3.0
+    assert s.exchange_wait(0.05, lockstep=False) == pytest.approx(0.02)
+    s = run_settings(_mission(network={"link_timeout": 1.5, "zenoh_port": 7447}, vehicles={"sysids": [5, 6, 7, 8]}))
+    assert s.link_timeout == 1.5 and s.zenoh_port == 7447 and s.sysids == (5, 6, 7, 8)
+
+
+@pytest.mark.parametrize("sections,match", [
+    ({"network": {"link_timeout": -1}}, r"network.link_timeout = -1"),
+    ({"network": {"bogus": 1}}, r"network.bogus = 1: unknown key"),
+    ({"network": {"origin": [95, 0, 0]}}, r"network.origin"),
+    ({"network": {"zenoh_port": 70000}}, r"network.zenoh_port = 70000"),
+    ({"vehicles": {"sysids": [1, 2]}}, r"vehicles.sysids"),
+    ({"vehicles": {"sysids": [1, 1, 2, 3]}}, r"unique"),
+    ({"vehicles": {"camera_compid": "x"}}, r"vehicles.camera_compid = 'x'"),
+    ({"vehicles": {"land_timeout": math.nan}}, r"vehicles.land_timeout = nan"),
+])
+def test_settings_errors_name_key_and_value(sections, match):
+    with pytest.raises(MissionError, match=match):
+        run_settings(_mission(**sections))
+
+
+def test_tlog_format_is_read_by_pymavlink(tmp_path):
+    """8-byte big-endian microseconds, then the frame; pymavlink reads it back with the stamps."""
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+    from pymavlink.dialects.v20 import common as m
+
+    packer = m.MAVLink(None, srcSystem=255, srcComponent=190)
+    frames = [m.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(packer),
+              m.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 3527, 0, 0, 0, 1.0, 2.0, -0.5, 0, 0, 0,
+                                                              0, 0).pack(packer)]
+    w = TlogWriter(tmp_path / "x.tlog")
+    w.write(frames[0], stamp_us=1_700_000_000_000_000)
+    w.write(frames[1], stamp_us=1_700_000_000_500_000)
+    w.close()
+    raw = (tmp_path / "x.tlog").read_bytes()
+    assert struct.unpack(">Q", raw[:8])[0] == 1_700_000_000_000_000 and raw[8:8 + len(frames[0])] == frames[0]
+    log = mavutil.mavlink_connection(str(tmp_path / "x.tlog"), dialect="common")
+    a, b = log.recv_match(), log.recv_match()
+    assert a.get_type() == "HEARTBEAT" and a._timestamp == pytest.approx(1_700_000_000.0)
+    assert b.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and (b.vx, b.vy, b.vz) == (1.0, 2.0, -0.5)
+    assert b._timestamp == pytest.approx(1_700_000_000.5)
