@@ -16,10 +16,12 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-# The paper's mission with and without the barrier, then Fig. 3 and Fig. 4.
+# The paper's mission flown with the barrier by `gcs run` on the built-in simulator (lockstep: faster
+# than real time; mission log, tlog), the offline run without the barrier for Fig. 3's comparison,
+# then Fig. 3 and Fig. 4.
 demo: $(STAMP)
-	$(BIN)/gcs simulate missions/paper.toml --log $(RUNS)/paper-cbf
-	$(BIN)/gcs simulate missions/paper.toml --no-cbf --log $(RUNS)/paper-nocbf
+	$(BIN)/gcs run missions/paper.toml --sim --log $(RUNS)/paper-cbf --quiet
+	$(BIN)/gcs simulate missions/paper.toml --no-cbf --log $(RUNS)/paper-nocbf --quiet
 	$(BIN)/gcs plot $(RUNS)/paper-cbf $(RUNS)/paper-nocbf --out $(RUNS)/figures
 
 lint: $(STAMP)

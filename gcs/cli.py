@@ -91,6 +91,15 @@ def _cmd_run(args: argparse.Namespace, console: Console) -> int:
     if args.speed_up is not None and not (0 < args.speed_up <= 1000):
         raise MissionError(f"--speed-up = {args.speed_up!r}: must be within (0, 1000]")
     sim_args = [a for arg in (args.sim_arg or []) for a in shlex.split(arg)]
+    faults = []
+    for text in args.sim_fault or []:
+        mt = re.fullmatch(r"(\d+):(silence|remove)@([0-9.]+)", text.strip())
+        if not mt:
+            raise MissionError(f"--sim-fault = {text!r}: expected SYSID:silence@T or SYSID:remove@T "
+                               "(T: mission time, s)")
+        faults.append((int(mt.group(1)), mt.group(2), float(mt.group(3))))
+    if faults and not args.sim:
+        raise MissionError("--sim-fault needs --sim")
     log = Path(args.log) if args.log else Path("runs") / f"{mission.name}-run"
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   console=console, transient=True, disable=args.quiet) as bar:
@@ -104,7 +113,7 @@ def _cmd_run(args: argparse.Namespace, console: Console) -> int:
                 console.print(text, highlight=False, markup=False)
 
         opts = RunOptions(sim=args.sim, lockstep=args.speed_up is None, speed_up=args.speed_up, sim_args=sim_args,
-                          duration=args.duration, log_dir=log, cbf=False if args.no_cbf else None,
+                          sim_faults=faults, duration=args.duration, log_dir=log, cbf=False if args.no_cbf else None,
                           external_agents=args.external_agents, agents_timeout=args.agents_timeout,
                           zenoh_port=args.zenoh_port, progress=progress)
         s = MissionRunner(mission, opts, say=say).run()
@@ -169,6 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "instead of lockstep")
     run.add_argument("--sim-arg", action="append", metavar="ARGS", help="with --sim: extra agent-sim options, "
                      "e.g. --sim-arg='--silence 2@8' (repeatable)")
+    run.add_argument("--sim-fault", action="append", metavar="SYSID:KIND@T", help="with --sim: at mission time T "
+                     "[s] the simulator silences (KIND silence) or removes (remove) vehicle SYSID (repeatable)")
     run.add_argument("--duration", type=float, help="override [mission] duration [s]")
     run.add_argument("--log", help="log directory (mission.jsonl, mission.tlog; default runs/<mission>-run)")
     run.add_argument("--no-cbf", action="store_true", help="plain gradient ascent, no hole barrier")

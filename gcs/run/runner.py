@@ -64,6 +64,7 @@ class RunOptions:
     lockstep: bool = True
     speed_up: float | None = None
     sim_args: list[str] = field(default_factory=list)
+    sim_faults: list[tuple[int, str, float]] = field(default_factory=list)  # (sysid, kind, mission time [s])
     duration: float | None = None
     log_dir: Path = Path("runs/run")
     cbf: bool | None = None
@@ -134,6 +135,7 @@ class MissionRunner:
         self.cmd_cond = threading.Condition()
         self.alive_agents: set[int] = set()
         self.clock: Any = None
+        self.simctl: Any = None
         self.links: Links | None = None
         self.bus: Bus | None = None
         self.sim: SimChild | None = None
@@ -174,7 +176,9 @@ class MissionRunner:
         resolved["cbf"]["enabled"] = self.cfg.cbf_enabled
         self.writer = MissionLogWriter(o.log_dir, resolved, source="gcs run", cbf=self.cfg.cbf_enabled,
                                        sim=o.sim, lockstep=bool(o.sim and o.lockstep),
-                                       external_agents=o.external_agents, tlog=TLOG_FILE)
+                                       external_agents=o.external_agents, tlog=TLOG_FILE,
+                                       label=f"{m.name} flown ({'with' if self.cfg.cbf_enabled else 'without'} "
+                                             "barrier, gcs run)")
         self.tlog = TlogWriter(o.log_dir / TLOG_FILE)
         if o.sim:
             self.sim = SimChild(m, o.log_dir, lockstep=o.lockstep, speed_up=o.speed_up, extra_args=o.sim_args)
@@ -185,10 +189,12 @@ class MissionRunner:
             urls = self.sim.links()
         else:
             urls = [a.mavlink or f"udpin:127.0.0.1:{client_port(k)}" for k, a in enumerate(m.agents)]
-        if o.sim and o.lockstep:
+        if o.sim:
             from protocol.simctl import SimControlClient
 
-            self.clock = LockstepClock(SimControlClient(self.sim.control_port, timeout=10.0))
+            self.simctl = SimControlClient(self.sim.control_port, timeout=10.0)
+        if o.sim and o.lockstep:
+            self.clock = LockstepClock(self.simctl)
         else:
             self.clock = RealClock(o.speed_up if o.sim and o.speed_up else 1.0)
         specs = [(a.id, s.sysids[k], urls[k]) for k, a in enumerate(m.agents)]
@@ -219,8 +225,8 @@ class MissionRunner:
                     closer.close()
                 except Exception as exc:
                     self.say(f"teardown: {exc}")
-        if self.clock is not None and getattr(self.clock, "control", None) is not None:
-            self.clock.control.close()
+        if self.simctl is not None:
+            self.simctl.close()
         if self.sim is not None:
             rc = self.sim.stop()
             self.event("sim_stopped", f"agent-sim exited with {rc}")
@@ -415,6 +421,12 @@ class MissionRunner:
         grid = mission_grid(m)
         wait = s.exchange_wait(m.dt, self.clock.lockstep)
         self.t_mission0 = self.clock.now()
+        if self.opts.sim_faults:
+            sim_t0 = float(self.simctl.ping()["t"])
+            for sysid, kind, at in self.opts.sim_faults:
+                self.simctl.fault(sysid, kind, at=sim_t0 + at)
+                self.event("sim_fault", f"simulator fault scheduled: system {sysid} {kind} at t = {at} s",
+                           sysid=sysid, fault=kind, at=at)
         self.event("mission_start", f"{steps} steps of {m.dt} s, {n} agents, "
                    f"{'external' if self.opts.external_agents else 'in-process'} controllers")
         last_states = np.array([[*v.world()[0], self.focal[v.agent_id]] for v in vs])
