@@ -256,3 +256,35 @@ def hole_barriers(p_i: np.ndarray, pj: np.ndarray, pk: np.ndarray, r: float, M: 
         grad[t, 3] = 2.0 * m * (-r * z / (lam * lam)) + 2.0 * s * row3
         ok[t] = True
     return h, grad, ok
+
+
+@njit(cache=True)
+def refine(v0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np.ndarray, tol: float
+           ) -> tuple[bool, np.ndarray]:
+    """Exact minimiser of |v - v0|^2 over lo <= A v <= hi, guessed from an approximate one `v`: project v0
+    onto the rows active at v (within tol); (True, point) if that point satisfies the KKT conditions."""
+    k = A.shape[0]
+    Av = A @ v
+    at_lo = Av - lo <= tol
+    at_hi = hi - Av <= tol
+    act = np.flatnonzero(at_lo | at_hi)
+    cand = v0.copy()
+    if act.size:
+        As = A[act]
+        bs = np.where(at_lo[act], lo[act], hi[act])
+        mu = np.linalg.lstsq(As @ As.T, As @ v0 - bs)[0]
+        cand = v0 - As.T @ mu
+        big = 1.0 + np.max(np.abs(mu))
+        for q in range(act.size):
+            r = act[q]
+            if at_lo[r] and at_hi[r]:
+                continue  # an equality row's multiplier may have either sign
+            # Lower-bound rows need mu <= 0, upper-bound rows mu >= 0 (v = v0 + A^T y, y >= 0 on lower).
+            if (-mu[q] if at_lo[r] else mu[q]) < -1e-9 * big:
+                return False, cand
+    Ac = A @ cand
+    limit = 1e-10 if act.size else 1e-12
+    for r in range(k):
+        if lo[r] - Ac[r] > limit or Ac[r] - hi[r] > limit:
+            return False, cand
+    return True, cand

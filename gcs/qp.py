@@ -23,6 +23,8 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from gcs import kernels
+
 # A first pass at moderate tolerance usually finds the active set, which `refine` then solves exactly;
 # only when it does not is the problem solved again at tolerances far below any barrier's margin.
 SETTINGS = {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": False, "max_iter": 20000,
@@ -53,24 +55,10 @@ def refine(v0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np.
            tol: float = 1e-6) -> np.ndarray | None:
     """Exact minimiser of |v - v0|^2 over lo <= A v <= hi guessed from an approximate one `v`: project
     v0 onto the rows active at v; return it if it satisfies the KKT conditions, else None."""
-    Av = A @ v
-    at_lo = Av - lo <= tol
-    at_hi = hi - Av <= tol
-    act = at_lo | at_hi
-    if not act.any():
-        cand = v0
-        return cand if _violation(A @ cand, lo, hi) <= 1e-12 else None
-    As = A[act]
-    bs = np.where(at_lo[act], lo[act], hi[act])
-    mu, *_ = np.linalg.lstsq(As @ As.T, As @ v0 - bs, rcond=None)
-    cand = v0 - As.T @ mu
-    # Lower-bound rows need mu <= 0, upper-bound rows mu >= 0 (v = v0 + A^T y with y >= 0 on lower rows);
-    # an equality row (at both bounds) may have either sign.
-    signed = np.where(at_lo[act] & at_hi[act], np.abs(mu), np.where(at_lo[act], -mu, mu))
-    sign_ok = np.all(signed >= -1e-9 * (1.0 + np.abs(mu).max()))
-    if sign_ok and _violation(A @ cand, lo, hi) <= 1e-10:
-        return cand
-    return None
+    ok, cand = kernels.refine(np.ascontiguousarray(v0, dtype=float), np.ascontiguousarray(A, dtype=float),
+                              np.ascontiguousarray(lo, dtype=float), np.ascontiguousarray(hi, dtype=float),
+                              np.ascontiguousarray(v, dtype=float), tol)
+    return cand if ok else None
 
 
 class FilterQP:
