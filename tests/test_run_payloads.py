@@ -88,7 +88,8 @@ def _mission(**sections):
 def test_settings_defaults_and_overrides():
     s = run_settings(_mission())
     assert s.sysids == (1, 2, 3, 4) and s.camera_compid == 100 and s.link_timeout == 3.0
-    assert s.exchange_wait(0.05, lockstep=False) == pytest.approx(0.02)
+    assert s.exchange_wait(0.05, lockstep=False) == pytest.approx(0.015)
+    assert s.command_wait(0.05, lockstep=False) == pytest.approx(0.045)  # both phases and a margin
     s = run_settings(_mission(network={"link_timeout": 1.5, "zenoh_port": 7447}, vehicles={"sysids": [5, 6, 7, 8]}))
     assert s.link_timeout == 1.5 and s.zenoh_port == 7447 and s.sysids == (5, 6, 7, 8)
 

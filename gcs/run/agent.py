@@ -198,6 +198,32 @@ def _stderr_events(kind: str, message: str, agent: int | None = None, **extra) -
                      default=str), file=sys.stderr, flush=True)
 
 
+def warm_up(mission: Mission, cfg: ControllerConfig, grid: Grid) -> None:
+    """One perceive + decide on the mission's start, so that the compiled kernels are loaded before the
+    first control step (a cold first call costs hundreds of milliseconds)."""
+    states, ids = mission.initial_states(), mission.ids
+    others = np.arange(1, len(ids))
+    per = perceive(int(ids[0]), states[0], ids[others], states[others], grid, cfg)
+    decide(int(ids[0]), states[0], per, ids[others], states[others], {}, cfg, cfg.make_qp())
+
+
+def _open_retrying(connect: list[str], events: EventSink, timeout: float, stop: threading.Event,
+                   agent_id: int) -> Bus | None:
+    """A client session to the supervisor's router, retried until `timeout` (the router may start later)."""
+    import zenoh
+
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            return Bus(open_config("client", connect=connect), events)
+        except zenoh.ZError as exc:
+            if stop.is_set() or time.monotonic() >= end:
+                events("agent_timeout", f"agent {agent_id}: cannot reach the supervisor's router at "
+                       f"{', '.join(connect)} within {timeout} s ({exc})", agent=agent_id)
+                return None
+            time.sleep(0.2)
+
+
 def run_agent(mission: Mission, agent_id: int, connect: list[str], *, cbf: bool | None = None,
               stale_age: float = 0.25, wait: float = 2.0, start_timeout: float = 60.0,
               events: EventSink = _stderr_events) -> int:
@@ -208,6 +234,7 @@ def run_agent(mission: Mission, agent_id: int, connect: list[str], *, cbf: bool 
                          f"(ids: {', '.join(map(str, mission.ids))})")
     cfg = ControllerConfig.from_mission(mission, cbf=cbf)
     grid = mission_grid(mission)
+    warm_up(mission, cfg, grid)
     stop = threading.Event()
     supervisor = {"seen": False, "alive": False}
 
@@ -216,7 +243,10 @@ def run_agent(mission: Mission, agent_id: int, connect: list[str], *, cbf: bool 
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with Bus(open_config("client", connect=connect), events) as bus:
+        bus = _open_retrying(connect, events, start_timeout, stop, agent_id)
+        if bus is None:
+            return 1
+        with bus:
             ctl = AgentController(agent_id, mission, cfg, grid, bus, stale_age=stale_age, wait=wait,
                                   events=events)
 

@@ -213,6 +213,9 @@ class MissionRunner:
         if not o.external_agents:
             grid = mission_grid(m)
             wait = s.exchange_wait(m.dt, self.clock.lockstep)
+            from .agent import warm_up
+
+            warm_up(m, self.cfg, grid)
             self.controllers = [AgentController(a.id, m, self.cfg, grid, self.bus, stale_age=s.stale_age, wait=wait,
                                                 events=self.event) for a in m.agents]
 
@@ -419,7 +422,7 @@ class MissionRunner:
         ids = m.ids
         n = len(ids)
         grid = mission_grid(m)
-        wait = s.exchange_wait(m.dt, self.clock.lockstep)
+        wait = s.command_wait(m.dt, self.clock.lockstep)
         self.t_mission0 = self.clock.now()
         if self.opts.sim_faults:
             sim_t0 = float(self.simctl.ping()["t"])

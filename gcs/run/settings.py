@@ -5,8 +5,9 @@
     zenoh_host = "127.0.0.1"   # the address it listens on (loopback by default)
     link_timeout = 3.0         # [s] a vehicle without HEARTBEAT for longer is lost (inactive for the run)
     stale_age = 0.25           # [s] neighbour data older than this (against the step time) is dropped
-    exchange_timeout = 0.0     # [s wall] how long a controller waits for a step's data (0 = auto:
-                               #   0.4 dt in real time, 2 s in lockstep)
+    exchange_timeout = 0.0     # [s wall] how long a controller waits for each phase's data of a step (0 =
+                               #   auto: 0.3 dt in real time, 1 s in lockstep); the supervisor waits
+                               #   2 x this + min(50 ms, this) for the step's commands
     command_timeout = 0.5      # [s] COMMAND_ACK wait per attempt
     command_retries = 3        # attempts per command
     origin = [47.397742, 8.545594, 488.0]   # lat, lon [deg], alt [m AMSL] of world (0, 0, 0)
@@ -86,10 +87,15 @@ class RunSettings:
     connect_timeout: float = 10.0
 
     def exchange_wait(self, dt: float, lockstep: bool) -> float:
-        """Wall seconds a controller waits for one step's data."""
+        """Wall seconds a controller waits for each phase's data (the states, then the neighbours' edges)."""
         if self.exchange_timeout > 0:
             return self.exchange_timeout
-        return 2.0 if lockstep else 0.4 * dt
+        return 1.0 if lockstep else 0.3 * dt
+
+    def command_wait(self, dt: float, lockstep: bool) -> float:
+        """Wall seconds the supervisor waits for a step's commands: longer than both phases of a controller."""
+        w = self.exchange_wait(dt, lockstep)
+        return 2 * w + min(0.05, w)
 
 
 def _section(m: Mission, name: str, defaults: dict[str, Any]) -> dict[str, Any]:
