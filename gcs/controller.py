@@ -26,7 +26,7 @@ from typing import NamedTuple
 import numpy as np
 
 from gcs import kernels
-from gcs.coverage import FieldCache, local_coverage
+from gcs.coverage import FieldCache, LocalCoverage, local_coverage
 from gcs.grid import Grid
 from gcs.mission import Mission
 from gcs.neighbours import fov_overlap, power_edges, regular_triangles
@@ -123,20 +123,27 @@ def _radius(p: np.ndarray, r: float) -> np.ndarray:
     return r * p[..., 2] / p[..., 3]
 
 
+def reaching(p_i: np.ndarray, nbr_states: np.ndarray, r: float) -> np.ndarray:
+    """(m,) bool: the neighbour's field of view overlaps agent i's (only those can change its controller)."""
+    return np.linalg.norm(nbr_states[:, :2] - p_i[:2], axis=1) < _radius(nbr_states, r) + _radius(p_i, r)
+
+
 def perceive(own_id: int, p_i: np.ndarray, nbr_ids: np.ndarray, nbr_states: np.ndarray, grid: Grid,
-             cfg: ControllerConfig, cache: FieldCache | None = None) -> Perception:
+             cfg: ControllerConfig, cache: FieldCache | None = None,
+             coverage: LocalCoverage | None = None) -> Perception:
     """Agent i's gradient, G-edges and regular triangles from the states of the agents it hears of.
 
     nbr_ids: (m,) ids; nbr_states: (m, 4). Agents whose field of view does not overlap i's are ignored.
     cache: fields already computed this step (see FieldCache); results do not depend on it.
+    coverage: `local_coverage` of i over the neighbours that reach it (in order), if already computed.
     """
     p_i = np.asarray(p_i, float)
     nbr_ids = np.asarray(nbr_ids, dtype=int).reshape(-1)
     nbr_states = np.asarray(nbr_states, float).reshape(-1, 4)
     r = cfg.model.r
-    reach = np.linalg.norm(nbr_states[:, :2] - p_i[:2], axis=1) < _radius(nbr_states, r) + _radius(p_i, r)
+    reach = reaching(p_i, nbr_states, r)
     ids, states = nbr_ids[reach], nbr_states[reach]
-    lc = local_coverage(p_i, states, grid, cfg.model, cache)
+    lc = coverage if coverage is not None else local_coverage(p_i, states, grid, cfg.model, cache)
     centres = np.vstack([p_i[:2], states[:, :2]])
     radii = np.concatenate([[_radius(p_i, r)], _radius(states, r)])
     all_ids = np.concatenate([[own_id], ids])

@@ -117,6 +117,36 @@ def local_coverage(p_i: np.ndarray, others: np.ndarray, grid: Grid, model: Sensi
     return LocalCoverage(grad, tuple(int(k) for k in near))
 
 
+def team_windows(states: np.ndarray, grid: Grid, model: SensingModel) -> np.ndarray:
+    """(n, 4) int rows (j0, j1, i0, i1): each agent's window, exactly as FieldCache.window computes it."""
+    win = np.zeros((len(states), 4), dtype=np.int64)
+    for a, p in enumerate(np.asarray(states, float)):
+        sy, sx = grid.window(p[0], p[1], float(fov_radius(p[2], p[3], model.r)) + grid.res)
+        win[a] = (sy.start, sy.stop, sx.start, sx.stop)
+    return win
+
+
+def team_local_coverage(states: np.ndarray, neighbours: list[np.ndarray], grid: Grid,
+                        model: SensingModel) -> list[LocalCoverage]:
+    """`local_coverage` for every agent of a team at once: agent a from the agents neighbours[a] (indices
+    into states, in the order its controller lists them). The same numbers (bit for bit), computed for the
+    whole team in one compiled pass; the offline simulator's fast path."""
+    states = np.ascontiguousarray(states, dtype=float)
+    n = len(states)
+    win = team_windows(states, grid, model)
+    sizes = (win[:, 1] - win[:, 0]).clip(0) * (win[:, 3] - win[:, 2]).clip(0)
+    off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    m = model
+    flat = kernels.team_fields(states, m.r, m.kappa, m.R, m.sigma, grid.x, grid.y, win, off, int(sizes.sum()))
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    ptr[1:] = np.cumsum([len(nb) for nb in neighbours])
+    idx = np.concatenate([np.asarray(nb, dtype=np.int64) for nb in neighbours]) if ptr[-1] else np.zeros(0, np.int64)
+    grads, touch = kernels.team_gradients(states, m.r, m.kappa, m.R, m.sigma, grid.x, grid.y, grid.weight,
+                                          grid.inside, win, off, flat, ptr, idx)
+    return [LocalCoverage(grads[a], tuple(int(k) for k in np.flatnonzero(touch[ptr[a]:ptr[a + 1]])))
+            for a in range(n)]
+
+
 def local_gradient_reference(p_i: np.ndarray, others: np.ndarray, grid: Grid, model: SensingModel) -> np.ndarray:
     """dH/dp_i (4,) by eq. (13) with the numpy reference of f and df (sensing_terms), on i's window:
     what `local_coverage` computes with compiled loops, kept readable for tests and reviews."""

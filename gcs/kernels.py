@@ -288,3 +288,59 @@ def refine(v0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np.
         if lo[r] - Ac[r] > limit or Ac[r] - hi[r] > limit:
             return False, cand
     return True, cand
+
+
+@njit(cache=True)
+def team_fields(states: np.ndarray, r: float, kappa: float, R: float, sigma: float, gx: np.ndarray,
+                gy: np.ndarray, win: np.ndarray, off: np.ndarray, total: int) -> np.ndarray:
+    """The fields of a whole team, each on its own window win[a] = (j0, j1, i0, i1), stored flat at
+    off[a]."""
+    out = np.zeros(total)
+    for a in range(states.shape[0]):
+        j0, j1, i0, i1 = win[a, 0], win[a, 1], win[a, 2], win[a, 3]
+        if j1 <= j0 or i1 <= i0:
+            continue
+        block = field(states[a, 0], states[a, 1], states[a, 2], states[a, 3], r, kappa, R, sigma,
+                      gx[i0:i1], gy[j0:j1])
+        out[off[a]:off[a] + (j1 - j0) * (i1 - i0)] = block.ravel()
+    return out
+
+
+@njit(cache=True)
+def team_gradients(states: np.ndarray, r: float, kappa: float, R: float, sigma: float, gx: np.ndarray,
+                   gy: np.ndarray, weight: np.ndarray, inside: np.ndarray, win: np.ndarray, off: np.ndarray,
+                   flat: np.ndarray, nbr_ptr: np.ndarray, nbr_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What `gcs.coverage.local_coverage` computes, for every agent a from the fields of its neighbours
+    nbr_idx[nbr_ptr[a]:nbr_ptr[a + 1]] (in that order): gradients (n, 4) and, aligned with nbr_idx,
+    whether that neighbour's conic Voronoi cell touches a's. One compiled pass instead of a Python loop of
+    small kernel calls: the per-call overhead, not the arithmetic, dominated with many agents."""
+    n = states.shape[0]
+    grads = np.zeros((n, 4))
+    touch = np.zeros(nbr_idx.size, dtype=np.bool_)
+    for a in range(n):
+        j0, j1, i0, i1 = win[a, 0], win[a, 1], win[a, 2], win[a, 3]
+        h, w = j1 - j0, i1 - i0
+        if h <= 0 or w <= 0:
+            continue
+        f_own = flat[off[a]:off[a] + h * w].reshape(h, w)
+        best = np.zeros((h, w))
+        owner = np.full((h, w), -1, dtype=np.int64)
+        for e in range(nbr_ptr[a], nbr_ptr[a + 1]):
+            q = nbr_idx[e]
+            qj0, qj1, qi0, qi1 = win[q, 0], win[q, 1], win[q, 2], win[q, 3]
+            oj0, oj1 = max(j0, qj0), min(j1, qj1)
+            oi0, oi1 = max(i0, qi0), min(i1, qi1)
+            if oj1 <= oj0 or oi1 <= oi0:
+                continue
+            fq = flat[off[q]:off[q] + (qj1 - qj0) * (qi1 - qi0)].reshape(qj1 - qj0, qi1 - qi0)
+            merge_best(best, owner, fq, oj0 - j0, oi0 - i0, oj0 - qj0, oi0 - qi0, oj1 - oj0, oi1 - oi0,
+                       e - nbr_ptr[a])
+        mine = np.empty((h, w), dtype=np.bool_)
+        g = gradient(states[a, 0], states[a, 1], states[a, 2], states[a, 3], r, kappa, R, sigma, gx[i0:i1],
+                     gy[j0:j1], weight[j0:j1, i0:i1], f_own, best, mine)
+        for c in range(4):
+            grads[a, c] = g[c]
+        t = touching(mine, owner, inside[j0:j1, i0:i1], nbr_ptr[a + 1] - nbr_ptr[a])
+        for e in range(nbr_ptr[a + 1] - nbr_ptr[a]):
+            touch[nbr_ptr[a] + e] = t[e]
+    return grads, touch

@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from gcs.controller import ControllerConfig, Decision, Perception, decide, perceive
-from gcs.coverage import FieldCache, coverage_cost
+from gcs.controller import ControllerConfig, Decision, Perception, decide, perceive, reaching
+from gcs.coverage import coverage_cost, team_local_coverage
 from gcs.grid import Grid, mission_grid
 from gcs.holes import count_holes
 from gcs.log import MissionLogWriter
@@ -54,13 +54,14 @@ class Team:
         n = len(self.ids)
         idx = np.flatnonzero(active)
         perceptions: dict[int, Perception] = {}
-        cache = FieldCache(self.grid, self.cfg.model)
-        for a in idx:
-            cache.field(states[a])
-        for a in idx:
-            others = idx[idx != a]
-            perceptions[a] = perceive(int(self.ids[a]), states[a], self.ids[others], states[others],
-                                      self.grid, self.cfg, cache)
+        # Each agent's coverage from the agents that reach it, for the whole team in one compiled pass.
+        heard = {a: idx[idx != a] for a in idx}
+        near = {a: heard[a][reaching(states[a], states[heard[a]], self.cfg.model.r)] for a in idx}
+        local = team_local_coverage(states[idx], [np.searchsorted(idx, near[a]) for a in idx], self.grid,
+                                    self.cfg.model)
+        for a, lc in zip(idx, local, strict=True):
+            perceptions[a] = perceive(int(self.ids[a]), states[a], self.ids[near[a]], states[near[a]],
+                                      self.grid, self.cfg, coverage=lc)
         edges = {int(self.ids[a]): perceptions[a].edges for a in idx}
         grad, u_nom, u = np.zeros((n, 4)), np.zeros((n, 4)), np.zeros((n, 4))
         fallbacks: list[tuple[int, str]] = []

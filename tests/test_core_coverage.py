@@ -141,3 +141,23 @@ def test_conic_neighbours_touching_only_across_a_gap(grid):
     p_i = np.array([-1.1, 0.0, 2.5, 10.0])
     lc = local_coverage(p_i, np.array([[1.1, 0.0, 2.5, 10.0]]), grid, MODEL)
     assert lc.conic_neighbours == ()
+
+
+def test_team_pass_equals_each_agents_own_computation():
+    """The offline team's one-pass evaluation gives every agent exactly what its own controller computes
+    from its neighbours (gradient and conic neighbours), including a neighbour list that is not sorted."""
+    from gcs.coverage import team_local_coverage
+    from gcs.grid import make_grid
+    from gcs.sensing import SensingModel
+
+    model = SensingModel(4.0, 4.0, 3.0, 0.3)
+    grid = make_grid(np.array([[-6.0, -6.0], [6.0, -6.0], [6.0, 6.0], [-6.0, 6.0]]), 0.07, 10.0,
+                     [(3000.0, np.array([0.6, 2.8]), np.array([[20.0, 6.0], [6.0, 20.0]]))])
+    rng = np.random.default_rng(21)
+    states = np.column_stack([rng.uniform(-4, 4, (7, 2)), rng.uniform(2.5, 3.5, 7), rng.uniform(3.5, 5.5, 7)])
+    neighbours = [np.array([k for k in rng.permutation(7) if k != a]) for a in range(7)]
+    team = team_local_coverage(states, neighbours, grid, model)
+    for a in range(7):
+        own = local_coverage(states[a], states[neighbours[a]], grid, model)
+        np.testing.assert_array_equal(team[a].grad, own.grad)
+        assert team[a].conic_neighbours == own.conic_neighbours
