@@ -194,8 +194,8 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
     p_i = np.asarray(p_i, float)
     nbr_ids = np.asarray(nbr_ids, dtype=int).reshape(-1)
     nbr_states = np.asarray(nbr_states, float).reshape(-1, 4)
-    involved = {j for jk in perception.triangles for j in jk}
-    by_id = {int(j): nbr_states[k] for k, j in enumerate(nbr_ids) if j in involved}
+    where = {j: k for k, j in enumerate(nbr_ids.tolist())}
+    by_id = {j: nbr_states[where[j]] for jk in perception.triangles for j in jk if j in where}
     g = perception.grad
     u_nom = np.array([cfg.gain * g[0], cfg.gain * g[1], cfg.gain * g[2], cfg.zoom_gain * g[3]])
     barriers: list[tuple[int, int, float]] = []

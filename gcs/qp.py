@@ -71,6 +71,9 @@ class FilterQP:
         # Every entry of the dense (m, 4) matrix is kept in the pattern, so updates never change it.
         self._pattern = sp.csc_matrix(
             (np.ones(4 * m), np.tile(np.arange(m), 4), np.arange(0, 4 * m + 1, m)), shape=(m, 4))
+        self._full = np.zeros((m, 4))
+        self._lo = np.full(m, -INF)
+        self._hi = np.full(m, INF)
         self._solver = osqp.OSQP()
         self._solver.setup(sp.identity(4, format="csc"), np.zeros(4), self._pattern,
                            np.full(m, -INF), np.full(m, INF), **SETTINGS)
@@ -86,13 +89,14 @@ class FilterQP:
         if not (np.all(np.isfinite(u_nom)) and np.all(np.isfinite(A))):
             return QPResult(np.asarray(safe, float), "fallback: non-finite input", INF)
         Av = A / self.scale  # rows in v = sqrt(W) u
-        norm = np.linalg.norm(Av, axis=1)
+        norm = np.sqrt(np.einsum("ij,ij->i", Av, Av))
         norm[norm == 0] = 1.0
-        full = np.zeros((self.rows, 4))
+        full, lo_n, hi_n = self._full, self._lo, self._hi  # rows past k stay free (0 <= +-inf)
         full[:k] = Av / norm[:, None]
-        lo_n = np.full(self.rows, -INF)
-        hi_n = np.full(self.rows, INF)
-        lo_n[:k], hi_n[:k] = lo / norm, hi / norm
+        full[k:] = 0.0
+        lo_n[:k] = lo / norm
+        hi_n[:k] = hi / norm
+        lo_n[k:], hi_n[k:] = -INF, INF
         if np.any(lo_n > hi_n):
             return QPResult(np.asarray(safe, float), "fallback: contradictory bounds", INF)
         self._solver.update(q=-(self.scale * u_nom), l=lo_n, u=hi_n, Ax=full.T.ravel())
