@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gcs.controller import ControllerConfig, Perception, decide, perceive
+from gcs.coverage import FieldCache
 from gcs.grid import Grid, mission_grid
 from gcs.mission import Mission
 from protocol.exchange import AgentCommand, AgentEdges, decode_agent_edges, encode_exchange
@@ -117,8 +118,10 @@ class AgentController:
             s = self.states.get(self.id)
         return s if s is not None and s.t >= t - 1e-9 else None
 
-    def perceive_step(self, t: float) -> bool:
-        """Phase 1 of step t: gather states, perceive, publish the edges. False if the own state is missing."""
+    def perceive_step(self, t: float, cache: FieldCache | None = None) -> bool:
+        """Phase 1 of step t: gather states, perceive, publish the edges. False if the own state is missing.
+        cache: fields memoised by exact state, shared by the controllers of one process for one step (the
+        result does not depend on it)."""
         deadline = time.monotonic() + self.wait
         eps = 1e-9
 
@@ -149,7 +152,7 @@ class AgentController:
         p = np.array([*own.position, own.focal_length])
         nbr_ids = np.array(ids, dtype=int)
         nbr_states = np.array(rows, dtype=float).reshape(-1, 4)
-        perception = perceive(self.id, p, nbr_ids, nbr_states, self.grid, self.cfg)
+        perception = perceive(self.id, p, nbr_ids, nbr_states, self.grid, self.cfg, cache)
         self._pending = _Pending(t, p, perception, nbr_ids, nbr_states)
         self.bus.put(self._edges_key, encode_exchange(AgentEdges(self.id, t, tuple(perception.edges))))
         return True

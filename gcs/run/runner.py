@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from gcs.controller import ControllerConfig
-from gcs.coverage import coverage_cost
+from gcs.coverage import FieldCache, coverage_cost
 from gcs.grid import mission_grid
 from gcs.holes import count_holes
 from gcs.log import MissionLogWriter
@@ -438,9 +438,9 @@ class MissionRunner:
         wall0 = time.monotonic()
         for k in range(steps):
             t = k * m.dt
-            loop_start = time.monotonic()
             if k:
                 self.clock.wait_until(self.t_mission0 + t)
+            loop_start = time.monotonic()
             self._poll()
             if self.stop_reason is not None:
                 self.event("interrupted", f"{self.stop_reason} at t = {t:.2f} s")
@@ -473,9 +473,10 @@ class MissionRunner:
                         v.agent_id, v.tel.camera_t - self.t_mission0, v.tel.camera_focal, self.focal[v.agent_id],
                         m.focal_min, m.focal_max, m.zoom_rate,
                         math.degrees(2 * math.atan(v.tel.sensor_size[0] / (2 * v.tel.camera_focal))))))
+            cache = FieldCache(grid, self.cfg.model)
             for c in self.controllers:
                 if vs[int(np.flatnonzero(ids == c.id)[0])].active:
-                    c.perceive_step(t)
+                    c.perceive_step(t, cache)
             for c in self.controllers:
                 c.decide_step(t)
             want = {v.agent_id for v in vs if v.active}
