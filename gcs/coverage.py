@@ -32,7 +32,7 @@ def coverage_cost(states: np.ndarray, grid: Grid, model: SensingModel) -> Cost:
         sy, sx = grid.window(p[0], p[1], float(fov_radius(p[2], p[3], model.r)))
         if sy.start == sy.stop or sx.start == sx.stop:
             continue
-        f = sensing(p, grid.x[sx], grid.y[sy], model)
+        f = kernels.field(*(float(v) for v in p), model.r, model.kappa, model.R, model.sigma, grid.x[sx], grid.y[sy])
         np.maximum(best[sy, sx], f, out=best[sy, sx])
         total[sy, sx] += f
     h_c = float(np.vdot(grid.weight, best))

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gcs.controller import ControllerConfig, Perception, decide, perceive
-from gcs.coverage import FieldCache
+from gcs.coverage import FieldCache, LocalCoverage
 from gcs.grid import Grid, mission_grid
 from gcs.mission import Mission
 from protocol.exchange import AgentCommand, AgentEdges, decode_agent_edges, encode_exchange
@@ -50,30 +50,21 @@ class _Pending:
     nbr_states: np.ndarray
 
 
-class AgentController:
-    """Agent `agent_id`'s controller on `bus`. `step(t)` = `perceive_step(t)` then `decide_step(t)`."""
+class Inbox:
+    """The newest agent states and edges heard on the bus, decoded once per sample.
 
-    def __init__(self, agent_id: int, mission: Mission, cfg: ControllerConfig, grid: Grid, bus: Bus, *,
-                 stale_age: float, wait: float, events: EventSink):
-        self.id = int(agent_id)
-        self.mission, self.cfg, self.grid, self.bus = mission, cfg, grid, bus
-        self.stale_age, self.wait = float(stale_age), float(wait)
-        self.events = events
-        self.qp = cfg.make_qp()
+    The controllers of one process share one inbox: with n controllers each subscribing for itself,
+    every sample would be decoded n times (n^2 decodes per step), which is what limited large teams.
+    """
+
+    def __init__(self, bus: Bus, mission_name: str):
         self.states: dict[int, AgentState] = {}
         self.edges: dict[int, AgentEdges] = {}
         self.cond = threading.Condition()
-        self._pending: _Pending | None = None
-        self._dropped: set[tuple[str, int]] = set()
-        self.last_command: AgentCommand | None = None
-        name = mission.name
-        self._edges_key = agent_edges_key(name, self.id)
-        self._command_key = agent_command_key(name, self.id)
-        bus.subscribe(agent_state_key(name), decode_agent_state, self._on_state)
-        bus.subscribe(agent_edges_key(name), decode_agent_edges, self._on_edges)
-        self.token = bus.token(alive_key(name, self.id))
+        bus.subscribe(agent_state_key(mission_name), decode_agent_state, self._on_state)
+        bus.subscribe(agent_edges_key(mission_name), decode_agent_edges, self._on_edges)
 
-    # --- inbox (zenoh threads) --------------------------------------------------------------------------
+    # zenoh threads
     def _on_state(self, s: AgentState) -> None:
         if not isinstance(s.id, int):
             return
@@ -89,6 +80,28 @@ class AgentController:
             if old is None or e.t >= old.t:
                 self.edges[e.id] = e
                 self.cond.notify_all()
+
+
+class AgentController:
+    """Agent `agent_id`'s controller on `bus`. `step(t)` = `perceive_step(t)` then `decide_step(t)`.
+    inbox: shared with the other controllers of this process (default: its own)."""
+
+    def __init__(self, agent_id: int, mission: Mission, cfg: ControllerConfig, grid: Grid, bus: Bus, *,
+                 stale_age: float, wait: float, events: EventSink, inbox: Inbox | None = None):
+        self.id = int(agent_id)
+        self.mission, self.cfg, self.grid, self.bus = mission, cfg, grid, bus
+        self.stale_age, self.wait = float(stale_age), float(wait)
+        self.events = events
+        self.qp = cfg.make_qp()
+        self.inbox = inbox if inbox is not None else Inbox(bus, mission.name)
+        self.states, self.edges, self.cond = self.inbox.states, self.inbox.edges, self.inbox.cond
+        self._pending: _Pending | None = None
+        self._dropped: set[tuple[str, int]] = set()
+        self.last_command: AgentCommand | None = None
+        name = mission.name
+        self._edges_key = agent_edges_key(name, self.id)
+        self._command_key = agent_command_key(name, self.id)
+        self.token = bus.token(alive_key(name, self.id))
 
     def _wait_for(self, ready: Callable[[], bool], deadline: float) -> bool:
         with self.cond:
@@ -118,10 +131,9 @@ class AgentController:
             s = self.states.get(self.id)
         return s if s is not None and s.t >= t - 1e-9 else None
 
-    def perceive_step(self, t: float, cache: FieldCache | None = None) -> bool:
-        """Phase 1 of step t: gather states, perceive, publish the edges. False if the own state is missing.
-        cache: fields memoised by exact state, shared by the controllers of one process for one step (the
-        result does not depend on it)."""
+    def gather(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """This agent's inputs for step t: its own state p (4,) and the fresh, active neighbours' ids (m,)
+        and states (m, 4), after waiting (at most `wait`) for the step's states. None without its own."""
         deadline = time.monotonic() + self.wait
         eps = 1e-9
 
@@ -137,8 +149,7 @@ class AgentController:
             states = dict(self.states)
         own = states.get(self.id)
         if own is None or own.t < t - eps or not own.active:
-            self._pending = None
-            return False
+            return None
         ids, rows = [], []
         for j, s in sorted(states.items()):
             if j == self.id:
@@ -149,10 +160,23 @@ class AgentController:
             if self._fresh("state", j, s.t, t):
                 ids.append(j)
                 rows.append([*s.position, s.focal_length])
-        p = np.array([*own.position, own.focal_length])
-        nbr_ids = np.array(ids, dtype=int)
-        nbr_states = np.array(rows, dtype=float).reshape(-1, 4)
-        perception = perceive(self.id, p, nbr_ids, nbr_states, self.grid, self.cfg, cache)
+        return (np.array([*own.position, own.focal_length]), np.array(ids, dtype=int),
+                np.array(rows, dtype=float).reshape(-1, 4))
+
+    def perceive_step(self, t: float, cache: FieldCache | None = None,
+                      gathered: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                      coverage: LocalCoverage | None = None) -> bool:
+        """Phase 1 of step t: gather states, perceive, publish the edges. False if the own state is missing.
+        cache: fields memoised by exact state, shared by the controllers of one process for one step;
+        gathered, coverage: this agent's `gather(t)` and its `local_coverage` over the neighbours that
+        reach it, when the process computed them for all its controllers at once. Results do not depend
+        on any of them."""
+        got = gathered if gathered is not None else self.gather(t)
+        if got is None:
+            self._pending = None
+            return False
+        p, nbr_ids, nbr_states = got
+        perception = perceive(self.id, p, nbr_ids, nbr_states, self.grid, self.cfg, cache, coverage)
         self._pending = _Pending(t, p, perception, nbr_ids, nbr_states)
         self.bus.put(self._edges_key, encode_exchange(AgentEdges(self.id, t, tuple(perception.edges))))
         return True

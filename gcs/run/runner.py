@@ -25,15 +25,15 @@ from typing import Any
 
 import numpy as np
 
-from gcs.controller import ControllerConfig
-from gcs.coverage import FieldCache, coverage_cost
+from gcs.controller import ControllerConfig, reaching
+from gcs.coverage import FieldCache, coverage_cost, team_local_coverage
 from gcs.grid import mission_grid
 from gcs.holes import count_holes
 from gcs.log import MissionLogWriter
 from gcs.mission import Mission, MissionError
 from protocol.camera import LensRange
 from protocol.exchange import AgentCommand, decode_agent_command
-from protocol.mavlink import MavCmd, MavResult, client_port
+from protocol.mavlink import MavCmd, MavResult, client_port, interval_us
 from protocol.payloads import AgentState, ZoomState, encode
 from protocol.px4 import Px4Mode
 from protocol.zenoh_keys import agent_command_key, agent_state_key, alive_key, camera_zoom_key, id_from_key
@@ -213,11 +213,12 @@ class MissionRunner:
         if not o.external_agents:
             grid = mission_grid(m)
             wait = s.exchange_wait(m.dt, self.clock.lockstep)
-            from .agent import warm_up
+            from .agent import Inbox, warm_up
 
             warm_up(m, self.cfg, grid)
+            inbox = Inbox(self.bus, m.name)  # one decode per sample for all in-process controllers
             self.controllers = [AgentController(a.id, m, self.cfg, grid, self.bus, stale_age=s.stale_age, wait=wait,
-                                                events=self.event) for a in m.agents]
+                                                events=self.event, inbox=inbox) for a in m.agents]
 
     def _teardown(self) -> None:
         for c in self.controllers:
@@ -315,12 +316,30 @@ class MissionRunner:
         if not self._wait_until(lambda: all(v.tel.camera_info for v in vs), s.command_timeout * s.command_retries):
             missing = [v.agent_id for v in vs if not v.tel.camera_info]
             raise LinkError(f"agents {missing}: no CAMERA_INFORMATION from camera component {s.camera_compid}")
+        self._set_stream_rates(vs)
         for v in vs:
             w, h = v.tel.sensor_size
             r_cam = math.hypot(w, h) / 2
             if abs(r_cam - self.m.r) > 0.05 * self.m.r:
                 self.event("camera_mismatch", f"agent {v.agent_id}: camera half diagonal {r_cam:.2f} mm, mission "
                            f"sensing.r = {self.m.r} mm", agent=v.agent_id)
+
+    # Streams the supervisor reads at what it needs them: positions at least twice per control period,
+    # the rest slowly (PX4's defaults on an offboard link are far higher; every message costs a parse).
+    def _stream_rates(self) -> dict[int, float]:
+        return {32: max(30.0, 2.0 / self.m.dt),  # LOCAL_POSITION_NED
+                33: 2.0,  # GLOBAL_POSITION_INT (the world origin is fixed at connect)
+                30: 2.0,  # ATTITUDE (not used by the controller)
+                24: 1.0}  # GPS_RAW_INT
+
+    def _set_stream_rates(self, vs: list[Vehicle]) -> None:
+        s = self.settings
+        for msg_id, hz in self._stream_rates().items():
+            res = command_all(self.links, self.clock, vs, MavCmd.SET_MESSAGE_INTERVAL, (msg_id, interval_us(hz)),
+                              timeout=s.command_timeout, retries=s.command_retries)
+            refused = [k for k, r in res.items() if r != MavResult.ACCEPTED]
+            if refused:  # not fatal: the vehicle keeps its own rate
+                self.event("stream_rate", f"message {msg_id} at {hz:g} Hz not accepted by systems {refused}")
 
     def _takeoff(self) -> None:
         s, vs, m = self.settings, self.links.vehicles, self.m
@@ -473,10 +492,8 @@ class MissionRunner:
                         v.agent_id, v.tel.camera_t - self.t_mission0, v.tel.camera_focal, self.focal[v.agent_id],
                         m.focal_min, m.focal_max, m.zoom_rate,
                         math.degrees(2 * math.atan(v.tel.sensor_size[0] / (2 * v.tel.camera_focal))))))
-            cache = FieldCache(grid, self.cfg.model)
-            for c in self.controllers:
-                if vs[int(np.flatnonzero(ids == c.id)[0])].active:
-                    c.perceive_step(t, cache)
+            self._perceive_all(t, [c for c in self.controllers if vs[int(np.flatnonzero(ids == c.id)[0])].active],
+                               grid)
             for c in self.controllers:
                 c.decide_step(t)
             want = {v.agent_id for v in vs if v.active}
@@ -527,6 +544,33 @@ class MissionRunner:
                 self.opts.progress(k + 1, steps)
         self.summary.wall = time.monotonic() - wall0
         self.event("mission_end", f"{self.summary.steps} steps flown")
+
+    def _perceive_all(self, t: float, controllers: list[AgentController], grid) -> None:
+        """Phase 1 of step t for the in-process controllers: each gathers what it received, then the
+        coverage of all of them is computed in one compiled pass (the same numbers each would compute
+        alone, see `team_local_coverage`), then each perceives and publishes its edges."""
+        gathered = [(c, g) for c in controllers if (g := c.gather(t)) is not None]
+        if not gathered:
+            return
+        rows: dict[int, np.ndarray] = {c.id: g[0] for c, g in gathered}
+        for _, (_, nbr_ids, nbr_states) in gathered:
+            for j, row in zip(nbr_ids.tolist(), nbr_states, strict=True):
+                rows.setdefault(j, row)
+        same = all(np.array_equal(rows[j], row) for _, (_, nbr_ids, nbr_states) in gathered
+                   for j, row in zip(nbr_ids.tolist(), nbr_states, strict=True))
+        if not same:  # the controllers heard different states: each computes its own
+            cache = FieldCache(grid, self.cfg.model)
+            for c, g in gathered:
+                c.perceive_step(t, cache, gathered=g)
+            return
+        order = {j: k for k, j in enumerate(rows)}
+        lists = [np.zeros(0, dtype=np.int64) for _ in rows]
+        for c, (p, nbr_ids, nbr_states) in gathered:
+            near = reaching(p, nbr_states, self.cfg.model.r)
+            lists[order[c.id]] = np.array([order[j] for j in nbr_ids[near].tolist()], dtype=np.int64)
+        local = team_local_coverage(np.array(list(rows.values())), lists, grid, self.cfg.model)
+        for c, g in gathered:
+            c.perceive_step(t, gathered=g, coverage=local[order[c.id]])
 
     def _land(self) -> None:
         """Hold, then land, every vehicle still reachable; wait until they report landed."""
