@@ -156,6 +156,10 @@ def perceive(own_id: int, p_i: np.ndarray, nbr_ids: np.ndarray, nbr_states: np.n
     return Perception(lc.grad, edges, tris)  # type: ignore[arg-type]
 
 
+def _clip(x: float, bound: float) -> float:
+    return min(max(x, -bound), bound)
+
+
 def _limit_rows(p_i: np.ndarray, nbr_states: np.ndarray, cfg: ControllerConfig
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rows A (k, 4) and bounds lo, hi (k,) of the speed, climb, zoom, altitude, focal-length, geofence
@@ -163,10 +167,11 @@ def _limit_rows(p_i: np.ndarray, nbr_states: np.ndarray, cfg: ControllerConfig
     gamma = min(cfg.limits_gain, 1.0 / cfg.dt)
     A = [cfg.static_rows]
     a = cfg.speed * math.cos(math.pi / 8)  # octagon inscribed in the speed circle
-    low_z = float(np.clip(-gamma * (p_i[2] - cfg.z_min), -cfg.climb, cfg.climb))
-    high_z = float(np.clip(gamma * (cfg.z_max - p_i[2]), -cfg.climb, cfg.climb))
-    low_l = float(np.clip(-gamma * (p_i[3] - cfg.focal_min), -cfg.zoom_rate, cfg.zoom_rate))
-    high_l = float(np.clip(gamma * (cfg.focal_max - p_i[3]), -cfg.zoom_rate, cfg.zoom_rate))
+    z, lam = float(p_i[2]), float(p_i[3])
+    low_z = _clip(-gamma * (z - cfg.z_min), cfg.climb)
+    high_z = _clip(gamma * (cfg.z_max - z), cfg.climb)
+    low_l = _clip(-gamma * (lam - cfg.focal_min), cfg.zoom_rate)
+    high_l = _clip(gamma * (cfg.focal_max - lam), cfg.zoom_rate)
     lo = [np.array([-a, -a, -a, -a, min(low_z, high_z), min(low_l, high_l)])]
     hi = [np.array([a, a, a, a, high_z, high_l])]
     if cfg.fence is not None:
@@ -222,9 +227,7 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
     A = np.vstack([lim_A, *rows]) if rows else lim_A
     lo_a, hi_a = np.concatenate([lim_lo, lo]), np.concatenate([lim_hi, hi])
     # Hold: no horizontal motion, altitude and zoom as close to still as their limit rows allow.
-    safe = np.zeros(4)
-    safe[2] = float(np.clip(0.0, lo_a[4], hi_a[4]))
-    safe[3] = float(np.clip(0.0, lo_a[5], hi_a[5]))
+    safe = np.array([0.0, 0.0, min(max(0.0, lo_a[4]), hi_a[4]), min(max(0.0, lo_a[5]), hi_a[5])])
     result = qp.solve(u_nom, A, lo_a, hi_a, safe)
     h_min = min((h for _, _, h in barriers), default=None)
     return Decision(u_nom, result.u, tuple(barriers), result.status, h_min)

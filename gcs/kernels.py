@@ -16,29 +16,32 @@ from numba import njit
 @njit(cache=True)
 def field(x: float, y: float, z: float, lam: float, r: float, kappa: float, R: float, sigma: float,
           qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
-    """f(p, q) on the block qy (ny,) x qx (nx,), shape (ny, nx); eq. (2), 0 outside the FOV."""
+    """f(p, q) on the block qy (ny,) x qx (nx,), shape (ny, nx); eq. (2), 0 outside the FOV.
+
+    Every field the controllers compare comes from here (an agent's own and its neighbours'), so two
+    agents with equal fields tie exactly (both count the cell as theirs) instead of by rounding."""
     ny, nx = qy.size, qx.size
     out = np.zeros((ny, nx))
     s = math.sqrt(lam * lam + r * r)
     B = lam / s
     Bk = B**kappa
-    one_b = 1.0 - B
+    inv_one_b = 1.0 / (1.0 - B)
     delta2 = (r * z / lam) ** 2
-    two_s2 = 2.0 * sigma * sigma
+    inv_two_s2 = 1.0 / (2.0 * sigma * sigma)
+    z2 = z * z
     for j in range(ny):
         dy = qy[j] - y
+        dy2 = dy * dy
+        if dy2 > delta2:
+            continue
         for i in range(nx):
             dx = qx[i] - x
-            rho2 = dx * dx + dy * dy
+            rho2 = dx * dx + dy2
             if rho2 > delta2:
                 continue
-            # The same operations in the same order as in `gradient`, so that two agents with equal
-            # fields tie exactly (both count the cell as theirs) instead of by rounding.
-            d = math.sqrt(rho2 + z * z)
-            inv_d = 1.0 / d
-            f_pers = (z * inv_d - B) / one_b
-            f_res = Bk * math.exp(-((d - R) ** 2) / two_s2)
-            out[j, i] = f_pers * f_res
+            d = math.sqrt(rho2 + z2)
+            e = d - R
+            out[j, i] = (z / d - B) * inv_one_b * (Bk * math.exp(-(e * e) * inv_two_s2))
     return out
 
 
@@ -63,7 +66,7 @@ def gradient(x: float, y: float, z: float, lam: float, r: float, kappa: float, R
     dpers_lam = dB * inv_one_b * inv_one_b
     dres_lam = kappa * Bk1 * dB
     inv_s2 = 1.0 / (sigma * sigma)
-    half_inv_s2 = 0.5 * inv_s2
+    inv_Bk = 1.0 / Bk
     gx = 0.0
     gy = 0.0
     gz = 0.0
@@ -86,8 +89,9 @@ def gradient(x: float, y: float, z: float, lam: float, r: float, kappa: float, R
             inv_d = 1.0 / d
             zd = z * inv_d
             f_pers = (zd - B) * inv_one_b
-            g = math.exp(-((d - R) ** 2) * half_inv_s2)
-            f_res = Bk * g
+            # f = f_pers B^kappa g with f > 0 here, so f_pers > 0: recover g without a second exp.
+            f_res = f / f_pers
+            g = f_res * inv_Bk
             inv_d3 = inv_d * inv_d * inv_d
             C = f_res * (d - R) * inv_d * inv_s2
             k_xy = z * inv_d3 * inv_one_b * f_res + f_pers * C

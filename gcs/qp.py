@@ -86,7 +86,7 @@ class FilterQP:
         k = A.shape[0]
         if k > self.rows:
             raise ValueError(f"{k} constraint rows, the filter was built for {self.rows}")
-        if not (np.all(np.isfinite(u_nom)) and np.all(np.isfinite(A))):
+        if not (math.isfinite(float(np.sum(u_nom))) and math.isfinite(float(np.sum(A)))):
             return QPResult(np.asarray(safe, float), "fallback: non-finite input", INF)
         Av = A / self.scale  # rows in v = sqrt(W) u
         norm = np.sqrt(np.einsum("ij,ij->i", Av, Av))
