@@ -30,8 +30,11 @@ lint: $(STAMP)
 test: lint
 	$(BIN)/python -m pytest
 
+# The benchmarks of the core, the simulator and the supervisor (each prints a table; --json FILE too).
 bench: $(STAMP)
 	$(BIN)/python tools/bench_core.py
+	$(BIN)/python tools/bench_sim.py
+	$(BIN)/python tools/bench_run.py
 
 clean:
 	rm -rf $(VENV) $(RUNS) .pytest_cache .ruff_cache

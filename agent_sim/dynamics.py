@@ -9,9 +9,12 @@ World frame ENU throughout; yaw here is NED yaw (from north, clockwise) as PX4 r
 
 from __future__ import annotations
 
-import numpy as np
+import math
 
-__all__ = ["GRAVITY", "Limits", "limit_velocity", "step", "tilt_from_accel"]
+import numpy as np
+from numba import njit
+
+__all__ = ["GRAVITY", "Limits", "step", "tilt_from_accel", "warm_up"]
 
 GRAVITY = 9.80665
 
@@ -26,44 +29,71 @@ class Limits:
         self.a_hor, self.a_up, self.a_dn, self.tau = a_hor, a_up, a_dn, tau
 
 
-def _clip_norm_xy(v: np.ndarray, limit: np.ndarray) -> np.ndarray:
-    n = np.hypot(v[:, 0], v[:, 1])
-    scale = np.where(n > limit, limit / np.maximum(n, 1e-12), 1.0)
-    out = v.copy()
-    out[:, 0] *= scale
-    out[:, 1] *= scale
-    return out
-
-
-def limit_velocity(v_cmd: np.ndarray, lim: Limits) -> np.ndarray:
-    """Clip commanded velocities `shape=(N, 3)` [m/s] to the horizontal, climb and descent limits."""
-    v = _clip_norm_xy(v_cmd, lim.v_xy)
-    v[:, 2] = np.clip(v[:, 2], -lim.v_dn, lim.v_up)
-    return v
-
-
 def step(pos: np.ndarray, vel: np.ndarray, v_cmd: np.ndarray, armed: np.ndarray, frozen: np.ndarray,
          lim: Limits, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Advance every vehicle by dt [s]. pos, vel, v_cmd: shape=(N, 3) world ENU [m], [m/s]; armed,
     frozen: shape=(N,) bool. Returns (pos, vel, acc) new arrays; acc [m/s^2] is what was applied."""
-    v_target = limit_velocity(v_cmd, lim)
-    acc = (v_target - vel) / lim.tau[:, None]
-    acc = _clip_norm_xy(acc, lim.a_hor)
-    acc[:, 2] = np.clip(acc[:, 2], -lim.a_dn, lim.a_up)
-    # Never overshoot the target within one step (the first-order response is exact only for dt << tau).
-    acc = np.where(np.abs(acc * dt) > np.abs(v_target - vel), (v_target - vel) / dt, acc)
-    unpowered = ~armed
-    acc[unpowered] = (0.0, 0.0, -GRAVITY)
-    acc[frozen] = 0.0
-    new_vel = vel + acc * dt
-    new_vel[frozen] = 0.0
-    new_pos = pos + new_vel * dt
-    # Ground contact: nothing goes below z = 0; a vehicle on the ground that is not climbing stands still.
-    grounded = new_pos[:, 2] <= 0.0
-    new_pos[grounded, 2] = 0.0
-    resting = grounded & (new_vel[:, 2] <= 0.0)
-    new_vel[resting] = 0.0
-    acc[resting] = 0.0
+    f = np.ascontiguousarray
+    return _step(f(pos, dtype=float), f(vel, dtype=float), f(v_cmd, dtype=float), f(armed, dtype=np.bool_),
+                 f(frozen, dtype=np.bool_), f(lim.v_xy, dtype=float), f(lim.v_up, dtype=float),
+                 f(lim.v_dn, dtype=float), f(lim.a_hor, dtype=float), f(lim.a_up, dtype=float),
+                 f(lim.a_dn, dtype=float), f(lim.tau, dtype=float), float(dt))
+
+
+def warm_up() -> None:
+    """Compile the step (or load it from numba's cache) now, so that the first tick is not late."""
+    one = np.ones(1)
+    step(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.ones(1, dtype=bool), np.zeros(1, dtype=bool),
+         Limits(one, one, one, one, one, one, one), 0.01)
+
+
+# One compiled loop over the vehicles: with a handful of vehicles a tick's cost was the number of numpy
+# calls, not their size, and this step is most of a tick.
+@njit(cache=True)
+def _step(pos, vel, v_cmd, armed, frozen, v_xy, v_up, v_dn, a_hor, a_up, a_dn, tau, dt):
+    n = pos.shape[0]
+    new_pos = np.empty((n, 3))
+    new_vel = np.empty((n, 3))
+    acc = np.empty((n, 3))
+    for i in range(n):
+        # The commanded velocity within the horizontal, climb and descent limits.
+        tx, ty = v_cmd[i, 0], v_cmd[i, 1]
+        h = math.hypot(tx, ty)
+        if h > v_xy[i]:
+            k = v_xy[i] / max(h, 1e-12)
+            tx, ty = tx * k, ty * k
+        tz = min(max(v_cmd[i, 2], -v_dn[i]), v_up[i])
+        # First-order response, acceleration limited.
+        ax, ay, az = (tx - vel[i, 0]) / tau[i], (ty - vel[i, 1]) / tau[i], (tz - vel[i, 2]) / tau[i]
+        h = math.hypot(ax, ay)
+        if h > a_hor[i]:
+            k = a_hor[i] / max(h, 1e-12)
+            ax, ay = ax * k, ay * k
+        az = min(max(az, -a_dn[i]), a_up[i])
+        # Never overshoot the target within one step (the first-order response is exact only for dt << tau).
+        if abs(ax * dt) > abs(tx - vel[i, 0]):
+            ax = (tx - vel[i, 0]) / dt
+        if abs(ay * dt) > abs(ty - vel[i, 1]):
+            ay = (ty - vel[i, 1]) / dt
+        if abs(az * dt) > abs(tz - vel[i, 2]):
+            az = (tz - vel[i, 2]) / dt
+        if not armed[i]:
+            ax, ay, az = 0.0, 0.0, -GRAVITY
+        if frozen[i]:
+            ax, ay, az = 0.0, 0.0, 0.0
+            vx, vy, vz = 0.0, 0.0, 0.0
+        else:
+            vx, vy, vz = vel[i, 0] + ax * dt, vel[i, 1] + ay * dt, vel[i, 2] + az * dt
+        px, py, pz = pos[i, 0] + vx * dt, pos[i, 1] + vy * dt, pos[i, 2] + vz * dt
+        # Ground contact: nothing goes below z = 0; a vehicle on the ground that is not climbing stands still.
+        if pz <= 0.0:
+            pz = 0.0
+            if vz <= 0.0:
+                vx, vy, vz = 0.0, 0.0, 0.0
+                ax, ay, az = 0.0, 0.0, 0.0
+        new_pos[i, 0], new_pos[i, 1], new_pos[i, 2] = px, py, pz
+        new_vel[i, 0], new_vel[i, 1], new_vel[i, 2] = vx, vy, vz
+        acc[i, 0], acc[i, 1], acc[i, 2] = ax, ay, az
     return new_pos, new_vel, acc
 
 

@@ -6,8 +6,8 @@
    vehicle, the simulator's tick lateness (median, p99: its step jitter) and tick cost, and the gaps
    between one vehicle's LOCAL_POSITION_NED as the client sees them. 'holds' = ratio within 1 %,
    median rate >= 49 Hz, no resynchronisation.
-2. Lockstep: 4 vehicles, 50 Hz LOCAL_POSITION_NED, stepped by 0.02 s with a setpoint to each vehicle
-   per step; reported: simulated seconds per wall second (target >= 50).
+2. Lockstep: 4 vehicles, 50 Hz LOCAL_POSITION_NED, stepped by 0.02, 0.05 or 0.1 s with a setpoint to
+   each vehicle per step, physics at 100 or 50 Hz; reported: simulated seconds per wall second (target >= 50).
 
     python tools/bench_sim.py [--sizes 25,50,100,150] [--seconds 8] [--json FILE]
 """
@@ -215,8 +215,9 @@ def main() -> int:
     ap.add_argument("--json", help="write the results to this file")
     a = ap.parse_args()
     rt = [real_time(int(n), a.seconds) for n in a.sizes.split(",")]
-    ls = [lockstep(4, 20.0, 0.02), lockstep(4, 20.0, 0.1), lockstep(4, 20.0, 0.02, 50.0),
-          lockstep(4, 40.0, 0.1, 50.0)]
+    # Step sizes: 0.02 s (50 Hz control), 0.05 s (the paper mission's 20 Hz, what `gcs run --sim` steps),
+    # 0.1 s; physics ticks at the default 100 Hz and at 50 Hz.
+    ls = [lockstep(4, 20.0, dt, hz) for hz in (100.0, 50.0) for dt in (0.02, 0.05, 0.1)]
     print("Real time, 50 Hz LOCAL_POSITION_NED per vehicle, 20 Hz setpoints to all, simulator on one core")
     print(f"{'vehicles':>8} {'sim/wall':>8} {'LPOS Hz med':>11} {'min':>6} {'late med ms':>11} "
           f"{'late p99 ms':>11} {'tick med ms':>11} {'tick p99 ms':>11} {'gap p99 ms':>10} {'holds':>6}")
