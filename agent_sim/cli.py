@@ -1,4 +1,4 @@
-"""`agent-sim`: command line of the simulator. See docs/agent-sim.md for every option."""
+"""`agent-sim`: command line of the simulator. Every option is in the README (The simulator: agent-sim)."""
 
 from __future__ import annotations
 

@@ -217,7 +217,9 @@ def main() -> int:
     rt = [real_time(int(n), a.seconds) for n in a.sizes.split(",")]
     # Step sizes: 0.02 s (50 Hz control), 0.05 s (the paper mission's 20 Hz, what `gcs run --sim` steps),
     # 0.1 s; physics ticks at the default 100 Hz and at 50 Hz.
-    ls = [lockstep(4, 20.0, dt, hz) for hz in (100.0, 50.0) for dt in (0.02, 0.05, 0.1)]
+    # Each: the median of three runs of 30 s of sim time (one run is under a second of wall time).
+    ls = [sorted((lockstep(4, 30.0, dt, hz) for _ in range(3)), key=lambda r: r["speed_up"])[1]
+          for hz in (100.0, 50.0) for dt in (0.02, 0.05, 0.1)]
     print("Real time, 50 Hz LOCAL_POSITION_NED per vehicle, 20 Hz setpoints to all, simulator on one core")
     print(f"{'vehicles':>8} {'sim/wall':>8} {'LPOS Hz med':>11} {'min':>6} {'late med ms':>11} "
           f"{'late p99 ms':>11} {'tick med ms':>11} {'tick p99 ms':>11} {'gap p99 ms':>10} {'holds':>6}")
