@@ -30,39 +30,14 @@ sys.path.insert(0, str(ROOT))
 
 from pymavlink.dialects.v20 import common as m  # noqa: E402
 
+from protocol.ports import free_port, free_udp_block  # noqa: E402
 from protocol.simctl import SimControlClient  # noqa: E402
 
 LPOS = m.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 
 
-def _free_block(n: int) -> int:
-    import random
-
-    for _ in range(500):
-        base = random.randint(20000, 32000 - n)  # below Linux's ephemeral range: the sim binds those
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port block")
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _start(n: int, lockstep: bool, tick_hz: float = 100.0) -> tuple[subprocess.Popen, int, dict]:
-    base, ctl = _free_block(n), _free_port()
+    base, ctl = free_udp_block(n), free_port()
     args = [sys.executable, "-m", "agent_sim", "-n", str(n), "--base-port", str(base), "--gcs-port", "0",
             "--control-port", str(ctl), "--log-level", "WARNING", "--tick-hz", str(tick_hz)]
     args += ["--lockstep"] if lockstep else []

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import signal
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -35,6 +36,7 @@ from protocol.camera import LensRange
 from protocol.exchange import AgentCommand, decode_agent_command
 from protocol.mavlink import MavCmd, MavResult, client_port, interval_us
 from protocol.payloads import AgentState, ZoomState, encode
+from protocol.ports import free_port
 from protocol.px4 import Px4Mode
 from protocol.zenoh_keys import agent_command_key, agent_state_key, alive_key, camera_zoom_key, id_from_key
 
@@ -43,7 +45,7 @@ from .bus import Bus, open_config
 from .clock import LockstepClock, RealClock
 from .link import LANDED_ON_GROUND, LinkError, Links, Vehicle, command_all
 from .settings import RunSettings, run_settings
-from .simchild import SimChild, free_port
+from .simchild import SimChild
 from .tlog import TlogWriter
 
 EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 130
@@ -201,7 +203,7 @@ class MissionRunner:
         self.links = Links(specs, tlog=self.tlog, autopilot=s.autopilot_compid, camera=s.camera_compid,
                            lens=self.lens, origin=s.origin, events=self.event)
         port = o.zenoh_port if o.zenoh_port is not None else s.zenoh_port
-        port = port or free_port(__import__("socket").SOCK_STREAM)
+        port = port or free_port(socket.SOCK_STREAM)
         endpoint = f"tcp/{s.zenoh_host}:{port}"
         self.summary.zenoh_endpoint = endpoint
         self.bus = Bus(open_config("router", listen=[endpoint]), self.event)

@@ -11,42 +11,15 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import select
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 from gcs.mission import Mission
-
-
-def free_udp_block(n: int, tries: int = 200) -> int:
-    """A base port b with b..b+n-1 free on 127.0.0.1 (below the ephemeral range, where agent-sim's own
-    sockets are bound)."""
-    for _ in range(tries):
-        base = random.randint(20000, 32000 - n)
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError(f"no block of {n} free UDP ports found on 127.0.0.1")
-
-
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from protocol.ports import free_port, free_udp_block
 
 
 def _toml_value(v) -> str:
