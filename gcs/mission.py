@@ -261,23 +261,28 @@ def _check_gaussians(key: str, v: Any) -> tuple[Gaussian, ...]:
     return tuple(out)
 
 
-def _section(raw: dict[str, Any], name: str) -> dict[str, Any]:
-    spec = _SECTIONS[name]
-    given = raw.get(name, {})
+def _table(given: Any, spec: dict[str, tuple[str, Any]], where: str) -> dict[str, Any]:
+    """Check one table against its spec (key -> (kind, default)); defaults fill what is not given."""
     if not isinstance(given, dict):
-        raise _fail(name, given, "expected a table")
+        raise _fail(where, given, "expected a table")
     for k in given:
         if k not in spec:
-            raise _fail(f"{name}.{k}", given[k], f"unknown key (known: {', '.join(spec)})")
+            raise _fail(f"{where}.{k}", given[k], f"unknown key (known: {', '.join(spec)})")
     out = {}
     for k, (kind, default) in spec.items():
         if k in given:
-            out[k] = _check(kind, f"{name}.{k}", given[k])
+            out[k] = _check(kind, f"{where}.{k}", given[k])
         elif default is REQUIRED:
-            raise MissionError(f"{name}.{k}: missing (required)")
+            raise MissionError(f"{where}.{k}: missing (required)")
+        elif default is None or kind == "gaussians":
+            out[k] = () if kind == "gaussians" else None
         else:
-            out[k] = _check(kind, f"{name}.{k}", default) if kind != "gaussians" else ()
+            out[k] = _check(kind, f"{where}.{k}", default)
     return out
+
+
+def _section(raw: dict[str, Any], name: str) -> dict[str, Any]:
+    return _table(raw.get(name, {}), _SECTIONS[name], name)
 
 
 def _point_in_polygon(p: tuple[float, float], ccw: np.ndarray) -> bool:
@@ -326,19 +331,7 @@ def load_mission(source: str | Path | dict[str, Any]) -> Mission:
     agents: list[Agent] = []
     for k, a in enumerate(agents_raw):
         where = f"agents[{k}]"
-        if not isinstance(a, dict):
-            raise _fail(where, a, "expected a table")
-        for key in a:
-            if key not in _AGENT_KEYS:
-                raise _fail(f"{where}.{key}", a[key], f"unknown key (known: {', '.join(_AGENT_KEYS)})")
-        vals = {}
-        for key, (kind, default) in _AGENT_KEYS.items():
-            if key in a:
-                vals[key] = _check(kind, f"{where}.{key}", a[key])
-            elif default is REQUIRED:
-                raise MissionError(f"{where}.{key}: missing (required)")
-            else:
-                vals[key] = default
+        vals = _table(a, _AGENT_KEYS, where)
         x, y, z = vals["position"]
         if not lim["z_min"] <= z <= lim["z_max"]:
             raise _fail(f"{where}.position", list(vals["position"]),
