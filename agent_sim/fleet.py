@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from protocol.mavlink import (
     MAV_FRAME_BODY_NED,
@@ -204,45 +205,20 @@ class Fleet:
         return ev
 
     def velocity_command(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Commanded velocity shape=(N, 3) world ENU [m/s] and yaw rate shape=(N,) [rad/s] by mode.
-
-        Each mode's branch runs only if some vehicle is in that mode: with few vehicles the cost of a
-        tick is the number of numpy calls, not their size."""
+        """Commanded velocity shape=(N, 3) world ENU [m/s] and yaw rate shape=(N,) [rad/s] by mode."""
         P = self.params
-        mode = self.mode
-        v = np.zeros((self.n, 3))
-        hold_v = KP_POS * (self.hold - self.pos)
-        hold = HOLD_LUT[mode]
-        if hold.any():
-            v[hold] = hold_v[hold]
-        tko = mode == M[Px4Mode.AUTO_TAKEOFF]
-        if tko.any():  # climb at MPC_TKO_SPEED, slowing near the target; hold horizontally
-            v[tko, :2] = hold_v[tko, :2]
-            slow_down = 1.5 * (self.takeoff_z[tko] - self.pos[tko, 2]) + 0.2
-            v[tko, 2] = np.minimum(P["MPC_TKO_SPEED"][tko], slow_down)
-        land = mode == M[Px4Mode.AUTO_LAND]
-        if land.any():  # descend at MPC_LAND_SPEED, hold horizontally
-            v[land, :2] = hold_v[land, :2]
-            v[land, 2] = -P["MPC_LAND_SPEED"][land]
-        rtl = mode == M[Px4Mode.AUTO_RTL]
-        if rtl.any():  # simplified RTL: back above the spawn point at the current altitude, then land
-            home_err = self.spawn[:, :2] - self.pos[:, :2]
-            far = np.hypot(home_err[:, 0], home_err[:, 1]) > 0.5
-            v[rtl, :2] = KP_POS * home_err[rtl]
-            v[rtl, 2] = np.where(far[rtl], 0.0, -P["MPC_LAND_SPEED"][rtl])
-        off = mode == M[Px4Mode.OFFBOARD]
-        yr = np.zeros(self.n)
-        if off.any():  # velocity setpoint plus a P term toward any position setpoint; yaw or yaw rate
-            sp_v = np.where(np.isnan(self.sp_vel), 0.0, self.sp_vel)
-            sp_p = np.where(np.isnan(self.sp_pos), 0.0, KP_POS * (self.sp_pos - self.pos))
-            v[off] = sp_v[off] + sp_p[off]
-            yaw_err = (self.sp_yaw - self.yaw + math.pi) % (2 * math.pi) - math.pi
-            yr = np.where(np.isnan(self.sp_yaw_rate), np.where(np.isnan(self.sp_yaw), 0.0, KP_YAW * yaw_err),
-                          self.sp_yaw_rate)
-            ymax = np.radians(P["MPC_YAWRAUTO_MAX"])
-            yr = np.where(off, np.clip(yr, -ymax, ymax), 0.0)
-        v[~self.armed] = 0.0
-        return v, yr
+        f = np.ascontiguousarray
+        return _velocity_command(
+            f(self.mode, dtype=np.int64), HOLD_LUT, M[Px4Mode.AUTO_TAKEOFF], M[Px4Mode.AUTO_LAND],
+            M[Px4Mode.AUTO_RTL], M[Px4Mode.OFFBOARD], self.pos, self.hold, self.spawn, self.takeoff_z,
+            self.armed, self.sp_vel, self.sp_pos, self.sp_yaw, self.sp_yaw_rate, self.yaw,
+            f(P["MPC_TKO_SPEED"], dtype=float), f(P["MPC_LAND_SPEED"], dtype=float),
+            f(P["MPC_YAWRAUTO_MAX"], dtype=float))
+
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) the per-tick loops now, not during the first tick."""
+        self.velocity_command(0.0)
+        dynamics.warm_up()
 
     def limits(self) -> dynamics.Limits:
         P = self.params
@@ -259,3 +235,45 @@ class Fleet:
         self.yaw_rate = np.where(self.frozen | self.landed(), 0.0, yaw_rate)
         self.yaw = (self.yaw + self.yaw_rate * dt + math.pi) % (2 * math.pi) - math.pi
         return ev
+
+
+# The per-mode velocity law, one compiled loop over the vehicles (a tick with a handful of vehicles cost
+# its number of numpy calls, not their size).
+@njit(cache=True)
+def _velocity_command(mode, hold_lut, m_tko, m_land, m_rtl, m_off, pos, hold, spawn, takeoff_z, armed, sp_vel,
+                      sp_pos, sp_yaw, sp_yaw_rate, yaw, tko_speed, land_speed, yaw_rate_max_deg):
+    n = pos.shape[0]
+    v = np.zeros((n, 3))
+    yr = np.zeros(n)
+    for i in range(n):
+        if not armed[i]:
+            continue
+        md = mode[i]
+        hx = KP_POS * (hold[i, 0] - pos[i, 0])
+        hy = KP_POS * (hold[i, 1] - pos[i, 1])
+        hz = KP_POS * (hold[i, 2] - pos[i, 2])
+        if hold_lut[md]:
+            v[i, 0], v[i, 1], v[i, 2] = hx, hy, hz
+        elif md == m_tko:  # climb at MPC_TKO_SPEED, slowing near the target; hold horizontally
+            v[i, 0], v[i, 1] = hx, hy
+            v[i, 2] = min(tko_speed[i], 1.5 * (takeoff_z[i] - pos[i, 2]) + 0.2)
+        elif md == m_land:  # descend at MPC_LAND_SPEED, hold horizontally
+            v[i, 0], v[i, 1], v[i, 2] = hx, hy, -land_speed[i]
+        elif md == m_rtl:  # simplified RTL: back above the spawn point at the current altitude, then land
+            ex, ey = spawn[i, 0] - pos[i, 0], spawn[i, 1] - pos[i, 1]
+            v[i, 0], v[i, 1] = KP_POS * ex, KP_POS * ey
+            v[i, 2] = 0.0 if math.hypot(ex, ey) > 0.5 else -land_speed[i]
+        elif md == m_off:  # velocity setpoint plus a P term toward any position setpoint; yaw or yaw rate
+            for c in range(3):
+                sv = 0.0 if math.isnan(sp_vel[i, c]) else sp_vel[i, c]
+                spp = 0.0 if math.isnan(sp_pos[i, c]) else KP_POS * (sp_pos[i, c] - pos[i, c])
+                v[i, c] = sv + spp
+            if not math.isnan(sp_yaw_rate[i]):
+                rate = sp_yaw_rate[i]
+            elif not math.isnan(sp_yaw[i]):
+                rate = KP_YAW * ((sp_yaw[i] - yaw[i] + math.pi) % (2 * math.pi) - math.pi)
+            else:
+                rate = 0.0
+            ymax = math.radians(yaw_rate_max_deg[i])
+            yr[i] = min(max(rate, -ymax), ymax)
+    return v, yr

@@ -25,7 +25,7 @@ from pymavlink.dialects.v20 import common as m
 from protocol.geodesy import GeoOrigin
 from protocol.payloads import ZoomState
 
-from . import dynamics, handlers, messages
+from . import handlers, messages
 from .camera import CameraBank
 from .control import ControlServer
 from .fleet import Fleet
@@ -95,7 +95,7 @@ class Simulator:
             overrides["MPC_Z_VEL_MAX_UP"] = min(mis.climb, 8.0)
         self.params = ParamTable(n, overrides)
         self.fleet = Fleet(mis.starts, self.params)
-        dynamics.warm_up()  # compile (or load) the physics before the first tick, not during it
+        self.fleet.warm_up()  # compile (or load) the physics before the first tick, not during it
         self.cams = CameraBank(mis.focal, mis.lens, mis.zoom_rate, mis.r_mm)
         self.streams = Streams(n)
         self.pending_after_ack: list[Callable[[], None]] = []
