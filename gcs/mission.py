@@ -50,30 +50,31 @@ class Mission:
     dt: float
     duration: float
     polygon: np.ndarray = field(repr=False)  # (V, 2) [m], counter-clockwise, convex
-    resolution: float = 0.05
-    density_base: float = 10.0
-    gaussians: tuple[Gaussian, ...] = ()
-    r: float = 1.0
-    kappa: float = 4.0
-    R: float = 3.0
-    sigma: float = 0.3
-    cbf_enabled: bool = True
-    M: float = 0.2
-    w_lambda: float = 1e5
+    resolution: float
+    density_base: float
+    gaussians: tuple[Gaussian, ...]
+    r: float
+    kappa: float
+    R: float
+    sigma: float
+    cbf_enabled: bool
+    M: float
+    w_lambda: float
+    speed: float
+    climb: float
+    zoom_rate: float
+    z_min: float
+    z_max: float
+    focal_min: float
+    focal_max: float
+    agents: tuple[Agent, ...]
+    # Optional keys of the file, with the file's defaults.
     alpha_gain: float = 1.0
     limits_gain: float = 1.0
-    speed: float = 1.0
-    climb: float = 0.5
-    zoom_rate: float = 1.0
-    z_min: float = 1.0
-    z_max: float = 10.0
-    focal_min: float = 1.0
-    focal_max: float = 10.0
     min_separation: float = 0.0
     geofence: bool = True
     gain: float = 1e-3
     zoom_gain: float = 1e-3
-    agents: tuple[Agent, ...] = ()
     extra: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     @property
