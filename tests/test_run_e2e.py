@@ -105,3 +105,20 @@ def test_tlog_has_setpoints_positions_and_landing(flown):
             zoom[msg.target_system] += 1
     assert last == {1: 1, 2: 1, 3: 1, 4: 1}
     assert all(zoom[s] >= steps for s in (1, 2, 3, 4)), zoom
+
+
+def test_speed_up_flies_faster_than_real_time(tmp_path):
+    """--speed-up K: the simulator runs K times faster than real time and the supervisor keeps pace on
+    its clock; the mission completes, lands, and its mission phase takes less wall time than mission time."""
+    log = tmp_path / "fast"
+    proc = gcs("run", str(PAPER), "--sim", "--speed-up", "4", "--duration", "4", "--log", str(log), "--quiet")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    run = read_log(log)
+    assert run.t.size == 81 and run.t[-1] == pytest.approx(4.0)
+    assert run.holes.max() == 0 and run.H[-1] > run.H[0]
+    kinds = Counter(e["kind"] for e in run.events)
+    assert kinds["landed"] >= 1 and kinds["no_command"] == 0 and kinds["error"] == 0
+    # The closing table: "4.00 s of mission time, 81 steps, W s wall". At 4x, W is about 1 s; allow a
+    # loaded machine twice that, still well under the 4 s a real-time run takes.
+    wall = float(re.search(r"([\d.]+) s wall", proc.stdout).group(1))
+    assert wall < 2.0, proc.stdout
