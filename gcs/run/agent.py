@@ -35,7 +35,7 @@ from protocol.exchange import AgentCommand, AgentEdges, decode_agent_edges, enco
 from protocol.payloads import AgentState, decode_agent_state
 from protocol.zenoh_keys import agent_command_key, agent_edges_key, agent_state_key, alive_key, id_from_key
 
-from .bus import Bus, open_config
+from .bus import Bus, keep_newest, open_config
 
 SUPERVISOR_TOKEN = "gcs"  # alive_key(mission, "gcs"): the supervisor's liveliness token
 EventSink = Callable[..., None]
@@ -68,18 +68,10 @@ class Inbox:
     def _on_state(self, s: AgentState) -> None:
         if not isinstance(s.id, int):
             return
-        with self.cond:
-            old = self.states.get(s.id)
-            if old is None or s.t >= old.t:
-                self.states[s.id] = s
-                self.cond.notify_all()
+        keep_newest(self.states, self.cond, s)
 
     def _on_edges(self, e: AgentEdges) -> None:
-        with self.cond:
-            old = self.edges.get(e.id)
-            if old is None or e.t >= old.t:
-                self.edges[e.id] = e
-                self.cond.notify_all()
+        keep_newest(self.edges, self.cond, e)
 
 
 class AgentController:

@@ -25,6 +25,16 @@ def open_config(mode: str, listen: list[str] | None = None, connect: list[str] |
     return loopback_config(mode, listen=listen or [], connect=connect or [])
 
 
+def keep_newest(store: dict, cond: threading.Condition, item: Any) -> None:
+    """store[item.id] = item unless an entry with a later time `t` is there; wake whoever waits on cond.
+    (Samples can arrive out of order across zenoh's threads: an older one must not replace a newer one.)"""
+    with cond:
+        old = store.get(item.id)
+        if old is None or item.t >= old.t:
+            store[item.id] = item
+            cond.notify_all()
+
+
 class Bus:
     """A zenoh session with decoding subscribers, publishers, and liveliness tokens."""
 

@@ -41,7 +41,7 @@ from protocol.px4 import Px4Mode
 from protocol.zenoh_keys import agent_command_key, agent_state_key, alive_key, camera_zoom_key, id_from_key
 
 from .agent import SUPERVISOR_TOKEN, AgentController
-from .bus import Bus, open_config
+from .bus import Bus, keep_newest, open_config
 from .clock import LockstepClock, RealClock
 from .link import LANDED_ON_GROUND, LinkError, Links, Vehicle, command_all
 from .settings import RunSettings, run_settings
@@ -243,11 +243,7 @@ class MissionRunner:
 
     # --- zenoh handlers ----------------------------------------------------------------------------------
     def _on_command(self, c: AgentCommand) -> None:
-        with self.cmd_cond:
-            old = self.commands.get(c.id)
-            if old is None or c.t >= old.t:
-                self.commands[c.id] = c
-                self.cmd_cond.notify_all()
+        keep_newest(self.commands, self.cmd_cond, c)
 
     def _on_alive(self, key: str, alive: bool) -> None:
         try:
