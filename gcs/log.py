@@ -82,7 +82,8 @@ class MissionLogWriter:
 
 @dataclass
 class MissionLog:
-    """A mission log read back. Arrays are per step, agents in the order of the first step line.
+    """A mission log: what `read_log` reads back and what `simulate` returns (one per-step record type).
+    Arrays are per step, agents in the order of the first step line.
 
     t: (T,) [s]; ids: (n,); states: (T, n, 4) (x, y, z, lambda); active: (T, n); grad, u_nom, u:
     (T, n, 4); H, H_C, H_O: (T,); holes: (T,); h_min: (T,) NaN where the step had no triangle.
@@ -111,6 +112,26 @@ class MissionLog:
     @property
     def label(self) -> str:
         return str(self.header.get("label") or self.mission["mission"]["name"])
+
+    @property
+    def cbf(self) -> bool:
+        """Whether the barrier was on (the header's flag, else the mission's [cbf] enabled)."""
+        return bool(self.header.get("cbf", self.mission["cbf"]["enabled"]))
+
+    @property
+    def fallbacks(self) -> int:
+        """Number of QP fallbacks (events of kind qp_fallback)."""
+        return sum(1 for e in self.events if e.get("kind") == "qp_fallback")
+
+    def summary(self) -> dict[str, Any]:
+        """Initial and final H, steps with holes, least h, QP fallbacks."""
+        h = self.h_min[np.isfinite(self.h_min)]
+        return {"mission": self.mission["mission"]["name"], "cbf": self.cbf, "steps": int(self.t.size),
+                "duration": float(self.t[-1]) if self.t.size else 0.0,
+                "H_initial": float(self.H[0]), "H_final": float(self.H[-1]), "H_max": float(self.H.max()),
+                "steps_with_holes": int(np.count_nonzero(self.holes)), "max_holes": int(self.holes.max()),
+                "first_hole_t": float(self.t[np.argmax(self.holes > 0)]) if self.holes.any() else None,
+                "h_min": float(h.min()) if h.size else None, "qp_fallbacks": self.fallbacks}
 
 
 def iter_records(path: str | Path) -> Iterator[dict[str, Any]]:

@@ -10,11 +10,16 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from gcs.core.controller import BarrierSettings, ControllerConfig, Gains, Limits
+from gcs.core.grid import Grid, make_grid
+from gcs.core.sensing import SensingModel, fov_radius
+from protocol.zenoh_keys import chunk
 
 SCHEMA = 1
 
@@ -44,7 +49,10 @@ class Agent:
 
 @dataclass(frozen=True)
 class Mission:
-    """A validated mission. Units: metres, seconds, focal length in the lens unit of `r` (mm)."""
+    """A validated mission. Units: metres, seconds, focal length in the lens unit of `r` (mm).
+
+    The sections the controller reads are the core's own settings objects, one field per file key:
+    sensing [sensing], cbf [cbf], limits [limits], controller [controller]."""
 
     name: str
     dt: float
@@ -53,28 +61,11 @@ class Mission:
     resolution: float
     density_base: float
     gaussians: tuple[Gaussian, ...]
-    r: float
-    kappa: float
-    R: float
-    sigma: float
-    cbf_enabled: bool
-    M: float
-    w_lambda: float
-    speed: float
-    climb: float
-    zoom_rate: float
-    z_min: float
-    z_max: float
-    focal_min: float
-    focal_max: float
+    sensing: SensingModel
+    cbf: BarrierSettings
+    limits: Limits
     agents: tuple[Agent, ...]
-    # Optional keys of the file, with the file's defaults.
-    alpha_gain: float = 1.0
-    limits_gain: float = 1.0
-    min_separation: float = 0.0
-    geofence: bool = True
-    gain: float = 1e-3
-    zoom_gain: float = 1e-3
+    controller: Gains = field(default_factory=Gains)
     extra: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -89,6 +80,17 @@ class Mission:
     def initial_states(self) -> np.ndarray:
         """States p_i = (x, y, z, lambda) of all agents, shape (n, 4) [m, m, m, lens unit]."""
         return np.array([[*a.position, a.focal_length] for a in self.agents], dtype=float)
+
+    def grid(self, resolution: float | None = None) -> Grid:
+        """The grid of Q with the density, at the mission's resolution unless another is given."""
+        gaussians = [(g.weight, np.array(g.mean), np.array(g.cov)) for g in self.gaussians]
+        return make_grid(self.polygon, resolution or self.resolution, self.density_base, gaussians)
+
+    def controller_config(self, cbf: bool | None = None) -> ControllerConfig:
+        """The core's controller configuration; cbf overrides [cbf] enabled."""
+        barrier = self.cbf if cbf is None else replace(self.cbf, enabled=bool(cbf))
+        return ControllerConfig(model=self.sensing, dt=self.dt, gains=self.controller, cbf=barrier,
+                                limits=self.limits, fence=self.polygon if self.limits.geofence else None)
 
     def with_section(self, section: str, **values: Any) -> Mission:
         """A copy with keys of one section changed (names as in the file), validated again."""
@@ -110,26 +112,10 @@ class Mission:
                     for g in self.gaussians
                 ],
             },
-            "sensing": {"r": self.r, "kappa": self.kappa, "R": self.R, "sigma": self.sigma},
-            "cbf": {
-                "enabled": self.cbf_enabled,
-                "M": self.M,
-                "w_lambda": self.w_lambda,
-                "alpha_gain": self.alpha_gain,
-                "limits_gain": self.limits_gain,
-            },
-            "limits": {
-                "speed": self.speed,
-                "climb": self.climb,
-                "zoom_rate": self.zoom_rate,
-                "z_min": self.z_min,
-                "z_max": self.z_max,
-                "focal_min": self.focal_min,
-                "focal_max": self.focal_max,
-                "min_separation": self.min_separation,
-                "geofence": self.geofence,
-            },
-            "controller": {"gain": self.gain, "zoom_gain": self.zoom_gain},
+            "sensing": asdict(self.sensing),
+            "cbf": asdict(self.cbf),
+            "limits": asdict(self.limits),
+            "controller": asdict(self.controller),
             "agents": [],
         }
         for a in self.agents:
@@ -169,7 +155,7 @@ _AGENT_KEYS: dict[str, tuple[str, Any]] = {
 _PASSTHROUGH = {"network", "vehicles"}
 
 
-def _fail(key: str, value: Any, why: str) -> MissionError:
+def key_error(key: str, value: Any, why: str) -> MissionError:
     return MissionError(f"{key} = {value!r}: {why}")
 
 
@@ -177,33 +163,33 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
 
-def _check(kind: str, key: str, v: Any) -> Any:
+def check_value(kind: str, key: str, v: Any) -> Any:
     if kind == "str":
         if not isinstance(v, str) or not v:
-            raise _fail(key, v, "expected a non-empty string")
+            raise key_error(key, v, "expected a non-empty string")
         return v
     if kind == "bool":
         if not isinstance(v, bool):
-            raise _fail(key, v, "expected true or false")
+            raise key_error(key, v, "expected true or false")
         return v
     if kind == "int":
         if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-            raise _fail(key, v, "expected a non-negative integer")
+            raise key_error(key, v, "expected a non-negative integer")
         return v
     if kind in ("pos", "nonneg", "num"):
         if not _is_number(v) or not math.isfinite(v):
-            raise _fail(key, v, "expected a finite number")
+            raise key_error(key, v, "expected a finite number")
         if kind == "pos" and v <= 0:
-            raise _fail(key, v, "must be positive")
+            raise key_error(key, v, "must be positive")
         if kind == "nonneg" and v < 0:
-            raise _fail(key, v, "must not be negative")
+            raise key_error(key, v, "must not be negative")
         return float(v)
     if kind == "vec2" or kind == "vec3":
         size = int(kind[-1])
         if not isinstance(v, list | tuple) or len(v) != size or not all(_is_number(c) for c in v):
-            raise _fail(key, v, f"expected a list of {size} numbers")
+            raise key_error(key, v, f"expected a list of {size} numbers")
         if not all(math.isfinite(c) for c in v):
-            raise _fail(key, v, "expected finite numbers")
+            raise key_error(key, v, "expected finite numbers")
         return tuple(float(c) for c in v)
     if kind == "polygon":
         return _check_polygon(key, v)
@@ -214,76 +200,76 @@ def _check(kind: str, key: str, v: Any) -> Any:
 
 def _check_polygon(key: str, v: Any) -> np.ndarray:
     if not isinstance(v, list | tuple) or len(v) < 3:
-        raise _fail(key, v, "expected a list of at least 3 [x, y] vertices")
-    pts = np.array([_check("vec2", f"{key}[{k}]", p) for k, p in enumerate(v)], dtype=float)
+        raise key_error(key, v, "expected a list of at least 3 [x, y] vertices")
+    pts = np.array([check_value("vec2", f"{key}[{k}]", p) for k, p in enumerate(v)], dtype=float)
     e = np.roll(pts, -1, axis=0) - pts
     cross = e[:, 0] * np.roll(e[:, 1], -1) - e[:, 1] * np.roll(e[:, 0], -1)
     scale = float(np.max(np.abs(e))) ** 2
     if np.any(np.linalg.norm(e, axis=1) == 0):
-        raise _fail(key, v, "has repeated consecutive vertices")
+        raise key_error(key, v, "has repeated consecutive vertices")
     if np.all(cross >= -1e-12 * scale):
         ccw = pts
     elif np.all(cross <= 1e-12 * scale):
         ccw = pts[::-1].copy()
     else:
-        raise _fail(key, v, "is not convex (the mission space must be a convex polygon)")
+        raise key_error(key, v, "is not convex (the mission space must be a convex polygon)")
     area = 0.5 * float(np.sum(ccw[:, 0] * np.roll(ccw[:, 1], -1) - np.roll(ccw[:, 0], -1) * ccw[:, 1]))
     if area <= 0:
-        raise _fail(key, v, "has no area")
+        raise key_error(key, v, "has no area")
     return ccw
 
 
 def _check_gaussians(key: str, v: Any) -> tuple[Gaussian, ...]:
     if not isinstance(v, list):
-        raise _fail(key, v, "expected an array of tables [[density.gaussian]]")
+        raise key_error(key, v, "expected an array of tables [[density.gaussian]]")
     out = []
     for k, g in enumerate(v):
         where = f"{key}[{k}]"
         if not isinstance(g, dict):
-            raise _fail(where, g, "expected a table with weight, mean, cov")
+            raise key_error(where, g, "expected a table with weight, mean, cov")
         unknown = set(g) - {"weight", "mean", "cov"}
         if unknown:
-            raise _fail(f"{where}.{sorted(unknown)[0]}", g[sorted(unknown)[0]], "unknown key")
+            raise key_error(f"{where}.{sorted(unknown)[0]}", g[sorted(unknown)[0]], "unknown key")
         for must in ("weight", "mean", "cov"):
             if must not in g:
                 raise MissionError(f"{where}.{must}: missing")
-        weight = _check("num", f"{where}.weight", g["weight"])
-        mean = _check("vec2", f"{where}.mean", g["mean"])
+        weight = check_value("num", f"{where}.weight", g["weight"])
+        mean = check_value("vec2", f"{where}.mean", g["mean"])
         cov_raw = g["cov"]
         if not isinstance(cov_raw, list) or len(cov_raw) != 2:
-            raise _fail(f"{where}.cov", cov_raw, "expected [[a, b], [b, c]]")
-        cov = tuple(_check("vec2", f"{where}.cov[{r}]", row) for r, row in enumerate(cov_raw))
+            raise key_error(f"{where}.cov", cov_raw, "expected [[a, b], [b, c]]")
+        cov = tuple(check_value("vec2", f"{where}.cov[{r}]", row) for r, row in enumerate(cov_raw))
         c = np.array(cov)
         if not np.allclose(c, c.T, rtol=1e-9, atol=1e-12):
-            raise _fail(f"{where}.cov", cov_raw, "must be symmetric")
+            raise key_error(f"{where}.cov", cov_raw, "must be symmetric")
         if np.any(np.linalg.eigvalsh(c) <= 0):
-            raise _fail(f"{where}.cov", cov_raw, "must be positive definite")
+            raise key_error(f"{where}.cov", cov_raw, "must be positive definite")
         out.append(Gaussian(weight, mean, cov))  # type: ignore[arg-type]
     return tuple(out)
 
 
-def _table(given: Any, spec: dict[str, tuple[str, Any]], where: str) -> dict[str, Any]:
+def check_table(given: Any, spec: dict[str, tuple[str, Any]], where: str) -> dict[str, Any]:
     """Check one table against its spec (key -> (kind, default)); defaults fill what is not given."""
     if not isinstance(given, dict):
-        raise _fail(where, given, "expected a table")
+        raise key_error(where, given, "expected a table")
     for k in given:
         if k not in spec:
-            raise _fail(f"{where}.{k}", given[k], f"unknown key (known: {', '.join(spec)})")
+            raise key_error(f"{where}.{k}", given[k], f"unknown key (known: {', '.join(spec)})")
     out = {}
     for k, (kind, default) in spec.items():
         if k in given:
-            out[k] = _check(kind, f"{where}.{k}", given[k])
+            out[k] = check_value(kind, f"{where}.{k}", given[k])
         elif default is REQUIRED:
             raise MissionError(f"{where}.{k}: missing (required)")
         elif default is None or kind == "gaussians":
             out[k] = () if kind == "gaussians" else None
         else:
-            out[k] = _check(kind, f"{where}.{k}", default)
+            out[k] = check_value(kind, f"{where}.{k}", default)
     return out
 
 
 def _section(raw: dict[str, Any], name: str) -> dict[str, Any]:
-    return _table(raw.get(name, {}), _SECTIONS[name], name)
+    return check_table(raw.get(name, {}), _SECTIONS[name], name)
 
 
 def _point_in_polygon(p: tuple[float, float], ccw: np.ndarray) -> bool:
@@ -313,62 +299,64 @@ def load_mission(source: str | Path | dict[str, Any]) -> Mission:
     known = set(_SECTIONS) | {"agents"} | _PASSTHROUGH
     for k in raw:
         if k not in known:
-            raise _fail(k, raw[k], f"unknown section (known: {', '.join(sorted(known))})")
+            raise key_error(k, raw[k], f"unknown section (known: {', '.join(sorted(known))})")
     s = {name: _section(raw, name) for name in _SECTIONS}
+    name = s["mission"]["name"]
+    try:
+        if name == "*":
+            raise ValueError("'*' is a wildcard")
+        chunk(name, "mission name")
+    except ValueError:
+        raise key_error("mission.name", name, "must be one zenoh key chunk: letters, digits, '_', '.', '-'") from None
     lim = s["limits"]
     if lim["z_min"] >= lim["z_max"]:
-        raise _fail("limits.z_min", lim["z_min"], f"must be below limits.z_max = {lim['z_max']}")
+        raise key_error("limits.z_min", lim["z_min"], f"must be below limits.z_max = {lim['z_max']}")
     if lim["focal_min"] >= lim["focal_max"]:
-        raise _fail("limits.focal_min", lim["focal_min"], f"must be below limits.focal_max = {lim['focal_max']}")
+        raise key_error("limits.focal_min", lim["focal_min"], f"must be below limits.focal_max = {lim['focal_max']}")
     if s["mission"]["dt"] > s["mission"]["duration"]:
-        raise _fail("mission.dt", s["mission"]["dt"], "is longer than mission.duration")
+        raise key_error("mission.dt", s["mission"]["dt"], "is longer than mission.duration")
     poly = s["domain"]["polygon"]
     span = float(np.max(np.ptp(poly, axis=0)))
     if s["domain"]["resolution"] > span / 4:
-        raise _fail("domain.resolution", s["domain"]["resolution"], f"too coarse for a domain {span:g} m wide")
+        raise key_error("domain.resolution", s["domain"]["resolution"], f"too coarse for a domain {span:g} m wide")
     agents_raw = raw.get("agents")
     if not isinstance(agents_raw, list) or not agents_raw:
-        raise _fail("agents", agents_raw, "expected at least one [[agents]] table")
+        raise key_error("agents", agents_raw, "expected at least one [[agents]] table")
     agents: list[Agent] = []
     for k, a in enumerate(agents_raw):
         where = f"agents[{k}]"
-        vals = _table(a, _AGENT_KEYS, where)
+        vals = check_table(a, _AGENT_KEYS, where)
         x, y, z = vals["position"]
         if not lim["z_min"] <= z <= lim["z_max"]:
-            raise _fail(f"{where}.position", list(vals["position"]),
+            raise key_error(f"{where}.position", list(vals["position"]),
                         f"altitude outside limits [z_min, z_max] = [{lim['z_min']}, {lim['z_max']}]")
         if not lim["focal_min"] <= vals["focal_length"] <= lim["focal_max"]:
-            raise _fail(f"{where}.focal_length", vals["focal_length"],
+            raise key_error(f"{where}.focal_length", vals["focal_length"],
                         f"outside limits [focal_min, focal_max] = [{lim['focal_min']}, {lim['focal_max']}]")
         if not _point_in_polygon((x, y), poly):
-            raise _fail(f"{where}.position", list(vals["position"]), "is outside domain.polygon")
+            raise key_error(f"{where}.position", list(vals["position"]), "is outside domain.polygon")
         agents.append(Agent(**vals))
     ids = [a.id for a in agents]
     if len(set(ids)) != len(ids):
         dup = next(i for i in ids if ids.count(i) > 1)
-        raise _fail("agents.id", dup, "appears more than once")
+        raise key_error("agents.id", dup, "appears more than once")
     if lim["min_separation"] > 0:
         p = np.array([a.position for a in agents])
         dist = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(len(p)) * 1e9
         i, j = np.unravel_index(np.argmin(dist), dist.shape)
         if dist[i, j] < lim["min_separation"]:
-            raise _fail("limits.min_separation", lim["min_separation"],
+            raise key_error("limits.min_separation", lim["min_separation"],
                         f"agents {ids[i]} and {ids[j]} start {dist[i, j]:.3g} m apart")
     cbf = s["cbf"]
-    delta_min = min(s["sensing"]["r"] * a.position[2] / a.focal_length for a in agents)
+    delta_min = min(fov_radius(a.position[2], a.focal_length, s["sensing"]["r"]) for a in agents)
     if cbf["enabled"] and cbf["M"] >= delta_min:
-        raise _fail("cbf.M", cbf["M"], f"must be below the smallest field-of-view radius ({delta_min:.3g} m)")
+        raise key_error("cbf.M", cbf["M"], f"must be below the smallest field-of-view radius ({delta_min:.3g} m)")
     extra = {k: raw[k] for k in _PASSTHROUGH if k in raw}
     return Mission(
         name=s["mission"]["name"], dt=s["mission"]["dt"], duration=s["mission"]["duration"],
         polygon=poly, resolution=s["domain"]["resolution"],
         density_base=s["density"]["base"], gaussians=s["density"]["gaussian"],
-        r=s["sensing"]["r"], kappa=s["sensing"]["kappa"], R=s["sensing"]["R"], sigma=s["sensing"]["sigma"],
-        cbf_enabled=cbf["enabled"], M=cbf["M"], w_lambda=cbf["w_lambda"],
-        alpha_gain=cbf["alpha_gain"], limits_gain=cbf["limits_gain"],
-        speed=lim["speed"], climb=lim["climb"], zoom_rate=lim["zoom_rate"],
-        z_min=lim["z_min"], z_max=lim["z_max"], focal_min=lim["focal_min"], focal_max=lim["focal_max"],
-        min_separation=lim["min_separation"], geofence=lim["geofence"],
-        gain=s["controller"]["gain"], zoom_gain=s["controller"]["zoom_gain"],
+        sensing=SensingModel(**s["sensing"]), cbf=BarrierSettings(**cbf), limits=Limits(**lim),
+        controller=Gains(**s["controller"]),
         agents=tuple(agents), extra=extra,
     )

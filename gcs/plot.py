@@ -15,8 +15,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Circle, Polygon
 
-from gcs.grid import mission_grid
-from gcs.holes import find_holes
+from gcs.core.holes import find_holes
+from gcs.core.sensing import fov_radius
 from gcs.log import MissionLog
 from gcs.mission import load_mission
 
@@ -63,7 +63,7 @@ def default_times(log: MissionLog) -> list[float]:
 def plot_fields(log: MissionLog, path: Path, times: list[float] | None = None) -> Path:
     """Fig. 4: fields of view over the density at `times` [s] (nearest logged steps), holes shaded."""
     mission = load_mission(log.mission)
-    grid = mission_grid(mission, resolution=max(mission.resolution, 0.05))
+    grid = mission.grid(max(mission.resolution, 0.05))
     times = times or default_times(log)
     steps = sorted({int(np.argmin(np.abs(log.t - t))) for t in times})
     fig, axes = plt.subplots(1, len(steps), figsize=(4.2 * len(steps), 4.4), dpi=130, squeeze=False)
@@ -73,7 +73,7 @@ def plot_fields(log: MissionLog, path: Path, times: list[float] | None = None) -
         ax.imshow(phi, origin="lower", extent=extent, cmap="Greys", alpha=0.55)
         s = log.states[k]
         act = log.active[k]
-        radii = mission.r * s[:, 2] / s[:, 3]
+        radii = fov_radius(s[:, 2], s[:, 3], mission.sensing.r)
         holes = find_holes(s[act, :2], radii[act], grid)
         if holes.count:
             ax.imshow(np.ma.masked_equal(holes.labels, 0) > 0, origin="lower", extent=extent, cmap="autumn",

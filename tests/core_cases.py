@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from gcs.grid import make_grid
-from gcs.sensing import SensingModel
+from gcs.core.grid import make_grid
+from gcs.core.sensing import SensingModel
 
 # The paper's sensing constants (kappa = 4, R = 3, sigma = 0.3) with r = 4 mm (missions/paper.toml).
 PAPER_MODEL = SensingModel(r=4.0, kappa=4.0, R=3.0, sigma=0.3)

@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gcs.barrier import h_ijk, power, radical_axis, radical_center
+from gcs.core.barrier import h_ijk, hole_barriers, radical_center
+from tests import reference
+from tests.reference import power, radical_axis
 
 R_IMG = 4.0  # image-plane radius [mm]
 
@@ -149,20 +151,19 @@ def test_collinear_centres_raise(pts):
 
 
 def test_compiled_barriers_match_the_reference():
-    """kernels.hole_barriers (the controller's hot path) against h_ijk for random triangles, batched."""
-    from gcs import kernels
-
+    """hole_barriers (the controller's hot path) against the numpy reference for random triangles, batched."""
     rng = np.random.default_rng(11)
     p_i = np.array([0.3, -0.2, 3.0, 4.5])
     pj = np.column_stack([rng.uniform(-4, 4, (50, 2)), rng.uniform(2, 4, 50), rng.uniform(3, 8, 50)])
     pk = np.column_stack([rng.uniform(-4, 4, (50, 2)), rng.uniform(2, 4, 50), rng.uniform(3, 8, 50)])
     pk[0, :2] = p_i[:2] + 2.0 * (pj[0, :2] - p_i[:2])  # collinear: no radical centre
-    h, grad, ok = kernels.hole_barriers(p_i, pj, pk, 4.0, 0.2)
+    h, grad, v, ok = hole_barriers(p_i, pj, pk, 4.0, 0.2)
     assert not ok[0]
     with pytest.raises(ValueError):
-        h_ijk(p_i, pj[0], pk[0], 4.0, 0.2)
+        reference.h_ijk(p_i, pj[0], pk[0], 4.0, 0.2)
     for t in range(1, 50):
-        ref = h_ijk(p_i, pj[t], pk[t], 4.0, 0.2)
+        ref = reference.h_ijk(p_i, pj[t], pk[t], 4.0, 0.2)
+        np.testing.assert_allclose(v[t], ref.v, rtol=1e-10, atol=1e-10)
         assert ok[t]
         assert h[t] == pytest.approx(ref.h, rel=1e-10, abs=1e-10)
         np.testing.assert_allclose(grad[t], ref.grad, rtol=1e-9, atol=1e-9 * np.abs(ref.grad).max())

@@ -9,10 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcs.barrier import h_ijk
-from gcs.controller import ControllerConfig, decide, perceive
-from gcs.grid import mission_grid
+from gcs.core.controller import Gains, decide, perceive
 from gcs.mission import load_mission
+from tests.reference import h_ijk
 
 PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
 
@@ -24,7 +23,7 @@ def mission():
 
 @pytest.fixture(scope="module")
 def grid(mission):
-    return mission_grid(mission)
+    return mission.grid()
 
 
 def _states(mission, case):
@@ -57,17 +56,17 @@ def _run_team(mission, grid, cfg, states):
 def _limits(cfg, p):
     """vz and dlambda/dt bounds, typed from the controller's documented rule: the climb and zoom-rate
     boxes intersected with the linear altitude / focal-length barriers, gain gamma = min(limits_gain, 1/dt)."""
-    gamma = min(cfg.limits_gain, 1.0 / cfg.dt)
-    lz = max(-cfg.climb, min(cfg.climb, -gamma * (p[2] - cfg.z_min)))
-    hz = max(-cfg.climb, min(cfg.climb, gamma * (cfg.z_max - p[2])))
-    ll = max(-cfg.zoom_rate, min(cfg.zoom_rate, -gamma * (p[3] - cfg.focal_min)))
-    hl = max(-cfg.zoom_rate, min(cfg.zoom_rate, gamma * (cfg.focal_max - p[3])))
+    gamma = min(cfg.cbf.limits_gain, 1.0 / cfg.dt)
+    lz = max(-cfg.limits.climb, min(cfg.limits.climb, -gamma * (p[2] - cfg.limits.z_min)))
+    hz = max(-cfg.limits.climb, min(cfg.limits.climb, gamma * (cfg.limits.z_max - p[2])))
+    ll = max(-cfg.limits.zoom_rate, min(cfg.limits.zoom_rate, -gamma * (p[3] - cfg.limits.focal_min)))
+    hl = max(-cfg.limits.zoom_rate, min(cfg.limits.zoom_rate, gamma * (cfg.limits.focal_max - p[3])))
     return (lz, hz), (ll, hl)
 
 
 @pytest.mark.parametrize("case", ["initial", "zoomed", "perturbed"])
 def test_filtered_input_meets_every_constraint(mission, grid, case):
-    cfg = ControllerConfig.from_mission(mission)
+    cfg = mission.controller_config()
     states = _states(mission, case)
     per, out = _run_team(mission, grid, cfg, states)
     by_id = {int(i): states[k] for k, i in enumerate(mission.ids)}
@@ -77,14 +76,14 @@ def test_filtered_input_meets_every_constraint(mission, grid, case):
         assert d.status == "solved"
         u = d.u
         # Limits: horizontal speed, climb, zoom rate.
-        assert math.hypot(u[0], u[1]) <= cfg.speed + 1e-9
-        assert abs(u[2]) <= cfg.climb + 1e-9
-        assert abs(u[3]) <= cfg.zoom_rate + 1e-9
+        assert math.hypot(u[0], u[1]) <= cfg.limits.speed + 1e-9
+        assert abs(u[2]) <= cfg.limits.climb + 1e-9
+        assert abs(u[3]) <= cfg.limits.zoom_rate + 1e-9
         (lz, hz), (ll, hl) = _limits(cfg, p)
         assert lz - 1e-9 <= u[2] <= hz + 1e-9 and ll - 1e-9 <= u[3] <= hl + 1e-9
         # Hole constraints: grad h . u >= -alpha(h) for every barrier, to 1e-8.
         for j, k, h in d.barriers:
-            b = h_ijk(p, by_id[j], by_id[k], cfg.model.r, cfg.M)
+            b = h_ijk(p, by_id[j], by_id[k], cfg.model.r, cfg.cbf.M)
             assert b.h == pytest.approx(h, rel=1e-12)
             assert b.grad @ u >= -cfg.alpha(b.h) - 1e-8
             n_barriers += 1
@@ -94,7 +93,7 @@ def test_filtered_input_meets_every_constraint(mission, grid, case):
 
 
 def test_paper_square_has_two_triangles_seen_by_all_members(mission, grid):
-    cfg = ControllerConfig.from_mission(mission)
+    cfg = mission.controller_config()
     per, _ = _run_team(mission, grid, cfg, mission.initial_states())
     tris = {}
     for i, pc in per.items():
@@ -114,22 +113,22 @@ def test_paper_square_has_two_triangles_seen_by_all_members(mission, grid):
 def test_a_barrier_is_active_somewhere(mission, grid):
     # Not vacuous: in the paper's start the filter changes some agent's nominal input, and there the
     # binding constraint is a hole barrier (grad h . u = -alpha(h)).
-    cfg = ControllerConfig.from_mission(mission)
+    cfg = mission.controller_config()
     states = mission.initial_states()
     _, out = _run_team(mission, grid, cfg, states)
     by_id = {int(i): states[k] for k, i in enumerate(mission.ids)}
     active = 0
     for i, d in out.items():
         for j, k, h in d.barriers:
-            g = h_ijk(by_id[i], by_id[j], by_id[k], cfg.model.r, cfg.M).grad
+            g = h_ijk(by_id[i], by_id[j], by_id[k], cfg.model.r, cfg.cbf.M).grad
             active += abs(g @ d.u + cfg.alpha(h)) <= 1e-7
     assert active >= 1
 
 
 @pytest.mark.parametrize("case", ["initial", "perturbed"])
 def test_without_cbf_u_is_the_clipped_nominal(mission, grid, case):
-    cfg = ControllerConfig.from_mission(mission, cbf=False)
-    assert not cfg.cbf_enabled
+    cfg = mission.controller_config(cbf=False)
+    assert not cfg.cbf.enabled
     states = _states(mission, case)
     _, out = _run_team(mission, grid, cfg, states)
     by_id = {int(i): states[k] for k, i in enumerate(mission.ids)}
@@ -137,7 +136,7 @@ def test_without_cbf_u_is_the_clipped_nominal(mission, grid, case):
         p = by_id[i]
         # Preconditions for "no limit active" on the horizontal part: inside the octagon's incircle, and
         # the geofence (1 m/s at gain 1/s) more than 1 m away.
-        assert math.hypot(*d.u_nom[:2]) < cfg.speed * math.cos(math.pi / 8)
+        assert math.hypot(*d.u_nom[:2]) < cfg.limits.speed * math.cos(math.pi / 8)
         assert np.all(np.abs(p[:2]) < 6.0 - 1.0)
         (lz, hz), (ll, hl) = _limits(cfg, p)
         want = np.array([d.u_nom[0], d.u_nom[1], np.clip(d.u_nom[2], lz, hz), np.clip(d.u_nom[3], ll, hl)])
@@ -146,31 +145,32 @@ def test_without_cbf_u_is_the_clipped_nominal(mission, grid, case):
 
 
 def test_nominal_is_gain_times_gradient(mission, grid):
-    cfg = ControllerConfig.from_mission(mission, cbf=False)
+    cfg = mission.controller_config(cbf=False)
     states = mission.initial_states()
     per, out = _run_team(mission, grid, cfg, states)
     for i, d in out.items():
         g = per[i].grad
-        np.testing.assert_allclose(d.u_nom, [cfg.gain * g[0], cfg.gain * g[1], cfg.gain * g[2], cfg.zoom_gain * g[3]])
+        k = cfg.gains
+        np.testing.assert_allclose(d.u_nom, [k.gain * g[0], k.gain * g[1], k.gain * g[2], k.zoom_gain * g[3]])
 
 
 def test_speed_limit_binds_with_a_large_gain(mission, grid):
     # With 25x the gain the nominal horizontal speed exceeds the limit; the answer lies on the octagon
     # inscribed in the speed circle: cos(pi/8) speed <= |u_xy| <= speed.
-    cfg = dataclasses.replace(ControllerConfig.from_mission(mission, cbf=False), gain=5e-3)
+    cfg = dataclasses.replace(mission.controller_config(cbf=False), gains=Gains(5e-3, mission.controller.zoom_gain))
     _, out = _run_team(mission, grid, cfg, mission.initial_states())
     bound = 0
     for d in out.values():
         sp = math.hypot(d.u[0], d.u[1])
-        assert sp <= cfg.speed + 1e-9
-        if math.hypot(*d.u_nom[:2]) > cfg.speed:
+        assert sp <= cfg.limits.speed + 1e-9
+        if math.hypot(*d.u_nom[:2]) > cfg.limits.speed:
             bound += 1
-            assert sp >= cfg.speed * math.cos(math.pi / 8) - 1e-9
+            assert sp >= cfg.limits.speed * math.cos(math.pi / 8) - 1e-9
     assert bound >= 1
 
 
 def test_alpha_is_an_extended_class_k_function(mission):
-    cfg = ControllerConfig.from_mission(mission)
+    cfg = mission.controller_config()
     assert cfg.alpha(0.0) == 0.0
     hs = np.linspace(-3.0, 3.0, 601)
     a = np.array([cfg.alpha(float(h)) for h in hs])
@@ -181,7 +181,7 @@ def test_alpha_is_an_extended_class_k_function(mission):
     # alpha_gain = 1 in the paper mission: alpha(h) = h^3 while h^3 <= h / dt (h <= sqrt(20) = 4.47).
     assert cfg.alpha(0.5) == pytest.approx(0.125)
     # The cap: with a large gain alpha(h) = h / dt.
-    big = dataclasses.replace(cfg, alpha_gain=1e6)
+    big = dataclasses.replace(cfg, cbf=dataclasses.replace(cfg.cbf, alpha_gain=1e6))
     assert big.alpha(0.5) == pytest.approx(0.5 / cfg.dt)
 
 
@@ -189,7 +189,7 @@ def test_alpha_is_an_extended_class_k_function(mission):
 def test_lone_agent(mission, grid, z):
     # No neighbours: no edges, no triangles, no barriers; u is the nominal clipped to the vz / zoom bounds.
     # At z = 9 m (z_max + 1 m) both vz bounds are -climb: the altitude barrier forces a descent at 0.5 m/s.
-    cfg = ControllerConfig.from_mission(mission)
+    cfg = mission.controller_config()
     p = np.array([0.0, 0.0, z, 4.0])
     none_i, none_s = np.zeros(0, dtype=int), np.zeros((0, 4))
     pc = perceive(0, p, none_i, none_s, grid, cfg)
@@ -198,6 +198,6 @@ def test_lone_agent(mission, grid, z):
     assert d.barriers == () and d.h_min is None and d.status == "solved"
     (lz, hz), (ll, hl) = _limits(cfg, p)
     if z == 9.0:
-        assert lz == hz == -cfg.climb
+        assert lz == hz == -cfg.limits.climb
     want = [d.u_nom[0], d.u_nom[1], np.clip(d.u_nom[2], lz, hz), np.clip(d.u_nom[3], ll, hl)]
     np.testing.assert_allclose(d.u, want, rtol=1e-9, atol=1e-10)

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gcs.coverage import FieldCache, coverage_cost, coverage_gradients, local_coverage, local_gradient_reference
+from gcs.core.coverage import FieldCache, coverage_cost, coverage_gradients, local_coverage
 from tests.core_cases import PAPER_MODEL, f_paper, square_grid
+from tests.reference import local_gradient_reference
 
 MODEL = PAPER_MODEL
 GAUSS = [(3000.0, np.array([0.5, 0.8]), np.array([[4.0, 1.0], [1.0, 3.0]]))]
@@ -60,7 +61,7 @@ def test_disjoint_fovs_are_additive(grid):
 
 def test_weight_is_zero_outside_q():
     # Q a triangle inside its bounding box: cells outside Q carry no weight, so a camera outside Q adds 0.
-    from gcs.grid import make_grid
+    from gcs.core.grid import make_grid
 
     g = make_grid(np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 4.0]]), 0.05, 2.0, [])
     assert np.all(g.weight[~g.inside] == 0.0)
@@ -146,9 +147,9 @@ def test_conic_neighbours_touching_only_across_a_gap(grid):
 def test_team_pass_equals_each_agents_own_computation():
     """The offline team's one-pass evaluation gives every agent exactly what its own controller computes
     from its neighbours (gradient and conic neighbours), including a neighbour list that is not sorted."""
-    from gcs.coverage import team_local_coverage
-    from gcs.grid import make_grid
-    from gcs.sensing import SensingModel
+    from gcs.core.coverage import team_local_coverage
+    from gcs.core.grid import make_grid
+    from gcs.core.sensing import SensingModel
 
     model = SensingModel(4.0, 4.0, 3.0, 0.3)
     grid = make_grid(np.array([[-6.0, -6.0], [6.0, -6.0], [6.0, 6.0], [-6.0, 6.0]]), 0.07, 10.0,

@@ -7,8 +7,8 @@ from collections import deque
 import numpy as np
 import pytest
 
-from gcs.grid import make_grid
-from gcs.holes import count_holes, covered, find_holes
+from gcs.core.grid import make_grid
+from gcs.core.holes import count_holes, covered, find_holes
 from tests.core_cases import square_grid
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
 
-from gcs.neighbours import fov_overlap, power_edges, regular_triangles, tie_break
+from gcs.core.neighbours import fov_overlap, power_edges, regular_triangles, tie_break
 
 
 def _lower_hull(centres, radii):

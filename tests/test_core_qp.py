@@ -7,7 +7,7 @@ from itertools import product
 import numpy as np
 import pytest
 
-from gcs.qp import FilterQP
+from gcs.core.qp import FilterQP
 
 INF = np.inf
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gcs import kernels
-from gcs.sensing import SensingModel, fov_radius, integrate_gradient, sensing, sensing_gradient, sensing_terms
+from gcs.core.coverage import gradient_pass
+from gcs.core.sensing import SensingModel, field, fov_radius
 from tests.core_cases import PAPER_MODEL, f_paper
+from tests.reference import integrate_gradient, sensing, sensing_gradient, sensing_terms
 
 MODEL = PAPER_MODEL
 # A softer model (wide range tolerance) so that f is far from 0 over most of the FOV.
@@ -111,7 +112,7 @@ def test_numba_field_matches_numpy_reference():
             qx = np.sort(rng.uniform(-5, 5, 63))
             qy = np.sort(rng.uniform(-5, 5, 47))
             ref = sensing(p, qx, qy, model)
-            got = kernels.field(*p, model.r, model.kappa, model.R, model.sigma, qx, qy)
+            got = field(*p, model.r, model.kappa, model.R, model.sigma, qx, qy)
             assert got.shape == ref.shape
             np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-14)
             assert np.array_equal(got > 0, ref > 0)
@@ -129,9 +130,9 @@ def test_numba_gradient_matches_integrate_gradient():
             # best_other: half the cells beaten by another agent, half not.
             best_other = np.where(rng.random(t.f.shape) < 0.5, t.f * 1.5 + 0.01, t.f * 0.5)
             mine = np.empty(t.f.shape, dtype=np.bool_)
-            f_own = kernels.field(*p, model.r, model.kappa, model.R, model.sigma, qx, qy)
-            got = kernels.gradient(*p, model.r, model.kappa, model.R, model.sigma, qx, qy, weight, f_own, best_other,
-                                   mine)
+            f_own = field(*p, model.r, model.kappa, model.R, model.sigma, qx, qy)
+            got = gradient_pass(*p, model.r, model.kappa, model.R, model.sigma, qx, qy, weight, f_own, best_other,
+                                mine)
             seen = t.f > 0
             expect_mine = seen & (t.f >= best_other)
             signed = np.where(expect_mine, weight, np.where(seen, -weight, 0.0))

@@ -35,7 +35,7 @@ def test_paper_mission_is_the_papers_experiment():
     m = load_mission(PAPER)
     assert m.n == 4
     assert np.ptp(m.polygon, axis=0).tolist() == [12.0, 12.0]
-    assert (m.kappa, m.R, m.sigma, m.w_lambda) == (4.0, 3.0, 0.3, 1e5)
+    assert (m.sensing.kappa, m.sensing.R, m.sensing.sigma, m.cbf.w_lambda) == (4.0, 3.0, 0.3, 1e5)
     # Table I: K_i, mu_i, Sigma_i = s * [[1, c], [c, 1]].
     table = [(3000.0, (0.6, 2.8), 20.0, 0.3), (2500.0, (3.0, -0.8), 12.0, -0.2), (600.0, (-0.3, 4.0), 8.5, 0.3)]
     for g, (k, mu, s, c) in zip(m.gaussians, table, strict=True):
@@ -46,9 +46,9 @@ def test_paper_mission_is_the_papers_experiment():
 
 def test_only_required_keys_run_with_documented_defaults():
     m = load_mission(minimal_dict())
-    assert m.alpha_gain == 1.0 and m.limits_gain == 1.0
-    assert m.gain == 1e-3 and m.zoom_gain == 1e-3
-    assert m.min_separation == 0.0 and m.geofence is True
+    assert m.cbf.alpha_gain == 1.0 and m.cbf.limits_gain == 1.0
+    assert m.controller.gain == 1e-3 and m.controller.zoom_gain == 1e-3
+    assert m.limits.min_separation == 0.0 and m.limits.geofence is True
 
 
 def test_resolved_form_round_trips():

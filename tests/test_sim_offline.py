@@ -61,11 +61,11 @@ def test_limits_hold_at_every_step(paper_runs):
     for cbf in (True, False):
         run, _ = paper_runs[cbf]
         s, u = run.states, run.u
-        assert np.all(np.hypot(u[..., 0], u[..., 1]) <= m.speed + 1e-9)
-        assert np.all(np.abs(u[..., 2]) <= m.climb + 1e-9)
-        assert np.all(np.abs(u[..., 3]) <= m.zoom_rate + 1e-9)
-        assert np.all((s[..., 2] >= m.z_min - 1e-9) & (s[..., 2] <= m.z_max + 1e-9))
-        assert np.all((s[..., 3] >= m.focal_min - 1e-9) & (s[..., 3] <= m.focal_max + 1e-9))
+        assert np.all(np.hypot(u[..., 0], u[..., 1]) <= m.limits.speed + 1e-9)
+        assert np.all(np.abs(u[..., 2]) <= m.limits.climb + 1e-9)
+        assert np.all(np.abs(u[..., 3]) <= m.limits.zoom_rate + 1e-9)
+        assert np.all((s[..., 2] >= m.limits.z_min - 1e-9) & (s[..., 2] <= m.limits.z_max + 1e-9))
+        assert np.all((s[..., 3] >= m.limits.focal_min - 1e-9) & (s[..., 3] <= m.limits.focal_max + 1e-9))
 
 
 def test_log_schema(paper_runs):

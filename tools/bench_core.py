@@ -15,16 +15,19 @@ import argparse
 import json
 import math
 import statistics
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from gcs.controller import ControllerConfig
-from gcs.grid import Grid, mission_grid
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from gcs.core.grid import Grid
+from gcs.core.sensing import SensingModel
+from gcs.core.team import Team
 from gcs.mission import Mission, load_mission
-from gcs.sensing import SensingModel, sensing, sensing_gradient
-from gcs.simulate import Team, simulate
+from gcs.simulate import simulate
+from tests.reference import sensing, sensing_gradient
 
 PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
 
@@ -91,8 +94,8 @@ def main(argv: list[str] | None = None) -> int:
         mission = team_mission(n)
         for res in args.res:
             m = mission.with_section("domain", resolution=res)
-            cfg = ControllerConfig.from_mission(m)
-            grid = mission_grid(m)
+            cfg = m.controller_config()
+            grid = m.grid()
             states = m.initial_states()
             active = np.ones(n, dtype=bool)
             team = Team(m.ids, cfg, grid)

@@ -22,8 +22,7 @@ from typing import NamedTuple
 import numpy as np
 import osqp
 import scipy.sparse as sp
-
-from gcs import kernels
+from numba import njit
 
 # A first pass at moderate tolerance usually finds the active set, which `refine` then solves exactly;
 # only when it does not is the problem solved again at tolerances far below any barrier's margin.
@@ -34,6 +33,38 @@ LOOSE = {"eps_abs": 1e-6, "eps_rel": 1e-6}
 # A returned u is accepted only if no row is violated by more than this (rows of unit norm in v).
 ACCEPT = 1e-7
 INF = math.inf
+
+
+@njit(cache=True)
+def _refine(v0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np.ndarray, tol: float
+           ) -> tuple[bool, np.ndarray]:
+    """Exact minimiser of |v - v0|^2 over lo <= A v <= hi, guessed from an approximate one `v`: project v0
+    onto the rows active at v (within tol); (True, point) if that point satisfies the KKT conditions."""
+    k = A.shape[0]
+    Av = A @ v
+    at_lo = Av - lo <= tol
+    at_hi = hi - Av <= tol
+    act = np.flatnonzero(at_lo | at_hi)
+    cand = v0.copy()
+    if act.size:
+        As = A[act]
+        bs = np.where(at_lo[act], lo[act], hi[act])
+        mu = np.linalg.lstsq(As @ As.T, As @ v0 - bs)[0]
+        cand = v0 - As.T @ mu
+        big = 1.0 + np.max(np.abs(mu))
+        for q in range(act.size):
+            r = act[q]
+            if at_lo[r] and at_hi[r]:
+                continue  # an equality row's multiplier may have either sign
+            # Lower-bound rows need mu <= 0, upper-bound rows mu >= 0 (v = v0 + A^T y, y >= 0 on lower).
+            if (-mu[q] if at_lo[r] else mu[q]) < -1e-9 * big:
+                return False, cand
+    Ac = A @ cand
+    limit = 1e-10 if act.size else 1e-12
+    for r in range(k):
+        if lo[r] - Ac[r] > limit or Ac[r] - hi[r] > limit:
+            return False, cand
+    return True, cand
 
 
 class QPResult(NamedTuple):
@@ -55,7 +86,7 @@ def refine(v0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np.
            tol: float = 1e-6) -> np.ndarray | None:
     """Exact minimiser of |v - v0|^2 over lo <= A v <= hi guessed from an approximate one `v`: project
     v0 onto the rows active at v; return it if it satisfies the KKT conditions, else None."""
-    ok, cand = kernels.refine(np.ascontiguousarray(v0, dtype=float), np.ascontiguousarray(A, dtype=float),
+    ok, cand = _refine(np.ascontiguousarray(v0, dtype=float), np.ascontiguousarray(A, dtype=float),
                               np.ascontiguousarray(lo, dtype=float), np.ascontiguousarray(hi, dtype=float),
                               np.ascontiguousarray(v, dtype=float), tol)
     return cand if ok else None

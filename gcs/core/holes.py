@@ -12,7 +12,8 @@ from typing import NamedTuple
 import numpy as np
 from scipy import ndimage
 
-from gcs.grid import Grid
+from gcs.core.grid import Grid
+from gcs.core.sensing import fov_radius
 
 
 class Holes(NamedTuple):
@@ -55,4 +56,4 @@ def find_holes(centres: np.ndarray, radii: np.ndarray, grid: Grid) -> Holes:
 def count_holes(states: np.ndarray, grid: Grid, r: float) -> int:
     """Number of holes for states (n, 4) rows (x, y, z, lambda); Delta = r z / lambda."""
     s = np.asarray(states, float).reshape(-1, 4)
-    return find_holes(s[:, :2], r * s[:, 2] / s[:, 3], grid).count
+    return find_holes(s[:, :2], fov_radius(s[:, 2], s[:, 3], r), grid).count

@@ -11,14 +11,83 @@ agents picks the same diagonal.
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
+from numba import njit
 
-from gcs import kernels
+from gcs.core.barrier import power_center
 
 _TIE = 1e-7  # m^2
 _TOL = 1e-12
+
+
+@njit(cache=True)
+def _power_edges(c: np.ndarray, w: np.ndarray, pairs: np.ndarray, tol: float) -> np.ndarray:
+    """(P,) bool: the power cells of pairs[p] = (a, b) share a segment longer than tol.
+
+    Along the radical axis P(t) = P0 + t d of a and b, every other circle k needs
+    pow_k - pow_a = alpha_k t + beta_k >= 0; the feasible t form an interval [lo, hi].
+    """
+    m = c.shape[0]
+    out = np.zeros(pairs.shape[0], dtype=np.bool_)
+    for p in range(pairs.shape[0]):
+        a, b = pairs[p, 0], pairs[p, 1]
+        nx, ny = c[b, 0] - c[a, 0], c[b, 1] - c[a, 1]
+        nn = nx * nx + ny * ny
+        if nn == 0.0:
+            continue
+        sqa = c[a, 0] ** 2 + c[a, 1] ** 2
+        rhs = c[b, 0] ** 2 + c[b, 1] ** 2 - sqa - w[b] + w[a]
+        p0x, p0y = nx * rhs / (2.0 * nn), ny * rhs / (2.0 * nn)
+        inv = 1.0 / math.sqrt(nn)
+        dx, dy = -ny * inv, nx * inv
+        lo, hi = -np.inf, np.inf
+        ok = True
+        for k in range(m):
+            if k == a or k == b:
+                continue
+            ex, ey = c[k, 0] - c[a, 0], c[k, 1] - c[a, 1]
+            alpha = -2.0 * (dx * ex + dy * ey)
+            beta = -2.0 * (p0x * ex + p0y * ey) + (c[k, 0] ** 2 + c[k, 1] ** 2 - sqa) - w[k] + w[a]
+            if abs(alpha) <= 1e-15:
+                if beta < -tol * (1.0 + abs(beta)):
+                    ok = False
+                    break
+                continue
+            t = -beta / alpha
+            if alpha > 0:
+                lo = max(lo, t)
+            else:
+                hi = min(hi, t)
+            if hi - lo <= tol:
+                ok = False
+                break
+        out[p] = ok and hi - lo > tol
+    return out
+
+
+@njit(cache=True)
+def _power_vertices(c: np.ndarray, w: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """(T,) bool: the radical centre of tris[t] = (a, b, k) exists (centres not collinear) and no other
+    circle has a smaller power there (it is a vertex of the power diagram)."""
+    m = c.shape[0]
+    out = np.zeros(tris.shape[0], dtype=np.bool_)
+    for t in range(tris.shape[0]):
+        a, b, k = tris[t, 0], tris[t, 1], tris[t, 2]
+        good, vx, vy, _, _ = power_center(c[a, 0], c[a, 1], w[a], c[b, 0], c[b, 1], w[b], c[k, 0], c[k, 1], w[k])
+        if not good:
+            continue
+        pa = (c[a, 0] - vx) ** 2 + (c[a, 1] - vy) ** 2 - w[a]
+        limit = pa - 1e-9 * (1.0 + abs(pa))
+        ok = True
+        for q in range(m):
+            if (c[q, 0] - vx) ** 2 + (c[q, 1] - vy) ** 2 - w[q] < limit:
+                ok = False
+                break
+        out[t] = ok
+    return out
 
 
 def tie_break(ids: np.ndarray) -> np.ndarray:
@@ -48,7 +117,7 @@ def power_edges(centres: np.ndarray, radii: np.ndarray, ids: np.ndarray,
     if m < 2 or (pairs is not None and not pairs):
         return set()
     ab = np.array(pairs, dtype=np.int64).reshape(-1, 2) if pairs is not None else _all_pairs(m)
-    keep = kernels.power_edges(c, _weights(radii, ids), ab, _TOL)
+    keep = _power_edges(c, _weights(radii, ids), ab, _TOL)
     return set(map(tuple, ab[keep].tolist()))
 
 
@@ -68,7 +137,7 @@ def regular_triangles(centres: np.ndarray, radii: np.ndarray, ids: np.ndarray,
     if not cand:
         return []
     t = np.array(cand, dtype=np.int64)
-    ok = kernels.power_vertices(c, w, t)
+    ok = _power_vertices(c, w, t)
     return [(int(x), int(y), int(z)) for x, y, z in t[ok]]
 
 

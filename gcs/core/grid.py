@@ -10,8 +10,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gcs.mission import Mission
-
 
 def density(qx: np.ndarray, qy: np.ndarray, base: float,
             gaussians: list[tuple[float, np.ndarray, np.ndarray]]) -> np.ndarray:
@@ -78,9 +76,3 @@ def make_grid(polygon: np.ndarray, resolution: float, base: float,
     phi = density(x[None, :], y[:, None], base, gaussians)
     weight = np.where(inside, phi * resolution**2, 0.0)
     return Grid(x=x, y=y, res=float(resolution), inside=inside, phi=phi, weight=weight)
-
-
-def mission_grid(mission: Mission, resolution: float | None = None) -> Grid:
-    """The grid of a mission, at its own resolution unless another is given."""
-    gaussians = [(g.weight, np.array(g.mean), np.array(g.cov)) for g in mission.gaussians]
-    return make_grid(mission.polygon, resolution or mission.resolution, mission.density_base, gaussians)

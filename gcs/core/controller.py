@@ -25,13 +25,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from gcs import kernels
-from gcs.coverage import FieldCache, LocalCoverage, local_coverage
-from gcs.grid import Grid
-from gcs.mission import Mission
-from gcs.neighbours import fov_overlap, power_edges, regular_triangles
-from gcs.qp import FilterQP
-from gcs.sensing import SensingModel
+from gcs.core.barrier import hole_barriers
+from gcs.core.coverage import FieldCache, LocalCoverage, local_coverage
+from gcs.core.grid import Grid
+from gcs.core.neighbours import fov_overlap, power_edges, regular_triangles
+from gcs.core.qp import FilterQP
+from gcs.core.sensing import SensingModel, fov_radius
 
 MAX_HOLE_ROWS = 24
 MAX_SEPARATION_ROWS = 8
@@ -39,18 +38,32 @@ _OCTAGON = np.array([[math.cos(a), math.sin(a)] for a in np.arange(4) * math.pi 
 
 
 @dataclass(frozen=True)
-class ControllerConfig:
-    """Everything an agent's controller needs, taken from the mission once."""
+class Gains:
+    """Gradient-to-input gains of the nominal law u_nom = K dH/dp_i, K = diag(gain, gain, gain, zoom_gain)
+    (the mission file's [controller])."""
 
-    model: SensingModel
-    dt: float
-    gain: float
-    zoom_gain: float
-    cbf_enabled: bool
+    gain: float = 1e-3
+    zoom_gain: float = 1e-3
+
+
+@dataclass(frozen=True)
+class BarrierSettings:
+    """The hole barriers and the filter QP (the mission file's [cbf]): enabled; M: margin [m]; w_lambda:
+    QP weight of dlambda/dt; alpha_gain: gain of alpha(h); limits_gain: gain of the limit barriers."""
+
+    enabled: bool
     M: float
     w_lambda: float
-    alpha_gain: float
-    limits_gain: float
+    alpha_gain: float = 1.0
+    limits_gain: float = 1.0
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What the QP keeps every input and state within (the mission file's [limits]): speed, climb [m/s],
+    zoom_rate [lens unit/s], z_min, z_max [m], focal_min, focal_max [lens unit], min_separation [m] (0 =
+    off), geofence (FOV centres stay in Q)."""
+
     speed: float
     climb: float
     zoom_rate: float
@@ -58,24 +71,26 @@ class ControllerConfig:
     z_max: float
     focal_min: float
     focal_max: float
-    min_separation: float
-    fence: np.ndarray | None  # (V, 2) ccw polygon the FOV centres stay in, or None
+    min_separation: float = 0.0
+    geofence: bool = True
 
-    @classmethod
-    def from_mission(cls, m: Mission, cbf: bool | None = None) -> ControllerConfig:
-        return cls(
-            model=SensingModel(m.r, m.kappa, m.R, m.sigma), dt=m.dt, gain=m.gain, zoom_gain=m.zoom_gain,
-            cbf_enabled=m.cbf_enabled if cbf is None else cbf, M=m.M, w_lambda=m.w_lambda,
-            alpha_gain=m.alpha_gain, limits_gain=m.limits_gain, speed=m.speed, climb=m.climb,
-            zoom_rate=m.zoom_rate, z_min=m.z_min, z_max=m.z_max, focal_min=m.focal_min,
-            focal_max=m.focal_max, min_separation=m.min_separation,
-            fence=m.polygon if m.geofence else None,
-        )
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Everything an agent's controller needs. fence: (V, 2) ccw polygon the FOV centres stay in, or
+    None; dt: control period [s]."""
+
+    model: SensingModel
+    dt: float
+    gains: Gains
+    cbf: BarrierSettings
+    limits: Limits
+    fence: np.ndarray | None
 
     @property
     def rows(self) -> int:
         fence = 0 if self.fence is None else len(self.fence)
-        sep = MAX_SEPARATION_ROWS if self.min_separation > 0 else 0
+        sep = MAX_SEPARATION_ROWS if self.limits.min_separation > 0 else 0
         return MAX_HOLE_ROWS + len(_OCTAGON) + 2 + fence + sep
 
     @cached_property
@@ -90,13 +105,13 @@ class ControllerConfig:
 
     def make_qp(self) -> FilterQP:
         """A filter QP sized for this configuration (one per agent, reused every step)."""
-        return FilterQP(self.rows, self.w_lambda)
+        return FilterQP(self.rows, self.cbf.w_lambda)
 
     def alpha(self, h: float) -> float:
         """Extended class-K function of the hole barriers."""
         if h >= 0:
-            return min(self.alpha_gain * h**3, h / self.dt)
-        return min(self.alpha_gain * h**3, min(self.limits_gain, 1.0 / self.dt) * h)
+            return min(self.cbf.alpha_gain * h**3, h / self.dt)
+        return min(self.cbf.alpha_gain * h**3, min(self.cbf.limits_gain, 1.0 / self.dt) * h)
 
 
 class Perception(NamedTuple):
@@ -119,13 +134,10 @@ class Decision(NamedTuple):
     h_min: float | None
 
 
-def _radius(p: np.ndarray, r: float) -> np.ndarray:
-    return r * p[..., 2] / p[..., 3]
-
-
 def reaching(p_i: np.ndarray, nbr_states: np.ndarray, r: float) -> np.ndarray:
     """(m,) bool: the neighbour's field of view overlaps agent i's (only those can change its controller)."""
-    return np.linalg.norm(nbr_states[:, :2] - p_i[:2], axis=1) < _radius(nbr_states, r) + _radius(p_i, r)
+    reach = fov_radius(nbr_states[:, 2], nbr_states[:, 3], r) + fov_radius(p_i[2], p_i[3], r)
+    return np.linalg.norm(nbr_states[:, :2] - p_i[:2], axis=1) < reach
 
 
 def perceive(own_id: int, p_i: np.ndarray, nbr_ids: np.ndarray, nbr_states: np.ndarray, grid: Grid,
@@ -145,7 +157,7 @@ def perceive(own_id: int, p_i: np.ndarray, nbr_ids: np.ndarray, nbr_states: np.n
     ids, states = nbr_ids[reach], nbr_states[reach]
     lc = coverage if coverage is not None else local_coverage(p_i, states, grid, cfg.model, cache)
     centres = np.vstack([p_i[:2], states[:, :2]])
-    radii = np.concatenate([[_radius(p_i, r)], _radius(states, r)])
+    radii = np.concatenate([[fov_radius(p_i[2], p_i[3], r)], fov_radius(states[:, 2], states[:, 3], r)])
     all_ids = np.concatenate([[own_id], ids])
     pe = power_edges(centres, radii, all_ids)
     overlap = fov_overlap(centres, radii)
@@ -164,26 +176,26 @@ def _limit_rows(p_i: np.ndarray, nbr_states: np.ndarray, cfg: ControllerConfig
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rows A (k, 4) and bounds lo, hi (k,) of the speed, climb, zoom, altitude, focal-length, geofence
     and separation limits. Row 4 is vz, row 5 dlambda/dt."""
-    gamma = min(cfg.limits_gain, 1.0 / cfg.dt)
+    gamma = min(cfg.cbf.limits_gain, 1.0 / cfg.dt)
     A = [cfg.static_rows]
-    a = cfg.speed * math.cos(math.pi / 8)  # octagon inscribed in the speed circle
+    a = cfg.limits.speed * math.cos(math.pi / 8)  # octagon inscribed in the speed circle
     z, lam = float(p_i[2]), float(p_i[3])
-    low_z = _clip(-gamma * (z - cfg.z_min), cfg.climb)
-    high_z = _clip(gamma * (cfg.z_max - z), cfg.climb)
-    low_l = _clip(-gamma * (lam - cfg.focal_min), cfg.zoom_rate)
-    high_l = _clip(gamma * (cfg.focal_max - lam), cfg.zoom_rate)
+    low_z = _clip(-gamma * (z - cfg.limits.z_min), cfg.limits.climb)
+    high_z = _clip(gamma * (cfg.limits.z_max - z), cfg.limits.climb)
+    low_l = _clip(-gamma * (lam - cfg.limits.focal_min), cfg.limits.zoom_rate)
+    high_l = _clip(gamma * (cfg.limits.focal_max - lam), cfg.limits.zoom_rate)
     lo = [np.array([-a, -a, -a, -a, min(low_z, high_z), min(low_l, high_l)])]
     hi = [np.array([a, a, a, a, high_z, high_l])]
     if cfg.fence is not None:
         n_in = cfg.static_rows[6:, :2]
         lo.append(-gamma * np.einsum("ij,ij->i", n_in, p_i[:2] - cfg.fence))
         hi.append(np.full(len(cfg.fence), math.inf))
-    if cfg.min_separation > 0 and len(nbr_states):
+    if cfg.limits.min_separation > 0 and len(nbr_states):
         diff = p_i[:3] - nbr_states[:, :3]
         dist2 = np.sum(diff * diff, axis=1)
         near = np.argsort(dist2)[:MAX_SEPARATION_ROWS]
         A.append(np.hstack([2.0 * diff[near], np.zeros((len(near), 1))]))
-        lo.append(-gamma * (dist2[near] - cfg.min_separation**2))
+        lo.append(-gamma * (dist2[near] - cfg.limits.min_separation**2))
         hi.append(np.full(len(near), math.inf))
     return np.vstack(A), np.concatenate(lo), np.concatenate(hi)
 
@@ -202,7 +214,7 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
     where = {j: k for k, j in enumerate(nbr_ids.tolist())}
     by_id = {j: nbr_states[where[j]] for jk in perception.triangles for j in jk if j in where}
     g = perception.grad
-    u_nom = np.array([cfg.gain * g[0], cfg.gain * g[1], cfg.gain * g[2], cfg.zoom_gain * g[3]])
+    u_nom = np.array([cfg.gains.gain * g[0], cfg.gains.gain * g[1], cfg.gains.gain * g[2], cfg.gains.zoom_gain * g[3]])
     barriers: list[tuple[int, int, float]] = []
     rows: list[np.ndarray] = []
     lo: list[float] = []
@@ -214,12 +226,12 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
     if tris:
         pj = np.array([by_id[j] for j, _ in tris])
         pk = np.array([by_id[k] for _, k in tris])
-        hs, grads, ok = kernels.hole_barriers(p_i, pj, pk, cfg.model.r, cfg.M)
+        hs, grads, _, ok = hole_barriers(p_i, pj, pk, cfg.model.r, cfg.cbf.M)
         for (j, k), h, gh, good in zip(tris, hs, grads, ok, strict=True):
             if not good:
                 continue  # collinear centres: no radical centre, no triangle (Assumption 2)
             barriers.append((j, k, float(h)))
-            if cfg.cbf_enabled and len(barriers) <= MAX_HOLE_ROWS:
+            if cfg.cbf.enabled and len(barriers) <= MAX_HOLE_ROWS:
                 rows.append(gh)
                 lo.append(-cfg.alpha(float(h)))
                 hi.append(math.inf)

@@ -1,0 +1,106 @@
+"""The hole barrier h_ijk of eq. (24): keep the radical centre of three fields of view inside agent i's.
+
+Frames: ground plane of the world frame, metres. States p = (x, y, z, lambda).
+The paper's C_ij (eq. 22) is misprinted; here it is the one that gives equal power on the radical axis:
+    C_ij = x_i^2 - x_j^2 + y_i^2 - y_j^2 - Delta_i^2 + Delta_j^2,   Delta = r z / lambda.
+One radical-centre solver (`power_center`, eq. 23 by Cramer's rule) serves the barrier and the power
+diagram's vertices (gcs.core.neighbours).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from gcs.core.sensing import fov_radius
+
+
+@njit(cache=True)
+def power_center(ax: float, ay: float, wa: float, bx: float, by: float, wb: float, kx: float, ky: float,
+                 wk: float) -> tuple[bool, float, float, float, float]:
+    """The point v of equal power |v - c|^2 - w to three circles (centre, weight w = radius^2 [m^2]).
+
+    Returns (ok, vx, vy, ix, iy); ok is False when the centres are collinear or coincide. With
+    M = [[A_ab, B_ab], [A_ak, B_ak]] the radical axes' normals (eq. 22) and M v = -C (eq. 23),
+    (ix, iy) = M^-1 [1, 1]: what dv/dp_a needs, since C_ab and C_ak depend on circle a alike."""
+    sq = ax * ax + ay * ay - wa
+    a_ij, b_ij = 2.0 * (bx - ax), 2.0 * (by - ay)
+    c_ij = sq - bx**2 - by**2 + wb
+    a_ik, b_ik = 2.0 * (kx - ax), 2.0 * (ky - ay)
+    c_ik = sq - kx**2 - ky**2 + wk
+    det = a_ij * b_ik - b_ij * a_ik
+    scale = max(abs(a_ij), abs(b_ij), abs(a_ik), abs(b_ik), 1e-300) ** 2
+    if abs(det) <= 1e-12 * scale:
+        return False, math.nan, math.nan, math.nan, math.nan
+    vx = (b_ij * c_ik - c_ij * b_ik) / det
+    vy = (c_ij * a_ik - a_ij * c_ik) / det
+    return True, vx, vy, (b_ik - b_ij) / det, (a_ij - a_ik) / det
+
+
+@njit(cache=True)
+def hole_barriers(p_i: np.ndarray, pj: np.ndarray, pk: np.ndarray, r: float, M: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """h_ijk (T,) [m^2], dh/dp_i (T, 4), radical centres v (T, 2) [m] for the triangles (i, pj[t], pk[t]);
+    ok (T,) False where the centres are collinear (no radical centre). p_i (4,), pj and pk (T, 4).
+
+    h_ijk = (Delta_i - M)^2 - |v_ijk - c_i|^2, positive when the radical centre lies more than M inside
+    agent i's field of view."""
+    T = pj.shape[0]
+    h = np.zeros(T)
+    grad = np.zeros((T, 4))
+    v = np.full((T, 2), np.nan)
+    ok = np.zeros(T, dtype=np.bool_)
+    x, y, z, lam = p_i[0], p_i[1], p_i[2], p_i[3]
+    di = fov_radius(z, lam, r)
+    for t in range(T):
+        dj = fov_radius(pj[t, 2], pj[t, 3], r)
+        dk = fov_radius(pk[t, 2], pk[t, 3], r)
+        good, vx, vy, ix, iy = power_center(x, y, di * di, pj[t, 0], pj[t, 1], dj * dj, pk[t, 0], pk[t, 1], dk * dk)
+        if not good:
+            continue
+        # dv/dp_i = -M^-1 [1, 1]^T row, row = d(C + A vx + B vy)/dp_i (the same for both axes).
+        row0 = 2.0 * x - 2.0 * vx
+        row1 = 2.0 * y - 2.0 * vy
+        row2 = -2.0 * di * r / lam
+        row3 = 2.0 * di * r * z / (lam * lam)
+        rx, ry = vx - x, vy - y
+        m = di - M
+        h[t] = m * m - (rx * rx + ry * ry)
+        # dh = 2 (Delta - M) dDelta - 2 rel . (dv - dc_i)
+        s = rx * ix + ry * iy  # rel . M^-1 [1, 1]
+        grad[t, 0] = 2.0 * s * row0 + 2.0 * rx
+        grad[t, 1] = 2.0 * s * row1 + 2.0 * ry
+        grad[t, 2] = 2.0 * m * (r / lam) + 2.0 * s * row2
+        grad[t, 3] = 2.0 * m * (-r * z / (lam * lam)) + 2.0 * s * row3
+        v[t, 0], v[t, 1] = vx, vy
+        ok[t] = True
+    return h, grad, v, ok
+
+
+class Barrier(NamedTuple):
+    """h_ijk [m^2] and its gradient dh/dp_i (4,) [m^2 per unit of (x, y, z, lambda)]; v: radical centre."""
+
+    h: float
+    grad: np.ndarray
+    v: np.ndarray
+
+
+def h_ijk(p_i: np.ndarray, p_j: np.ndarray, p_k: np.ndarray, r: float, M: float) -> Barrier:
+    """h_ijk = (Delta_i - M)^2 - |v_ijk - c_i|^2, eq. (24), and its analytic gradient in p_i.
+
+    Raises ValueError when the centres are collinear or coincide (Assumption 2 fails)."""
+    h, grad, v, ok = hole_barriers(np.asarray(p_i, float).reshape(4), np.asarray(p_j, float).reshape(1, 4),
+                                   np.asarray(p_k, float).reshape(1, 4), float(r), float(M))
+    if not ok[0]:
+        raise ValueError("radical centre undefined: the three field-of-view centres are collinear or coincide")
+    return Barrier(float(h[0]), grad[0], v[0])
+
+
+def radical_center(p_i: np.ndarray, p_j: np.ndarray, p_k: np.ndarray, r: float) -> np.ndarray:
+    """v_ijk (2,) [m]: the point with equal power to the three fields of view, eq. (23).
+
+    Raises ValueError when two centres coincide or the three are collinear (Assumption 2 fails)."""
+    return h_ijk(p_i, p_j, p_k, r, 0.0).v

@@ -1,0 +1,314 @@
+"""The locational cost H = H_C - H_O (eqs. 5-7) and each agent's gradient dH/dp_i (eq. 13).
+
+All integrals are sums over the grid cells of Q; each agent touches only the cells its field of view
+can reach. Pointwise the integrand of H is (2 max_i f_i - sum_i f_i) phi: H_C counts the best camera,
+H_O the others that see the point too.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from gcs.core.grid import Grid
+from gcs.core.sensing import SensingModel, field, fov_radius
+
+# Compiled passes over grid cells. eq. (13) on one window, then the team's passes built on it.
+
+@njit(cache=True, fastmath=True)
+def gradient_pass(x: float, y: float, z: float, lam: float, r: float, kappa: float, R: float, sigma: float,
+             qx: np.ndarray, qy: np.ndarray, weight: np.ndarray, f_own: np.ndarray, best_other: np.ndarray,
+             mine: np.ndarray) -> np.ndarray:
+    """Eq. (13) on a window: sum of +-weight * df/dp over the cells agent p sees, + where its f is at
+    least best_other, - where another agent sees the cell better. Returns (4,); fills mine (ny, nx) with
+    the cells of V_i (f > 0 and f >= best_other).
+
+    f_own is the agent's own field on the window, from `field`: the cells are assigned by comparing values
+    that all come from `field`, so equal fields tie exactly, and this loop may be compiled with fastmath.
+    """
+    ny, nx = qy.size, qx.size
+    s = math.sqrt(lam * lam + r * r)
+    B = lam / s
+    inv_one_b = 1.0 / (1.0 - B)
+    Bk = B**kappa
+    Bk1 = B ** (kappa - 1.0)
+    dB = r * r / (s * s * s)
+    dpers_lam = dB * inv_one_b * inv_one_b
+    dres_lam = kappa * Bk1 * dB
+    inv_s2 = 1.0 / (sigma * sigma)
+    inv_Bk = 1.0 / Bk
+    gx = 0.0
+    gy = 0.0
+    gz = 0.0
+    gl = 0.0
+    for j in range(ny):
+        dy = qy[j] - y
+        for i in range(nx):
+            f = f_own[j, i]
+            if f <= 0.0:
+                mine[j, i] = False
+                continue
+            w = weight[j, i]
+            if f >= best_other[j, i]:
+                mine[j, i] = True
+            else:
+                mine[j, i] = False
+                w = -w
+            dx = qx[i] - x
+            d = math.sqrt(dx * dx + dy * dy + z * z)
+            inv_d = 1.0 / d
+            zd = z * inv_d
+            f_pers = (zd - B) * inv_one_b
+            # f = f_pers B^kappa g with f > 0 here, so f_pers > 0: recover g without a second exp.
+            f_res = f / f_pers
+            g = f_res * inv_Bk
+            inv_d3 = inv_d * inv_d * inv_d
+            C = f_res * (d - R) * inv_d * inv_s2
+            k_xy = z * inv_d3 * inv_one_b * f_res + f_pers * C
+            k_z = (inv_d - z * z * inv_d3) * inv_one_b * f_res - f_pers * C * z
+            k_l = (zd - 1.0) * dpers_lam * f_res + f_pers * dres_lam * g
+            gx += w * k_xy * dx
+            gy += w * k_xy * dy
+            gz += w * k_z
+            gl += w * k_l
+    out = np.empty(4)
+    out[0] = gx
+    out[1] = gy
+    out[2] = gz
+    out[3] = gl
+    return out
+
+
+@njit(cache=True)
+def _merge_best(best: np.ndarray, owner: np.ndarray, f: np.ndarray, by: int, bx: int, fy: int, fx: int,
+               h: int, w: int, k: int) -> None:
+    """best[by:by+h, bx:bx+w] = max(best, f[fy:fy+h, fx:fx+w]), owner = k where f is strictly larger."""
+    for j in range(h):
+        for i in range(w):
+            v = f[fy + j, fx + i]
+            if v > best[by + j, bx + i]:
+                best[by + j, bx + i] = v
+                owner[by + j, bx + i] = k
+
+
+@njit(cache=True)
+def _touching(mine: np.ndarray, owner: np.ndarray, inside: np.ndarray, count: int) -> np.ndarray:
+    """(count,) bool: agent k owns a cell of Q that is 8-adjacent to a cell of `mine` (ny, nx)."""
+    ny, nx = mine.shape
+    out = np.zeros(count, dtype=np.bool_)
+    for j in range(ny):
+        for i in range(nx):
+            k = owner[j, i]
+            if k < 0 or mine[j, i] or not inside[j, i]:
+                continue
+            for dj in range(-1, 2):
+                jj = j + dj
+                if jj < 0 or jj >= ny:
+                    continue
+                for di in range(-1, 2):
+                    ii = i + di
+                    if 0 <= ii < nx and mine[jj, ii]:
+                        out[k] = True
+    return out
+
+
+@njit(cache=True)
+def _team_fields(states: np.ndarray, r: float, kappa: float, R: float, sigma: float, gx: np.ndarray,
+                gy: np.ndarray, win: np.ndarray, off: np.ndarray, total: int) -> np.ndarray:
+    """The fields of a whole team, each on its own window win[a] = (j0, j1, i0, i1), stored flat at
+    off[a]."""
+    out = np.zeros(total)
+    for a in range(states.shape[0]):
+        j0, j1, i0, i1 = win[a, 0], win[a, 1], win[a, 2], win[a, 3]
+        if j1 <= j0 or i1 <= i0:
+            continue
+        block = field(states[a, 0], states[a, 1], states[a, 2], states[a, 3], r, kappa, R, sigma,
+                      gx[i0:i1], gy[j0:j1])
+        out[off[a]:off[a] + (j1 - j0) * (i1 - i0)] = block.ravel()
+    return out
+
+
+@njit(cache=True)
+def _team_gradients(states: np.ndarray, r: float, kappa: float, R: float, sigma: float, gx: np.ndarray,
+                   gy: np.ndarray, weight: np.ndarray, inside: np.ndarray, win: np.ndarray, off: np.ndarray,
+                   flat: np.ndarray, nbr_ptr: np.ndarray, nbr_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What `local_coverage` computes, for every agent a from the fields of its neighbours
+    nbr_idx[nbr_ptr[a]:nbr_ptr[a + 1]] (in that order): gradients (n, 4) and, aligned with nbr_idx,
+    whether that neighbour's conic Voronoi cell touches a's. One compiled pass instead of a Python loop of
+    small kernel calls: the per-call overhead, not the arithmetic, dominated with many agents."""
+    n = states.shape[0]
+    grads = np.zeros((n, 4))
+    touch = np.zeros(nbr_idx.size, dtype=np.bool_)
+    for a in range(n):
+        j0, j1, i0, i1 = win[a, 0], win[a, 1], win[a, 2], win[a, 3]
+        h, w = j1 - j0, i1 - i0
+        if h <= 0 or w <= 0:
+            continue
+        f_own = flat[off[a]:off[a] + h * w].reshape(h, w)
+        best = np.zeros((h, w))
+        owner = np.full((h, w), -1, dtype=np.int64)
+        for e in range(nbr_ptr[a], nbr_ptr[a + 1]):
+            q = nbr_idx[e]
+            qj0, qj1, qi0, qi1 = win[q, 0], win[q, 1], win[q, 2], win[q, 3]
+            oj0, oj1 = max(j0, qj0), min(j1, qj1)
+            oi0, oi1 = max(i0, qi0), min(i1, qi1)
+            if oj1 <= oj0 or oi1 <= oi0:
+                continue
+            fq = flat[off[q]:off[q] + (qj1 - qj0) * (qi1 - qi0)].reshape(qj1 - qj0, qi1 - qi0)
+            _merge_best(best, owner, fq, oj0 - j0, oi0 - i0, oj0 - qj0, oi0 - qi0, oj1 - oj0, oi1 - oi0,
+                       e - nbr_ptr[a])
+        mine = np.empty((h, w), dtype=np.bool_)
+        g = gradient_pass(states[a, 0], states[a, 1], states[a, 2], states[a, 3], r, kappa, R, sigma, gx[i0:i1],
+                     gy[j0:j1], weight[j0:j1, i0:i1], f_own, best, mine)
+        for c in range(4):
+            grads[a, c] = g[c]
+        t = _touching(mine, owner, inside[j0:j1, i0:i1], nbr_ptr[a + 1] - nbr_ptr[a])
+        for e in range(nbr_ptr[a + 1] - nbr_ptr[a]):
+            touch[nbr_ptr[a] + e] = t[e]
+    return grads, touch
+
+
+class Cost(NamedTuple):
+    """H = H_C - H_O [importance units]: coverage quality minus overlap loss."""
+
+    H: float
+    H_C: float
+    H_O: float
+
+
+def coverage_cost(states: np.ndarray, grid: Grid, model: SensingModel) -> Cost:
+    """H, H_C and H_O of a team. states: (n, 4) rows (x, y, z, lambda)."""
+    best = np.zeros(grid.shape)
+    total = np.zeros(grid.shape)
+    for p in np.asarray(states, dtype=float):
+        sy, sx = grid.window(p[0], p[1], float(fov_radius(p[2], p[3], model.r)))
+        if sy.start == sy.stop or sx.start == sx.stop:
+            continue
+        f = field(*(float(v) for v in p), model.r, model.kappa, model.R, model.sigma, grid.x[sx], grid.y[sy])
+        np.maximum(best[sy, sx], f, out=best[sy, sx])
+        total[sy, sx] += f
+    h_c = float(np.vdot(grid.weight, best))
+    h_o = float(np.vdot(grid.weight, total - best))
+    return Cost(h_c - h_o, h_c, h_o)
+
+
+class LocalCoverage(NamedTuple):
+    """What agent i learns about coverage from its own state and its neighbours' states.
+
+    grad: (4,) dH/dp_i, eq. (13), before any gain or barrier.
+    conic_neighbours: indices into `others` of the agents whose conic Voronoi cells (4) touch V_i
+    (cells 8-adjacent on the grid), sorted.
+    """
+
+    grad: np.ndarray
+    conic_neighbours: tuple[int, ...]
+
+
+def _overlap(a: slice, b: slice) -> slice:
+    return slice(max(a.start, b.start), max(min(a.stop, b.stop), max(a.start, b.start)))
+
+
+def agent_window(grid: Grid, p: np.ndarray, r: float) -> tuple[slice, slice]:
+    """Cells of an agent's field of view (state p (4,)), with one cell of padding for adjacency at the
+    rim: the window on which its field, gradient and conic-Voronoi cell are computed."""
+    return grid.window(p[0], p[1], float(fov_radius(p[2], p[3], r)) + grid.res)
+
+
+class FieldCache:
+    """f of agents on their own windows, memoised by exact state.
+
+    f is a pure function of an agent's state and the grid, so a team stepped in one process computes
+    each agent's field once and lets its neighbours read it; a lone agent fills it for itself. Use a
+    fresh cache per control step.
+    """
+
+    def __init__(self, grid: Grid, model: SensingModel):
+        self.grid, self.model = grid, model
+        self._fields: dict[tuple[float, ...], tuple[slice, slice, np.ndarray]] = {}
+
+    def window(self, p: np.ndarray) -> tuple[slice, slice]:
+        return agent_window(self.grid, p, self.model.r)
+
+    def field(self, p: np.ndarray) -> tuple[slice, slice, np.ndarray]:
+        """f of the agent in state p (4,) on its window: (rows, cols, f (ny, nx))."""
+        key = (float(p[0]), float(p[1]), float(p[2]), float(p[3]))
+        hit = self._fields.get(key)
+        if hit is None:
+            sy, sx = self.window(p)
+            m = self.model
+            hit = (sy, sx, field(*key, m.r, m.kappa, m.R, m.sigma, self.grid.x[sx], self.grid.y[sy]))
+            self._fields[key] = hit
+        return hit
+
+
+def local_coverage(p_i: np.ndarray, others: np.ndarray, grid: Grid, model: SensingModel,
+                   cache: FieldCache | None = None) -> LocalCoverage:
+    """Agent i's gradient of H and its conic-Voronoi neighbours, from its own state p_i (4,) and the
+    states of the other agents it knows of, others (m, 4).
+
+    Only agents whose field of view reaches i's own can change the result; passing more is harmless.
+    """
+    p_i = np.asarray(p_i, dtype=float)
+    others = np.asarray(others, dtype=float).reshape(-1, 4)
+    if cache is None:
+        cache = FieldCache(grid, model)
+    sy, sx, f_own = cache.field(p_i)
+    ny, nx = sy.stop - sy.start, sx.stop - sx.start
+    if ny == 0 or nx == 0:
+        return LocalCoverage(np.zeros(4), ())
+    best_other = np.zeros((ny, nx))
+    owner = np.full((ny, nx), -1, dtype=np.int64)
+    for k, p in enumerate(others):
+        wy, wx, f = cache.field(p)
+        oy, ox = _overlap(sy, wy), _overlap(sx, wx)
+        if oy.start == oy.stop or ox.start == ox.stop:
+            continue
+        _merge_best(best_other, owner, f, oy.start - sy.start, ox.start - sx.start,
+                           oy.start - wy.start, ox.start - wx.start, oy.stop - oy.start, ox.stop - ox.start, k)
+    # eq. (13): + on V_i (i sees q best), - on V_bar_i (i sees q, another sees it better).
+    mine = np.empty((ny, nx), dtype=np.bool_)
+    grad = gradient_pass(*(float(v) for v in p_i), model.r, model.kappa, model.R, model.sigma,
+                            grid.x[sx], grid.y[sy], grid.weight[sy, sx], f_own, best_other, mine)
+    # Conic Voronoi neighbours: agents owning a cell of Q 8-adjacent to a cell of V_i.
+    near = np.flatnonzero(_touching(mine, owner, grid.inside[sy, sx], len(others)))
+    return LocalCoverage(grad, tuple(int(k) for k in near))
+
+
+def team_windows(states: np.ndarray, grid: Grid, model: SensingModel) -> np.ndarray:
+    """(n, 4) int rows (j0, j1, i0, i1): each agent's `agent_window`."""
+    win = np.zeros((len(states), 4), dtype=np.int64)
+    for a, p in enumerate(np.asarray(states, float)):
+        sy, sx = agent_window(grid, p, model.r)
+        win[a] = (sy.start, sy.stop, sx.start, sx.stop)
+    return win
+
+
+def team_local_coverage(states: np.ndarray, neighbours: list[np.ndarray], grid: Grid,
+                        model: SensingModel) -> list[LocalCoverage]:
+    """`local_coverage` for every agent of a team at once: agent a from the agents neighbours[a] (indices
+    into states, in the order its controller lists them). The same numbers (bit for bit), computed for the
+    whole team in one compiled pass; the offline simulator's fast path."""
+    states = np.ascontiguousarray(states, dtype=float)
+    n = len(states)
+    win = team_windows(states, grid, model)
+    sizes = (win[:, 1] - win[:, 0]).clip(0) * (win[:, 3] - win[:, 2]).clip(0)
+    off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    m = model
+    flat = _team_fields(states, m.r, m.kappa, m.R, m.sigma, grid.x, grid.y, win, off, int(sizes.sum()))
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    ptr[1:] = np.cumsum([len(nb) for nb in neighbours])
+    idx = np.concatenate([np.asarray(nb, dtype=np.int64) for nb in neighbours]) if ptr[-1] else np.zeros(0, np.int64)
+    grads, touch = _team_gradients(states, m.r, m.kappa, m.R, m.sigma, grid.x, grid.y, grid.weight,
+                                          grid.inside, win, off, flat, ptr, idx)
+    return [LocalCoverage(grads[a], tuple(int(k) for k in np.flatnonzero(touch[ptr[a]:ptr[a + 1]])))
+            for a in range(n)]
+
+
+def coverage_gradients(states: np.ndarray, grid: Grid, model: SensingModel) -> np.ndarray:
+    """dH/dp_i of every agent, shape (n, 4), each computed from the others' states."""
+    states = np.asarray(states, dtype=float)
+    idx = np.arange(len(states))
+    return np.array([local_coverage(states[i], states[idx != i], grid, model).grad for i in idx])

@@ -1,0 +1,74 @@
+"""A whole team's controllers stepped together in one process, from exact states: the offline simulator's
+and the in-process evaluation's fast path (every agent's coverage in one compiled pass).
+
+Each agent still uses only what it would hear of its neighbours: perceive from the agents that reach it,
+publish its edges, decide with its neighbours' edges, exactly the two calls a distributed team makes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gcs.core.controller import ControllerConfig, Decision, Perception, decide, perceive, reaching
+from gcs.core.coverage import team_local_coverage
+from gcs.core.grid import Grid
+from gcs.core.qp import FilterQP
+
+
+@dataclass
+class TeamStep:
+    """The outputs of one control step of the whole team, agents in mission order.
+
+    grad, u_nom, u: (n, 4); h_min: least barrier over the team (None without triangles);
+    fallbacks: (agent id, status) of every agent whose QP fell back; barriers: id -> ((j, k, h), ...).
+    """
+
+    grad: np.ndarray
+    u_nom: np.ndarray
+    u: np.ndarray
+    h_min: float | None
+    fallbacks: list[tuple[int, str]]
+    barriers: dict[int, tuple[tuple[int, int, float], ...]]
+    edges: dict[int, frozenset[int]]
+
+
+class Team:
+    """The controllers of a team, one filter QP per agent, stepped together from exact states."""
+
+    def __init__(self, ids: np.ndarray, cfg: ControllerConfig, grid: Grid):
+        self.ids = np.asarray(ids, dtype=int)
+        self.cfg = cfg
+        self.grid = grid
+        self.qps: dict[int, FilterQP] = {int(i): cfg.make_qp() for i in self.ids}
+
+    def step(self, states: np.ndarray, active: np.ndarray) -> TeamStep:
+        """Every active agent's controller from the other active agents' states. states: (n, 4)."""
+        n = len(self.ids)
+        idx = np.flatnonzero(active)
+        perceptions: dict[int, Perception] = {}
+        # Each agent's coverage from the agents that reach it, for the whole team in one compiled pass.
+        heard = {a: idx[idx != a] for a in idx}
+        near = {a: heard[a][reaching(states[a], states[heard[a]], self.cfg.model.r)] for a in idx}
+        local = team_local_coverage(states[idx], [np.searchsorted(idx, near[a]) for a in idx], self.grid,
+                                    self.cfg.model)
+        for a, lc in zip(idx, local, strict=True):
+            perceptions[a] = perceive(int(self.ids[a]), states[a], self.ids[near[a]], states[near[a]],
+                                      self.grid, self.cfg, coverage=lc)
+        edges = {int(self.ids[a]): perceptions[a].edges for a in idx}
+        grad, u_nom, u = np.zeros((n, 4)), np.zeros((n, 4)), np.zeros((n, 4))
+        fallbacks: list[tuple[int, str]] = []
+        barriers: dict[int, tuple[tuple[int, int, float], ...]] = {}
+        h_all: list[float] = []
+        for a in idx:
+            others = idx[idx != a]
+            d: Decision = decide(int(self.ids[a]), states[a], perceptions[a], self.ids[others], states[others],
+                                 edges, self.cfg, self.qps[int(self.ids[a])])
+            grad[a], u_nom[a], u[a] = perceptions[a].grad, d.u_nom, d.u
+            barriers[int(self.ids[a])] = d.barriers
+            if d.h_min is not None:
+                h_all.append(d.h_min)
+            if d.status != "solved":
+                fallbacks.append((int(self.ids[a]), d.status))
+        return TeamStep(grad, u_nom, u, min(h_all) if h_all else None, fallbacks, barriers, edges)
