@@ -181,12 +181,12 @@ class Fleet:
         for i in np.flatnonzero(lost) if lost.any() else ():
             act = int(P["COM_OBL_RC_ACT"][i])
             mode = FAILSAFE_MODES[act] if 0 <= act < len(FAILSAFE_MODES) else Px4Mode.AUTO_LAND
-            self.set_mode(i, mode, t)
+            self.set_mode(int(i), mode, t)
             ev.append(ModeEvent(int(i), mode, f"offboard setpoints lost for > {P['COM_OF_LOSS_T'][i]:g} s"))
         # Takeoff reached its altitude -> Hold (AUTO.LOITER), as PX4 does.
         done = (self.mode == M[Px4Mode.AUTO_TAKEOFF]) & armed & (self.pos[:, 2] >= self.takeoff_z - 0.05)
         for i in np.flatnonzero(done) if done.any() else ():
-            self.set_mode(i, Px4Mode.AUTO_LOITER, t)
+            self.set_mode(int(i), Px4Mode.AUTO_LOITER, t)
             ev.append(ModeEvent(int(i), Px4Mode.AUTO_LOITER, "takeoff altitude reached"))
         airborne = ~landed
         self.flown |= armed & airborne & (self.pos[:, 2] > 0.3)
@@ -198,10 +198,11 @@ class Fleet:
         auto_disarm = (armed & landed & (self.mode != M[Px4Mode.AUTO_TAKEOFF]) & (limit > 0)
                        & (t - since > limit) & ~self.frozen)
         for i in np.flatnonzero(auto_disarm) if auto_disarm.any() else ():
-            self.disarm(i)
-            if self.mode[i] in (M[Px4Mode.AUTO_LAND], M[Px4Mode.AUTO_RTL]):
-                self.set_mode(i, Px4Mode.AUTO_LOITER, t)
-            ev.append(ModeEvent(int(i), self.mode_of(i), "auto-disarmed on the ground"))
+            k = int(i)
+            self.disarm(k)
+            if self.mode[k] in (M[Px4Mode.AUTO_LAND], M[Px4Mode.AUTO_RTL]):
+                self.set_mode(k, Px4Mode.AUTO_LOITER, t)
+            ev.append(ModeEvent(k, self.mode_of(k), "auto-disarmed on the ground"))
         return ev
 
     def velocity_command(self, t: float) -> tuple[np.ndarray, np.ndarray]:

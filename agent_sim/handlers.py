@@ -206,9 +206,9 @@ def _camera_command(sim: Simulator, i: int, cmd: int, p: list[float]) -> MavResu
             return _bad(sim, i, cmd, str(e))
         sim.after_ack(lambda: sim.send_camera_state(i))
         return MavResult.ACCEPTED
-    mid = {MavCmd.REQUEST_CAMERA_INFORMATION: m.MAVLINK_MSG_ID_CAMERA_INFORMATION,
-           MavCmd.REQUEST_CAMERA_SETTINGS: m.MAVLINK_MSG_ID_CAMERA_SETTINGS,
-           MavCmd.REQUEST_CAMERA_CAPTURE_STATUS: m.MAVLINK_MSG_ID_CAMERA_CAPTURE_STATUS}.get(cmd)
+    mid: int | None = {int(MavCmd.REQUEST_CAMERA_INFORMATION): m.MAVLINK_MSG_ID_CAMERA_INFORMATION,
+                       int(MavCmd.REQUEST_CAMERA_SETTINGS): m.MAVLINK_MSG_ID_CAMERA_SETTINGS,
+                       int(MavCmd.REQUEST_CAMERA_CAPTURE_STATUS): m.MAVLINK_MSG_ID_CAMERA_CAPTURE_STATUS}.get(cmd)
     if cmd == MavCmd.REQUEST_MESSAGE:
         mid = _num(p[0])
     elif mid is None:

@@ -63,6 +63,7 @@ class Snapshot:
     def lla(self) -> list:  # (N, 3) lat, lon [deg], alt [m AMSL]
         if self._lla is None:
             self._lla = enu_to_geodetic(self.fleet.pos, self.origin).tolist()
+        assert self._lla is not None
         return self._lla
 
     @property
@@ -72,6 +73,7 @@ class Snapshot:
             roll, pitch = dynamics.tilt_from_accel(f.acc, f.yaw)
             self._att = np.stack([roll, pitch, f.yaw], axis=1).tolist()
             self._yaw_rate = f.yaw_rate.tolist()
+        assert self._att is not None
         return self._att
 
     @property

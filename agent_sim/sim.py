@@ -115,8 +115,11 @@ class Simulator:
             # The control port first: the vehicles' ephemeral ports must not take a port chosen for it.
             self.control = ControlServer(cfg.control_port) if cfg.control_port else None
             for i in range(n):
-                port = mis.client_ports[i] if mis.client_ports and mis.client_ports[i] else cfg.base_port + i
-                dests = [("127.0.0.1", port)] + ([("127.0.0.1", cfg.gcs_port)] if cfg.gcs_port else [])
+                given = mis.client_ports[i] if mis.client_ports else None
+                port = given if given else cfg.base_port + i
+                dests: list[tuple[str, int]] = [("127.0.0.1", port)]
+                if cfg.gcs_port:
+                    dests.append(("127.0.0.1", cfg.gcs_port))
                 local = cfg.local_base_port + i if cfg.local_base_port else 0
                 link = Link(i + 1, dests, local)
                 self.links.append(link)
@@ -241,6 +244,7 @@ class Simulator:
         due = self.streams.due(self.t, live)
         snap = self.snapshot() if len(due) or changed.any() else None
         for i, k in due.tolist():
+            assert snap is not None
             self.links[i].send(messages.build_stream(STREAM_IDS[k], snap, i))
         # Camera: heartbeat at 1 Hz, state while zooming (5 Hz) and once when the zoom settles.
         for i in np.flatnonzero(live & (self.cam_hb_due <= self.t + 1e-9)):
@@ -326,7 +330,7 @@ class Simulator:
     def _dispatch(self, timeout: float | None) -> None:
         for key, _ in self.sel.select(timeout):
             tag = key.data
-            if tag == "control":
+            if tag == "control" and self.control is not None:
                 self.control.serve(self)
             elif tag == "wake":
                 try:
@@ -368,10 +372,12 @@ class Simulator:
     def close(self) -> None:
         for link in self.links:
             link.close()
-        if getattr(self, "control", None):
-            self.control.close()
-        if getattr(self, "zenoh", None):
-            self.zenoh.close()
+        control = getattr(self, "control", None)
+        if control is not None:
+            control.close()
+        bridge = getattr(self, "zenoh", None)
+        if bridge is not None:
+            bridge.close()
         for s in ("_wake_r", "_wake_w"):
             if hasattr(self, s):
                 getattr(self, s).close()

@@ -162,7 +162,8 @@ def read_log(path: str | Path) -> MissionLog:
         raise ValueError(f"{path}: no header line")
     if header.get("schema") != LOG_SCHEMA:
         raise ValueError(f"{path}: log schema {header.get('schema')!r}, this reader knows {LOG_SCHEMA}")
-    steps, events = [], []
+    steps: list[dict[str, Any]] = []
+    events: list[dict[str, Any]] = []
     for rec in records:
         (steps if rec.get("type") == "step" else events).append(rec)
     if not steps:

@@ -297,9 +297,9 @@ def load_mission(source: str | Path | dict[str, Any]) -> Mission:
     if not isinstance(raw, dict):
         raise MissionError(f"mission: expected a table, got {type(raw).__name__}")
     known = set(_SECTIONS) | {"agents"} | _PASSTHROUGH
-    for k in raw:
-        if k not in known:
-            raise key_error(k, raw[k], f"unknown section (known: {', '.join(sorted(known))})")
+    for section in raw:
+        if section not in known:
+            raise key_error(section, raw[section], f"unknown section (known: {', '.join(sorted(known))})")
     s = {name: _section(raw, name) for name in _SECTIONS}
     name = s["mission"]["name"]
     try:
