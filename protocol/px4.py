@@ -10,7 +10,7 @@ from __future__ import annotations
 import enum
 
 __all__ = ["MAV_MODE_FLAG_CUSTOM_MODE_ENABLED", "MAV_MODE_FLAG_SAFETY_ARMED", "Px4Mode",
-           "decode_custom_mode", "encode_custom_mode"]
+           "decode_custom_mode", "encode_custom_mode", "set_mode_params"]
 
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAV_MODE_FLAG_SAFETY_ARMED = 128
@@ -72,3 +72,8 @@ class Px4Mode(enum.Enum):
     def from_custom_mode(cls, custom_mode: int) -> Px4Mode:
         """HEARTBEAT custom_mode -> mode. Raises ValueError for a mode outside this enum."""
         return cls.from_main_sub(*decode_custom_mode(custom_mode))
+
+
+def set_mode_params(mode: Px4Mode) -> tuple[int, int, int]:
+    """MAV_CMD_DO_SET_MODE param1..3 that switch PX4 to `mode`: (custom mode enabled, main, sub)."""
+    return MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode.main, mode.sub

@@ -5,7 +5,10 @@
 - `tlog`: the MAVLink telemetry log of everything sent and received
 - `bus`: the zenoh session (decoded subscribers, liveliness), `agent`: one agent's controller on it
 - `clock`: real time or the simulator's lockstep, `simchild`: agent-sim as a child (`--sim`)
-- `runner`: the mission's phases, from preflight to landed
+- `runner`: the run's resources and its phases in order, from preflight to landed
+- `flight`: the MAVLink flight procedure (connect, arm, take off, approach the start, land)
+- `step`: one control step of the mission (states out, commands back, setpoints, the step's log line)
+- `events`: the run's events, its stop request (SIGINT, SIGTERM) and its summary
 """
 
 from gcs.run.runner import MissionRunner, PreflightError, RunOptions, RunSummary, preflight

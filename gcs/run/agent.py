@@ -27,9 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gcs.controller import ControllerConfig, Perception, decide, perceive
-from gcs.coverage import FieldCache, LocalCoverage
-from gcs.grid import Grid, mission_grid
+from gcs.core.controller import ControllerConfig, Perception, decide, perceive
+from gcs.core.coverage import FieldCache, LocalCoverage
+from gcs.core.grid import Grid
 from gcs.mission import Mission
 from protocol.exchange import AgentCommand, AgentEdges, decode_agent_edges, encode_exchange
 from protocol.payloads import AgentState, decode_agent_state
@@ -251,8 +251,8 @@ def run_agent(mission: Mission, agent_id: int, connect: list[str], *, cbf: bool 
     if agent_id not in set(int(i) for i in mission.ids):
         raise ValueError(f"--id {agent_id}: not an agent of mission {mission.name!r} "
                          f"(ids: {', '.join(map(str, mission.ids))})")
-    cfg = ControllerConfig.from_mission(mission, cbf=cbf)
-    grid = mission_grid(mission)
+    cfg = mission.controller_config(cbf=cbf)
+    grid = mission.grid()
     warm_up(mission, cfg, grid)
     stop = threading.Event()
     supervisor = {"seen": False, "alive": False}

@@ -31,7 +31,7 @@ from protocol.px4 import Px4Mode
 
 from .tlog import TlogWriter
 
-GCS_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER, what ground stations use
+GCS_COMPID = mav.MAV_COMP_ID_MISSIONPLANNER  # what ground stations use
 LANDED_ON_GROUND = mav.MAV_LANDED_STATE_ON_GROUND
 LANDED_IN_AIR = mav.MAV_LANDED_STATE_IN_AIR
 # SYS_STATUS bits a vehicle needs healthy to fly a coverage mission: gyro, accel, mag, baro, GPS.

@@ -43,6 +43,9 @@ _VEHICLES: dict[str, Any] = {"sysids": [], "autopilot_compid": AUTOPILOT_COMPID,
                              "land_timeout": 90.0, "connect_timeout": 10.0}
 
 
+# --- value checks -------------------------------------------------------------------------------------------
+# The same checks as the mission loader's, with its error wording, until these sections are checked by
+# gcs.mission's own checker; they stay together here so that the switch replaces this block only.
 def _fail(key: str, value: Any, why: str) -> MissionError:
     return MissionError(f"{key} = {value!r}: {why}")
 
@@ -65,6 +68,17 @@ def _int(key: str, v: Any, lo: int, hi: int) -> int:
     return v
 
 
+def _section(m: Mission, name: str, defaults: dict[str, Any]) -> dict[str, Any]:
+    raw = m.extra.get(name, {})
+    if not isinstance(raw, dict):
+        raise _fail(name, raw, "must be a table of keys")
+    unknown = sorted(set(raw) - set(defaults))
+    if unknown:
+        raise _fail(f"{name}.{unknown[0]}", raw[unknown[0]], f"unknown key (known: {', '.join(sorted(defaults))})")
+    return {**defaults, **raw}
+
+
+# --- the settings -----------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RunSettings:
     """Link, bus and flight settings of one run (see the module docstring for the keys and units)."""
@@ -96,16 +110,6 @@ class RunSettings:
         """Wall seconds the supervisor waits for a step's commands: longer than both phases of a controller."""
         w = self.exchange_wait(dt, lockstep)
         return 2 * w + min(0.05, w)
-
-
-def _section(m: Mission, name: str, defaults: dict[str, Any]) -> dict[str, Any]:
-    raw = m.extra.get(name, {})
-    if not isinstance(raw, dict):
-        raise _fail(name, raw, "must be a table of keys")
-    unknown = sorted(set(raw) - set(defaults))
-    if unknown:
-        raise _fail(f"{name}.{unknown[0]}", raw[unknown[0]], f"unknown key (known: {', '.join(sorted(defaults))})")
-    return {**defaults, **raw}
 
 
 def run_settings(m: Mission) -> RunSettings:

@@ -35,9 +35,9 @@ def _toml_value(v) -> str:
 def sim_mission_text(m: Mission) -> str:
     """The keys agent-sim reads, as TOML (no mavlink keys: the child's ports are picked here)."""
     lines = ["# written by gcs run --sim for its agent-sim child", "[mission]", f"name = {_toml_value(m.name)}",
-             "[sensing]", f"r = {_toml_value(m.r)}", "[limits]"]
+             "[sensing]", f"r = {_toml_value(m.sensing.r)}", "[limits]"]
     for k in ("speed", "climb", "zoom_rate", "focal_min", "focal_max"):
-        lines.append(f"{k} = {_toml_value(getattr(m, k))}")
+        lines.append(f"{k} = {_toml_value(getattr(m.limits, k))}")
     for a in m.agents:
         lines += ["[[agents]]", f"id = {a.id}", f"position = {_toml_value(list(a.position))}",
                   f"focal_length = {_toml_value(a.focal_length)}"]
