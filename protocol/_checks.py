@@ -13,7 +13,7 @@ def _no_constants(name: str) -> Any:
 
 
 def load_json_object(data: bytes | bytearray | memoryview | str, max_bytes: int,
-                     err: type[Exception]) -> dict:
+                     err: type[Exception]) -> dict[str, Any]:
     """Bytes -> dict, or raise `err` with the reason. Never returns a partly read object."""
     if isinstance(data, str):
         data = data.encode("utf-8")
@@ -31,7 +31,7 @@ def load_json_object(data: bytes | bytearray | memoryview | str, max_bytes: int,
     return obj
 
 
-def exact_keys(obj: dict, required: set[str], optional: set[str], err: type[Exception], what: str) -> None:
+def exact_keys(obj: dict[str, Any], required: set[str], optional: set[str], err: type[Exception], what: str) -> None:
     missing = required - obj.keys()
     if missing:
         raise err(f"{what}: missing key(s) {sorted(missing)}")
@@ -40,7 +40,7 @@ def exact_keys(obj: dict, required: set[str], optional: set[str], err: type[Exce
         raise err(f"{what}: unexpected key(s) {sorted(extra)}")
 
 
-def finite(obj: dict, key: str, err: type[Exception], what: str, *, lo: float | None = None,
+def finite(obj: dict[str, Any], key: str, err: type[Exception], what: str, *, lo: float | None = None,
            hi: float | None = None, positive: bool = False) -> float:
     v = obj[key]
     if isinstance(v, bool) or not isinstance(v, int | float):
@@ -57,7 +57,7 @@ def finite(obj: dict, key: str, err: type[Exception], what: str, *, lo: float | 
     return v
 
 
-def vector(obj: dict, key: str, n: int, err: type[Exception], what: str) -> tuple[float, ...]:
+def vector(obj: dict[str, Any], key: str, n: int, err: type[Exception], what: str) -> tuple[float, ...]:
     v = obj[key]
     if not isinstance(v, list) or len(v) != n:
         raise err(f"{what}.{key} must be a list of {n} numbers, got {v!r}")
@@ -69,7 +69,7 @@ def vector(obj: dict, key: str, n: int, err: type[Exception], what: str) -> tupl
     return tuple(out)
 
 
-def integer(obj: dict, key: str, err: type[Exception], what: str, *, lo: int | None = None,
+def integer(obj: dict[str, Any], key: str, err: type[Exception], what: str, *, lo: int | None = None,
             hi: int | None = None) -> int:
     v = obj[key]
     if isinstance(v, bool) or not isinstance(v, int):
@@ -79,7 +79,7 @@ def integer(obj: dict, key: str, err: type[Exception], what: str, *, lo: int | N
     return v
 
 
-def boolean(obj: dict, key: str, err: type[Exception], what: str) -> bool:
+def boolean(obj: dict[str, Any], key: str, err: type[Exception], what: str) -> bool:
     v = obj[key]
     if not isinstance(v, bool):
         raise err(f"{what}.{key} must be true or false, got {v!r}")

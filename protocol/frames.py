@@ -36,9 +36,10 @@ def ned_to_enu(v: ArrayLike) -> NDArray[np.float64]:
     return _swap(v)
 
 
-def _wrap(a):
+def _wrap(a: ArrayLike) -> NDArray[np.float64]:
     """Wrap an angle or array of angles to [-pi, pi)."""
-    return (np.asarray(a, dtype=np.float64) + math.pi) % (2.0 * math.pi) - math.pi
+    out: NDArray[np.float64] = (np.asarray(a, dtype=np.float64) + math.pi) % (2.0 * math.pi) - math.pi
+    return out
 
 
 def yaw_enu_to_ned(yaw: ArrayLike) -> NDArray[np.float64]:

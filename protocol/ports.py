@@ -18,7 +18,7 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
     """One port free on 127.0.0.1 a moment ago (UDP by default; socket.SOCK_STREAM for TCP)."""
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind((LOOPBACK, 0))
-        return s.getsockname()[1]
+        return int(s.getsockname()[1])
 
 
 def free_udp_ports(n: int) -> list[int]:

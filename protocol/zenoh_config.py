@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterable
+from typing import Any
 
 __all__ = ["LOOPBACK", "endpoint", "loopback_config", "config_dict"]
 
@@ -29,7 +30,7 @@ def endpoint(port: int, host: str = LOOPBACK) -> str:
 
 
 def config_dict(mode: str = "peer", listen: Iterable[int | str] = (),
-                connect: Iterable[int | str] = ()) -> dict:
+                connect: Iterable[int | str] = ()) -> dict[str, Any]:
     """The settings `loopback_config` applies, as a plain dict (key path -> value), for logs and tests.
 
     `listen`/`connect` items are ports (-> tcp/127.0.0.1:PORT) or full `tcp/HOST:PORT` endpoints.
@@ -50,7 +51,8 @@ def config_dict(mode: str = "peer", listen: Iterable[int | str] = (),
             "scouting/multicast/enabled": False}
 
 
-def loopback_config(mode: str = "peer", listen: Iterable[int | str] = (), connect: Iterable[int | str] = ()):
+def loopback_config(mode: str = "peer", listen: Iterable[int | str] = (),
+                    connect: Iterable[int | str] = ()) -> Any:
     """A `zenoh.Config` with the settings of `config_dict`. Import of zenoh is deferred to here."""
     import zenoh
 
