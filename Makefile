@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 RUNS   ?= runs
 
-.PHONY: demo test lint bench clean venv
+.PHONY: demo test test-fast lint bench clean venv
 
 venv: $(STAMP)
 
@@ -24,17 +24,26 @@ demo: $(STAMP)
 	$(BIN)/gcs simulate missions/paper.toml --no-cbf --log $(RUNS)/paper-nocbf --quiet
 	$(BIN)/gcs plot $(RUNS)/paper-cbf $(RUNS)/paper-nocbf --out $(RUNS)/figures
 
+# Style (ruff), the layers (import-linter contracts in pyproject.toml) and the types (mypy: gcs/core and
+# protocol strict, the rest on a ratchet, tools/typecheck.py).
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports --no-cache
+	$(BIN)/python tools/typecheck.py
 
 test: lint
 	$(BIN)/python -m pytest
+
+# The core and protocol tests only (the `fast` marker, tests/conftest.py): no simulator, no flight.
+test-fast: lint
+	$(BIN)/python -m pytest -m fast -q
 
 # The benchmarks of the core, the simulator and the supervisor (each prints a table; --json FILE too).
 bench: $(STAMP)
 	$(BIN)/python tools/bench_core.py
 	$(BIN)/python tools/bench_sim.py
 	$(BIN)/python tools/bench_run.py
+	$(BIN)/python tools/campaign.py --missions 300 --jobs 2 --json $(RUNS)/campaign.json
 
 clean:
 	rm -rf $(VENV) $(RUNS) .pytest_cache .ruff_cache
