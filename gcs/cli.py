@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import re
 import sys
 from pathlib import Path
@@ -22,6 +23,10 @@ def _cmd_simulate(args: argparse.Namespace, console: Console) -> int:
     from gcs.simulate import simulate
 
     mission = load_mission(args.mission)
+    if args.duration is not None:
+        if not (math.isfinite(args.duration) and args.duration > 0):
+            raise MissionError(f"--duration = {args.duration!r}: must be a positive number of seconds")
+        mission = mission.with_section("mission", duration=float(args.duration))  # the loader's bounds
     cbf = False if args.no_cbf else None
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeRemainingColumn(), console=console, transient=True, disable=args.quiet) as bar:

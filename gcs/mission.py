@@ -4,11 +4,44 @@ A mission describes the area, the density, the sensing model, the barrier, the l
 Every mistake raises `MissionError` naming the key and the bad value; nothing is half-loaded.
 The resolved form (`Mission.to_dict()`) has the file's keys with every default filled in: it is what
 the mission log's header carries, and `load_mission(that_dict)` gives the same mission back.
+
+Bad input never gets past the loader (`gcs simulate`, `gcs run`, `gcs agent` and `gcs plot` all load
+through here): a path that is not a regular file, an unreadable or non-UTF-8 file, a file larger than
+`MAX_FILE_BYTES`, text that is not TOML, a section or key of the wrong type, NaN, an infinity or an
+integer too large for a float all raise MissionError. Every number also has a physical bound
+(`BOUNDS`, inclusive; where no infinity makes sense):
+
+    mission.dt                      1e-3 .. 10 s        (1 kHz is beyond any MAVLink offboard stream)
+    mission.duration                dt .. 86400 s (24 h), and at most MAX_STEPS = 10 million steps
+    domain.polygon                  |x|, |y| <= 1e5 m, at most 100 vertices (one QP row per geofence edge)
+    domain.resolution               > 0, at most a quarter of the domain, and within the memory budget
+    density.base, gaussian weight   |value| <= 1e6; mean |x|, |y| <= 1e5 m; cov eigenvalues 1e-6 .. 1e12 m^2;
+                                    at most 100 Gaussians
+    sensing.r                       0 .. 1e3 lens units;  kappa 0 .. 100;  R 0 .. 1e4 m;  sigma 1e-3 .. 1e4 m
+    cbf.M                           0 .. 1e4 m;  w_lambda 1e-6 .. 1e9;  alpha_gain 0 .. 1e6;  limits_gain 0 .. 1e3
+    limits.speed / climb            0 .. 30 m/s / 0 .. 10 m/s (a multicopter; PX4's own caps are lower)
+    limits.zoom_rate                0 .. 1e3 lens units/s
+    limits.z_min, z_max             0 .. 1e4 m
+    limits.focal_min, focal_max     0 .. 1e4 lens units, and 1e-3 r .. 1e3 r (a field of view between
+                                    0.06 and 179.9 degrees wide, so the sensing model stays finite)
+    limits.min_separation           0 .. 1e4 m
+    controller.gain, zoom_gain      0 .. 1e3 (so gain * |dH/dp| stays finite for any density above)
+    agents                          1 .. 254 (MAVLink system ids 1..254 on one network)
+    agents.id                       0 .. 65535;  mission.name at most 64 characters, agents.mavlink 256
+
+(0 .. X means a positive number up to X.) Memory budget (`MEMORY_BUDGET`, 2 GiB): the grid's cells (the
+bounding box of the polygon at the resolution) times `BYTES_PER_CELL` (64: the grid keeps 17 bytes a cell,
+and the widest pass over it, the cost and hole count, about 32 more), plus 8 bytes a cell of every
+agent's widest possible field of view (r z_max / focal_min); and, separately, the per-step history the
+offline simulator keeps (`BYTES_PER_STEP_AGENT` * agents + 48 bytes a step). The error says how many
+cells and what resolution (or duration) fits.
 """
 
 from __future__ import annotations
 
 import math
+import re
+import stat
 import tomllib
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -22,6 +55,18 @@ from gcs.core.sensing import SensingModel, fov_radius
 from protocol.zenoh_keys import chunk
 
 SCHEMA = 1
+
+MAX_FILE_BYTES = 1 << 20  # a mission file of 254 agents is about 30 kB
+MAX_STEPS = 10_000_000
+MAX_AGENTS = 254
+MAX_VERTICES = 100
+MAX_GAUSSIANS = 100
+MEMORY_BUDGET = 2 << 30  # bytes
+BYTES_PER_CELL = 64
+BYTES_PER_FIELD_CELL = 8
+BYTES_PER_STEP_AGENT = 129  # the simulator's states, grad, u_nom, u (4 float64 each) and active flag
+COORD_MAX = 1e5  # [m]
+FOV_RATIO = 1e3  # focal length / image-plane radius within [1 / FOV_RATIO, FOV_RATIO]
 
 
 class MissionError(ValueError):
@@ -154,13 +199,79 @@ _AGENT_KEYS: dict[str, tuple[str, Any]] = {
 # Sections other parts of the product own (vehicle links, zenoh); passed through untouched here.
 _PASSTHROUGH = {"network", "vehicles"}
 
+# Physical bounds of the numbers (inclusive): key -> (lowest, highest, unit, why). `pos` kinds must also be
+# > 0. Agents' keys are under "agents.<key>". Documented in the module docstring and the README.
+BOUNDS: dict[str, tuple[float, float, str, str]] = {
+    "mission.dt": (1e-3, 10.0, "s", "control period between 1 ms and 10 s"),
+    "mission.duration": (0.0, 86400.0, "s", "at most 24 h"),
+    "domain.resolution": (0.0, COORD_MAX, "m", "grid cell"),
+    "density.base": (0.0, 1e6, "", "density values up to 1e6"),
+    "sensing.r": (0.0, 1e3, "lens units", "image-plane radius"),
+    "sensing.kappa": (0.0, 100.0, "", "resolution exponent"),
+    "sensing.R": (0.0, 1e4, "m", "preferred range"),
+    "sensing.sigma": (1e-3, 1e4, "m", "range tolerance"),
+    "cbf.M": (0.0, 1e4, "m", "margin"),
+    "cbf.w_lambda": (1e-6, 1e9, "", "QP weight of the zoom, the QP scales by its square root"),
+    "cbf.alpha_gain": (0.0, 1e6, "1/(s m^4)", "alpha(h) is capped at h / dt anyway"),
+    "cbf.limits_gain": (0.0, 1e3, "1/s", "capped at 1 / dt <= 1000 anyway"),
+    "limits.speed": (0.0, 30.0, "m/s", "a multicopter's horizontal speed"),
+    "limits.climb": (0.0, 10.0, "m/s", "a multicopter's vertical speed"),
+    "limits.zoom_rate": (0.0, 1e3, "lens units/s", "focal-length rate"),
+    "limits.z_min": (0.0, 1e4, "m", "altitude"),
+    "limits.z_max": (0.0, 1e4, "m", "altitude"),
+    "limits.focal_min": (0.0, 1e4, "lens units", "focal length"),
+    "limits.focal_max": (0.0, 1e4, "lens units", "focal length"),
+    "limits.min_separation": (0.0, 1e4, "m", "distance between agents"),
+    "controller.gain": (0.0, 1e3, "(m/s) per unit of dH/dp", "so that gain * |dH/dp| stays finite"),
+    "controller.zoom_gain": (0.0, 1e3, "(lens units/s) per unit of dH/dlambda",
+                             "so that zoom_gain * |dH/dlambda| stays finite"),
+    "agents.id": (0, 65535, "", "a 16-bit agent id"),
+    "agents.focal_length": (0.0, 1e4, "lens units", "focal length"),
+}
+# Longest strings.
+_MAX_LEN = {"mission.name": 64, "agents.mavlink": 256}
+
+
+def _bounded(key: str, v: Any, bound: str | None = None) -> Any:
+    """v, if within BOUNDS[bound or key] (and _MAX_LEN for strings); else a MissionError naming key."""
+    name = bound or key
+    if isinstance(v, str):
+        if len(v) > _MAX_LEN.get(name, len(v)):
+            raise key_error(key, v, f"longer than {_MAX_LEN[name]} characters")
+        return v
+    if name not in BOUNDS or v is None or isinstance(v, bool):
+        return v
+    lo, hi, unit, why = BOUNDS[name]
+    unit = f" {unit}" if unit else ""
+    if v < lo:
+        raise key_error(key, v, f"must be at least {lo:g}{unit} ({why})")
+    if v > hi:
+        raise key_error(key, v, f"must be at most {hi:g}{unit} ({why})")
+    return v
+
+
+def _short_repr(value: Any, limit: int = 120) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit - 20]}... ({len(text)} characters)"
+
 
 def key_error(key: str, value: Any, why: str) -> MissionError:
-    return MissionError(f"{key} = {value!r}: {why}")
+    return MissionError(f"{key} = {_short_repr(value)}: {why}")
 
 
 def _is_number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _finite(v: Any) -> float | None:
+    """v as a finite float, or None (not a number, NaN, infinite, or an integer too large for a float)."""
+    if not _is_number(v):
+        return None
+    try:
+        f = float(v)
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) else None
 
 
 def check_value(kind: str, key: str, v: Any) -> Any:
@@ -177,20 +288,22 @@ def check_value(kind: str, key: str, v: Any) -> Any:
             raise key_error(key, v, "expected a non-negative integer")
         return v
     if kind in ("pos", "nonneg", "num"):
-        if not _is_number(v) or not math.isfinite(v):
+        f = _finite(v)
+        if f is None:
             raise key_error(key, v, "expected a finite number")
-        if kind == "pos" and v <= 0:
+        if kind == "pos" and f <= 0:
             raise key_error(key, v, "must be positive")
-        if kind == "nonneg" and v < 0:
+        if kind == "nonneg" and f < 0:
             raise key_error(key, v, "must not be negative")
-        return float(v)
+        return f + 0.0  # -0.0 -> 0.0
     if kind == "vec2" or kind == "vec3":
         size = int(kind[-1])
         if not isinstance(v, list | tuple) or len(v) != size or not all(_is_number(c) for c in v):
             raise key_error(key, v, f"expected a list of {size} numbers")
-        if not all(math.isfinite(c) for c in v):
+        coords = [_finite(c) for c in v]
+        if any(c is None for c in coords):
             raise key_error(key, v, "expected finite numbers")
-        return tuple(float(c) for c in v)
+        return tuple(c + 0.0 for c in coords)  # type: ignore[operator]
     if kind == "polygon":
         return _check_polygon(key, v)
     if kind == "gaussians":
@@ -198,10 +311,20 @@ def check_value(kind: str, key: str, v: Any) -> Any:
     raise AssertionError(kind)
 
 
+def _check_coords(key: str, v: Any) -> tuple[float, ...]:
+    """A ground point [x, y] [m] within |x|, |y| <= COORD_MAX."""
+    pt = check_value("vec2", key, v)
+    if max(abs(c) for c in pt) > COORD_MAX:
+        raise key_error(key, v, f"coordinates must be within +-{COORD_MAX:g} m")
+    return pt  # type: ignore[no-any-return]
+
+
 def _check_polygon(key: str, v: Any) -> np.ndarray:
     if not isinstance(v, list | tuple) or len(v) < 3:
         raise key_error(key, v, "expected a list of at least 3 [x, y] vertices")
-    pts = np.array([check_value("vec2", f"{key}[{k}]", p) for k, p in enumerate(v)], dtype=float)
+    if len(v) > MAX_VERTICES:
+        raise key_error(key, v, f"has {len(v)} vertices, at most {MAX_VERTICES} (one QP row per geofence edge)")
+    pts = np.array([_check_coords(f"{key}[{k}]", p) for k, p in enumerate(v)], dtype=float)
     e = np.roll(pts, -1, axis=0) - pts
     cross = e[:, 0] * np.roll(e[:, 1], -1) - e[:, 1] * np.roll(e[:, 0], -1)
     scale = float(np.max(np.abs(e))) ** 2
@@ -222,6 +345,8 @@ def _check_polygon(key: str, v: Any) -> np.ndarray:
 def _check_gaussians(key: str, v: Any) -> tuple[Gaussian, ...]:
     if not isinstance(v, list):
         raise key_error(key, v, "expected an array of tables [[density.gaussian]]")
+    if len(v) > MAX_GAUSSIANS:
+        raise key_error(key, f"{len(v)} tables", f"at most {MAX_GAUSSIANS} (each is a pass over the grid)")
     out = []
     for k, g in enumerate(v):
         where = f"{key}[{k}]"
@@ -234,7 +359,9 @@ def _check_gaussians(key: str, v: Any) -> tuple[Gaussian, ...]:
             if must not in g:
                 raise MissionError(f"{where}.{must}: missing")
         weight = check_value("num", f"{where}.weight", g["weight"])
-        mean = check_value("vec2", f"{where}.mean", g["mean"])
+        if abs(weight) > 1e6:
+            raise key_error(f"{where}.weight", g["weight"], "must be within +-1e6 (density values up to 1e6)")
+        mean = _check_coords(f"{where}.mean", g["mean"])
         cov_raw = g["cov"]
         if not isinstance(cov_raw, list) or len(cov_raw) != 2:
             raise key_error(f"{where}.cov", cov_raw, "expected [[a, b], [b, c]]")
@@ -242,8 +369,13 @@ def _check_gaussians(key: str, v: Any) -> tuple[Gaussian, ...]:
         c = np.array(cov)
         if not np.allclose(c, c.T, rtol=1e-9, atol=1e-12):
             raise key_error(f"{where}.cov", cov_raw, "must be symmetric")
-        if np.any(np.linalg.eigvalsh(c) <= 0):
+        if not np.all(np.abs(c) <= 1e12):
+            raise key_error(f"{where}.cov", cov_raw, "entries must be within +-1e12 m^2")
+        eig = np.linalg.eigvalsh(c)
+        if np.any(eig <= 0):
             raise key_error(f"{where}.cov", cov_raw, "must be positive definite")
+        if np.any(eig < 1e-6):
+            raise key_error(f"{where}.cov", cov_raw, f"eigenvalue {eig.min():.3g} below 1e-6 m^2 (a bump under 1 mm)")
         out.append(Gaussian(weight, mean, cov))  # type: ignore[arg-type]
     return tuple(out)
 
@@ -256,15 +388,16 @@ def check_table(given: Any, spec: dict[str, tuple[str, Any]], where: str) -> dic
         if k not in spec:
             raise key_error(f"{where}.{k}", given[k], f"unknown key (known: {', '.join(spec)})")
     out = {}
+    base = re.sub(r"\[\d+\]$", "", where)  # agents[3] -> agents, for BOUNDS
     for k, (kind, default) in spec.items():
         if k in given:
-            out[k] = check_value(kind, f"{where}.{k}", given[k])
+            out[k] = _bounded(f"{where}.{k}", check_value(kind, f"{where}.{k}", given[k]), f"{base}.{k}")
         elif default is REQUIRED:
             raise MissionError(f"{where}.{k}: missing (required)")
         elif default is None or kind == "gaussians":
             out[k] = () if kind == "gaussians" else None
         else:
-            out[k] = check_value(kind, f"{where}.{k}", default)
+            out[k] = _bounded(f"{where}.{k}", check_value(kind, f"{where}.{k}", default), f"{base}.{k}")
     return out
 
 
@@ -278,6 +411,84 @@ def _point_in_polygon(p: tuple[float, float], ccw: np.ndarray) -> bool:
     return bool(np.all(e[:, 0] * rel[:, 1] - e[:, 1] * rel[:, 0] >= -1e-9))
 
 
+def _read_toml(path: Path) -> dict[str, Any]:
+    """The TOML table of a mission file; MissionError for anything that is not a readable UTF-8 TOML file."""
+    try:
+        st = path.stat()
+    except FileNotFoundError as exc:
+        raise MissionError(f"{path}: no such mission file") from exc
+    except (OSError, ValueError) as exc:  # ValueError: a NUL byte in the path
+        raise MissionError(f"{path}: cannot read the mission file: {getattr(exc, 'strerror', None) or exc}") from exc
+    if stat.S_ISDIR(st.st_mode):
+        raise MissionError(f"{path}: is a directory, not a mission file")
+    if not stat.S_ISREG(st.st_mode):
+        raise MissionError(f"{path}: not a regular file (a device, pipe or socket), not a mission file")
+    if st.st_size > MAX_FILE_BYTES:
+        raise MissionError(f"{path}: {st.st_size} bytes, a mission file is at most {MAX_FILE_BYTES} bytes")
+    try:
+        with path.open("rb") as fh:
+            data = fh.read(MAX_FILE_BYTES + 1)
+    except OSError as exc:
+        raise MissionError(f"{path}: cannot read the mission file: {exc.strerror or exc}") from exc
+    if len(data) > MAX_FILE_BYTES:
+        raise MissionError(f"{path}: more than {MAX_FILE_BYTES} bytes, a mission file is at most that")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise MissionError(f"{path}: not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start}); "
+                           "a mission file is TOML, which is UTF-8") from exc
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise MissionError(f"{path}: not valid TOML: {exc}") from exc
+    except RecursionError as exc:
+        raise MissionError(f"{path}: not valid TOML: arrays or tables nested too deeply") from exc
+
+
+def _grid_bytes(poly: np.ndarray, res: float, n: int, delta_max: float) -> tuple[float, float]:
+    """(cells, bytes) of the grid of poly at res: BYTES_PER_CELL a cell of the bounding box, plus
+    BYTES_PER_FIELD_CELL a cell of each of the n agents' widest field-of-view windows (radius delta_max)."""
+    w, h = (float(v) for v in np.ptp(poly, axis=0))
+    nx, ny = max(math.ceil(w / res), 1), max(math.ceil(h / res), 1)
+    side = 2 * delta_max / res + 3
+    window = min(nx, side) * min(ny, side)
+    return float(nx) * ny, float(nx) * ny * BYTES_PER_CELL + n * window * BYTES_PER_FIELD_CELL
+
+
+def _gib(b: float) -> str:
+    return f"{b / (1 << 30):.3g} GiB"
+
+
+def _round_up(x: float) -> float:
+    """x rounded up to two significant digits."""
+    e = 10.0 ** (math.floor(math.log10(x)) - 1)
+    return math.ceil(x / e - 1e-9) * e
+
+
+def _check_memory(s: dict[str, dict[str, Any]], n: int, steps: int) -> None:
+    """The grid and the simulator's per-step history each within MEMORY_BUDGET (see the module docstring)."""
+    poly, res, lim = s["domain"]["polygon"], s["domain"]["resolution"], s["limits"]
+    delta_max = s["sensing"]["r"] * lim["z_max"] / lim["focal_min"]
+    cells, need = _grid_bytes(poly, res, n, delta_max)
+    if need > MEMORY_BUDGET:
+        lo, hi = res, float(np.max(np.ptp(poly, axis=0))) / 4  # hi fits: at most 16 cells
+        for _ in range(200):
+            mid = math.sqrt(lo * hi)
+            lo, hi = (mid, hi) if _grid_bytes(poly, mid, n, delta_max)[1] > MEMORY_BUDGET else (lo, mid)
+        fit = _round_up(hi)
+        raise key_error("domain.resolution", res, f"the grid would have {cells:.3g} cells and need about "
+                        f"{_gib(need)} ({BYTES_PER_CELL} bytes a cell, {BYTES_PER_FIELD_CELL} a cell of each of "
+                        f"{n} fields of view), more than the {_gib(MEMORY_BUDGET)} memory budget; a resolution "
+                        f"of {fit:.2g} m or coarser fits")
+    per_step = BYTES_PER_STEP_AGENT * n + 48
+    if steps * per_step > MEMORY_BUDGET:
+        dt = s["mission"]["dt"]
+        fit = (MEMORY_BUDGET // per_step - 1) * dt
+        raise key_error("mission.duration", s["mission"]["duration"], f"{steps} steps of {n} agents keep about "
+                        f"{_gib(steps * per_step)} of per-step history, more than the {_gib(MEMORY_BUDGET)} "
+                        f"memory budget; a duration of {fit:.6g} s or less fits at mission.dt = {dt:g} s")
+
+
 def load_mission(source: str | Path | dict[str, Any]) -> Mission:
     """Load and validate a mission from a TOML file path or from a dict of the same shape.
 
@@ -285,15 +496,10 @@ def load_mission(source: str | Path | dict[str, Any]) -> Mission:
     """
     if isinstance(source, dict):
         raw = source
+    elif isinstance(source, str | Path):
+        raw = _read_toml(Path(source))
     else:
-        path = Path(source)
-        try:
-            with path.open("rb") as fh:
-                raw = tomllib.load(fh)
-        except FileNotFoundError as exc:
-            raise MissionError(f"{path}: no such mission file") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise MissionError(f"{path}: not valid TOML: {exc}") from exc
+        raise MissionError(f"mission: expected a file path or a dict, got {type(source).__name__}")
     if not isinstance(raw, dict):
         raise MissionError(f"mission: expected a table, got {type(raw).__name__}")
     known = set(_SECTIONS) | {"agents"} | _PASSTHROUGH
@@ -315,6 +521,18 @@ def load_mission(source: str | Path | dict[str, Any]) -> Mission:
         raise key_error("limits.focal_min", lim["focal_min"], f"must be below limits.focal_max = {lim['focal_max']}")
     if s["mission"]["dt"] > s["mission"]["duration"]:
         raise key_error("mission.dt", s["mission"]["dt"], "is longer than mission.duration")
+    dt, duration = s["mission"]["dt"], s["mission"]["duration"]
+    steps = int(round(duration / dt)) + 1  # as the simulator and the runner count them
+    if steps > MAX_STEPS:
+        raise key_error("mission.duration", duration, f"{steps} steps of mission.dt = {dt:g} s, at most "
+                        f"{MAX_STEPS} (duration <= {MAX_STEPS - 1} * dt = {(MAX_STEPS - 1) * dt:g} s)")
+    r = s["sensing"]["r"]
+    if lim["focal_max"] > FOV_RATIO * r:
+        raise key_error("limits.focal_max", lim["focal_max"], f"must be at most {FOV_RATIO:g} * sensing.r = "
+                        f"{FOV_RATIO * r:g} (a field of view narrower than 0.06 degrees)")
+    if lim["focal_min"] < r / FOV_RATIO:
+        raise key_error("limits.focal_min", lim["focal_min"], f"must be at least sensing.r / {FOV_RATIO:g} = "
+                        f"{r / FOV_RATIO:g} (a field of view wider than 179.9 degrees)")
     poly = s["domain"]["polygon"]
     span = float(np.max(np.ptp(poly, axis=0)))
     if s["domain"]["resolution"] > span / 4:
@@ -322,6 +540,9 @@ def load_mission(source: str | Path | dict[str, Any]) -> Mission:
     agents_raw = raw.get("agents")
     if not isinstance(agents_raw, list) or not agents_raw:
         raise key_error("agents", agents_raw, "expected at least one [[agents]] table")
+    if len(agents_raw) > MAX_AGENTS:
+        raise key_error("agents", f"{len(agents_raw)} tables", f"at most {MAX_AGENTS} agents (MAVLink system ids "
+                        f"1..{MAX_AGENTS} on one network)")
     agents: list[Agent] = []
     for k, a in enumerate(agents_raw):
         where = f"agents[{k}]"
@@ -347,6 +568,7 @@ def load_mission(source: str | Path | dict[str, Any]) -> Mission:
         if dist[i, j] < lim["min_separation"]:
             raise key_error("limits.min_separation", lim["min_separation"],
                         f"agents {ids[i]} and {ids[j]} start {dist[i, j]:.3g} m apart")
+    _check_memory(s, len(agents), steps)
     cbf = s["cbf"]
     delta_min = min(fov_radius(a.position[2], a.focal_length, s["sensing"]["r"]) for a in agents)
     if cbf["enabled"] and cbf["M"] >= delta_min:
