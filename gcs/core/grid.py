@@ -52,7 +52,7 @@ class Grid:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.weight.shape  # type: ignore[return-value]
+        return self.weight.shape
 
     def window(self, cx: float, cy: float, radius: float) -> tuple[slice, slice]:
         """Row and column slices of the cells whose centres can lie within `radius` of (cx, cy)."""

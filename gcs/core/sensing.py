@@ -71,5 +71,5 @@ def field(x: float, y: float, z: float, lam: float, r: float, kappa: float, R: f
 def sensing(p: np.ndarray, qx: np.ndarray, qy: np.ndarray, model: SensingModel) -> np.ndarray:
     """f(p_i, q) on the block qx (nx,) x qy (ny,) [m], shape (ny, nx), values in [0, 1]."""
     x, y, z, lam = (float(v) for v in p)
-    return field(x, y, z, lam, model.r, model.kappa, model.R, model.sigma,  # type: ignore[no-any-return]
+    return field(x, y, z, lam, model.r, model.kappa, model.R, model.sigma,
                  np.ascontiguousarray(qx, dtype=float), np.ascontiguousarray(qy, dtype=float))
