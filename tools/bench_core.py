@@ -4,7 +4,9 @@
 For each (agents, resolution) it times one control step of the whole team (every agent's perceive and
 decide: gradient, neighbour graph, barriers, QP) and, measured in the same run, a straightforward
 full-grid numpy evaluation of eq. (13) (every agent's f and df/dp on every cell of Q). It also flies the
-whole paper mission offline and reports the wall time. Prints a table; --json FILE writes the numbers.
+whole paper mission offline and reports the wall time. Beside each step: the exact hole detector's and the
+grid counter's cost on the same states (what the log's `holes` costs per step). Prints a table; --json FILE
+writes the numbers.
 
     python tools/bench_core.py [--agents 4 16 64] [--res 0.1 0.05 0.02] [--repeat 15] [--json out.json]
 """
@@ -23,7 +25,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from gcs.core.grid import Grid
-from gcs.core.sensing import SensingModel
+from gcs.core.holes import exact_holes, find_holes
+from gcs.core.sensing import SensingModel, fov_radius
 from gcs.core.team import Team
 from gcs.mission import Mission, load_mission
 from gcs.simulate import simulate
@@ -89,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = []
     print(f"{'agents':>6} {'res m':>6} {'cells':>9} {'core ms/step':>13} {'full-grid ms':>13} {'speed-up':>9}"
-          f" {'max |dgrad|/|grad|':>19}")
+          f" {'max |dgrad|/|grad|':>19} {'exact holes ms':>15} {'grid holes ms':>14}")
     for n in args.agents:
         mission = team_mission(n)
         for res in args.res:
@@ -108,12 +111,15 @@ def main(argv: list[str] | None = None) -> int:
             ref = baseline(states, grid, cfg.model)
             rel = np.linalg.norm(ours - ref, axis=1) / np.maximum(np.linalg.norm(ref, axis=1), 1e-9)
             err = float(np.max(rel))
+            centres, radii = states[:, :2], fov_radius(states[:, 2], states[:, 3], cfg.model.r)
+            exact_t = time_it(lambda c=centres, r=radii, q=m.polygon: exact_holes(c, r, q), args.repeat * 10)
+            grid_t = time_it(lambda c=centres, r=radii, g=grid: find_holes(c, r, g), args.repeat)
             rows.append({"agents": n, "resolution": res, "cells": int(grid.weight.size),
                          "core_ms": core * 1e3, "full_grid_ms": ref_t * 1e3, "speedup": ref_t / core,
-                         "grad_rel_diff": err})
+                         "grad_rel_diff": err, "exact_holes_ms": exact_t * 1e3, "grid_holes_ms": grid_t * 1e3})
             r = rows[-1]
             print(f"{n:>6} {res:>6.2f} {r['cells']:>9} {r['core_ms']:>13.2f} {r['full_grid_ms']:>13.1f}"
-                  f" {r['speedup']:>8.1f}x {err:>19.1e}", flush=True)
+                  f" {r['speedup']:>8.1f}x {err:>19.1e} {exact_t * 1e3:>15.3f} {grid_t * 1e3:>14.2f}", flush=True)
     result = {"steps": rows}
     if not args.no_mission:
         paper = load_mission(PAPER)
