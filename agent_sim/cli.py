@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import logging
+import signal
 import sys
 
 from protocol.geodesy import GeoOrigin
@@ -72,8 +74,26 @@ def build_parser() -> argparse.ArgumentParser:
                     "repeatable")
     ap.add_argument("--remove", type=_fault, action="append", default=[], metavar="SYSID@T",
                     help="at sim time T, vehicle SYSID vanishes (link dead, motion frozen); repeatable")
+    ap.add_argument("--watch-fd", type=int, metavar="FD",
+                    help="die with the parent: stop cleanly when FD (the read end of a pipe whose write end the "
+                    "parent holds) reaches EOF; on Linux also SIGTERM when the parent dies (PR_SET_PDEATHSIG)")
     ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return ap
+
+
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def die_with_parent() -> bool:
+    """Linux: have the kernel send SIGTERM (a clean stop) when the parent thread that started us exits,
+    whatever killed it. False where that is not available; the watch fd covers it there."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
 
 
 def config_from_args(args: argparse.Namespace) -> SimConfig:
@@ -88,13 +108,17 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
     return SimConfig(mission=mission, base_port=args.base_port, gcs_port=args.gcs_port,
                      local_base_port=args.local_base_port, speed_up=args.speed_up, lockstep=args.lockstep,
                      tick_hz=args.tick_hz, control_port=args.control_port, zenoh_port=args.zenoh_port,
-                     zenoh_connect=args.zenoh_connect, origin=args.home, faults=faults)
+                     zenoh_connect=args.zenoh_connect, origin=args.home, faults=faults, watch_fd=args.watch_fd)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.watch_fd is not None:
+        # First, before the slow start-up: a parent killed from here on takes us with it. One killed before
+        # this call has closed the pipe already, which the main loop sees at its first wait.
+        die_with_parent()
     try:
         cfg = config_from_args(args)
         sim = Simulator(cfg)
@@ -109,14 +133,18 @@ def main(argv: list[str] | None = None) -> int:
              "zenoh": f"tcp/127.0.0.1:{cfg.zenoh_port}" if cfg.zenoh_port else None,
              "mission": cfg.mission.name, "lockstep": cfg.lockstep, "speed_up": cfg.speed_up}
     # One machine-readable line on stdout tells scripts and tests that every socket is bound.
-    print("agent-sim ready " + json.dumps(ready), flush=True)
+    try:
+        print("agent-sim ready " + json.dumps(ready), flush=True)
+    except BrokenPipeError:  # whoever started us is gone already
+        sim.close()
+        return 0
     try:
         sim.run()
     finally:
         stats = sim.stats()
         sim.close()
-        logging.getLogger("agent_sim").info("stopped at t=%.2f s after %d ticks; %s", sim.t, sim.ticks,
-                                            json.dumps(stats))
+        logging.getLogger("agent_sim").info("stopped at t=%.2f s after %d ticks%s; %s", sim.t, sim.ticks,
+                                            " (parent gone)" if sim.parent_gone else "", json.dumps(stats))
     return 0
 
 

@@ -19,6 +19,8 @@ from protocol.mavlink import (
     MAV_FRAME_BODY_OFFSET_NED,
     MAV_FRAME_LOCAL_NED,
     MAV_FRAME_LOCAL_OFFSET_NED,
+    MAV_SEVERITY_INFO,
+    MAV_SEVERITY_WARNING,
     TypeMask,
 )
 from protocol.px4 import Px4Mode
@@ -33,6 +35,10 @@ M = {mode: k for k, mode in enumerate(MODES)}
 # COM_OBL_RC_ACT value -> mode (PX4: 0 Position, 1 Altitude, 2 Manual, 3 Return, 4 Land, 5 Hold).
 FAILSAFE_MODES = [Px4Mode.POSCTL, Px4Mode.ALTCTL, Px4Mode.MANUAL, Px4Mode.AUTO_RTL, Px4Mode.AUTO_LAND,
                   Px4Mode.AUTO_LOITER]
+# NAV_DLL_ACT value -> mode (PX4: 0 disabled, 1 Hold, 2 Return, 3 Land; 5 Terminate, 6 Disarm not simulated).
+DLL_MODES = {1: Px4Mode.AUTO_LOITER, 2: Px4Mode.AUTO_RTL, 3: Px4Mode.AUTO_LAND}
+RC_DISABLED = 4  # COM_RC_IN_MODE: stick input disabled
+NO_DATA_LINK = "No connection to the ground control station"  # PX4's preflight check (rcAndDataLinkCheck)
 HOLD_LUT = np.zeros(len(MODES), dtype=bool)  # mode index -> holds position
 HOLD_LUT[[M[Px4Mode.POSCTL], M[Px4Mode.ALTCTL], M[Px4Mode.MANUAL], M[Px4Mode.AUTO_LOITER]]] = True
 
@@ -85,6 +91,11 @@ class Fleet:
         self.sp_vel = np.full((n, 3), np.nan)
         self.sp_yaw = np.full(n, np.nan)
         self.sp_yaw_rate = np.full(n, np.nan)
+        # The data link, as PX4's commander sees it: the last GCS HEARTBEAT, and whether the link counts
+        # as lost (PX4 boots with it lost; the first GCS heartbeat makes it present).
+        self.gcs_seen = np.full(n, -math.inf)
+        self.dl_lost = np.ones(n, dtype=bool)
+        self.notices: list[tuple[int, int, str]] = []  # (vehicle, MAV_SEVERITY, STATUSTEXT) to send
 
     # ----- queries -------------------------------------------------------------------------------
     def mode_of(self, i: int) -> Px4Mode:
@@ -102,6 +113,21 @@ class Fleet:
         d = self.pos - self.spawn
         return np.stack([d[:, 1], d[:, 0], -d[:, 2]], axis=1), np.stack(
             [self.vel[:, 1], self.vel[:, 0], -self.vel[:, 2]], axis=1)
+
+    def data_link_required(self) -> np.ndarray:
+        """shape=(N,) bool: arming needs a data link. PX4 asks for RC or a data link; the simulator has no RC,
+        so a data link, unless stick input is disabled (COM_RC_IN_MODE 4) and NAV_DLL_ACT is 0."""
+        P = self.params
+        return (P["COM_RC_IN_MODE"] != RC_DISABLED) | (P["NAV_DLL_ACT"] > 0)
+
+    def armable(self, t: float) -> np.ndarray:
+        """shape=(N,) bool: the preflight checks pass (SYS_STATUS's pre-arm bit)."""
+        link = ~self.dl_lost & (t - self.gcs_seen <= self.params["COM_DL_LOSS_T"])
+        return link | ~self.data_link_required()
+
+    def arming_refusal(self, i: int, t: float) -> str | None:
+        """Why PX4's preflight checks refuse to arm vehicle i, or None."""
+        return None if self.armable(t)[i] else NO_DATA_LINK
 
     def offboard_fresh(self, i: int, t: float) -> bool:
         return t - self.sp_time[i] <= self.params["COM_OF_LOSS_T"][i]
@@ -169,6 +195,13 @@ class Fleet:
         self.sp_time[i] = t
         return None
 
+    def on_gcs_heartbeat(self, i: int, t: float) -> None:
+        """A HEARTBEAT of type MAV_TYPE_GCS reached vehicle i: its data link is up."""
+        if self.dl_lost[i] and self.gcs_seen[i] > -math.inf:
+            self.notices.append((i, MAV_SEVERITY_INFO, "Data link regained"))
+        self.gcs_seen[i] = t
+        self.dl_lost[i] = False
+
     # ----- the tick (all vehicles) ---------------------------------------------------------------
     def update_modes(self, t: float) -> list[ModeEvent]:
         """Mode transitions PX4 makes by itself: offboard loss, takeoff done, touchdown, auto-disarm."""
@@ -183,6 +216,22 @@ class Fleet:
             mode = FAILSAFE_MODES[act] if 0 <= act < len(FAILSAFE_MODES) else Px4Mode.AUTO_LAND
             self.set_mode(int(i), mode, t)
             ev.append(ModeEvent(int(i), mode, f"offboard setpoints lost for > {P['COM_OF_LOSS_T'][i]:g} s"))
+        # Data link loss: no GCS heartbeat for COM_DL_LOSS_T -> the NAV_DLL_ACT mode, if armed and not
+        # landing already (PX4 ignores the loss in Land).
+        gone = ~self.dl_lost & (t - self.gcs_seen > P["COM_DL_LOSS_T"])
+        for i in np.flatnonzero(gone) if gone.any() else ():
+            k = int(i)
+            self.dl_lost[k] = True
+            self.notices.append((k, MAV_SEVERITY_INFO, "Connection to ground station lost"))
+            dll = DLL_MODES.get(int(P["NAV_DLL_ACT"][k]))
+            if dll is None or not armed[k] or self.mode[k] == M[Px4Mode.AUTO_LAND]:
+                continue
+            why = f"no GCS heartbeat for > {P['COM_DL_LOSS_T'][k]:g} s (NAV_DLL_ACT {int(P['NAV_DLL_ACT'][k])})"
+            self.notices.append((k, MAV_SEVERITY_WARNING, f"Failsafe activated: {NO_DATA_LINK}, "
+                                 f"switching to {dll.label}"))
+            if self.mode[k] != M[dll]:
+                self.set_mode(k, dll, t)
+                ev.append(ModeEvent(k, dll, why))
         # Takeoff reached its altitude -> Hold (AUTO.LOITER), as PX4 does.
         done = (self.mode == M[Px4Mode.AUTO_TAKEOFF]) & armed & (self.pos[:, 2] >= self.takeoff_z - 0.05)
         for i in np.flatnonzero(done) if done.any() else ():

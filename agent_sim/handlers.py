@@ -15,7 +15,15 @@ from typing import TYPE_CHECKING
 from pymavlink.dialects.v20 import common as m
 
 from protocol.camera import ZoomType, decode_zoom
-from protocol.mavlink import AUTOPILOT_COMPID, CAMERA_COMPID, MavCmd, MavResult
+from protocol.mavlink import (
+    AUTOPILOT_COMPID,
+    CAMERA_COMPID,
+    MAV_SEVERITY_CRITICAL,
+    MAV_SEVERITY_WARNING,
+    MAV_TYPE_GCS,
+    MavCmd,
+    MavResult,
+)
 from protocol.px4 import MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, Px4Mode
 
 from . import messages
@@ -101,6 +109,15 @@ def _autopilot_command(sim: Simulator, i: int, cmd: int, p: list[float]) -> MavR
             if not f.armed[i]:
                 if not f.landed()[i] and not force:
                     return _bad(sim, i, cmd, "cannot arm in the air")
+                why = None if force else f.arming_refusal(i, t)
+                if why is not None:
+                    # PX4's words: the failed preflight check, then the refusal; the ACK says 'not now'.
+                    sim.send_statustext(i, MAV_SEVERITY_WARNING, f"Preflight Fail: {why}")
+                    sim.send_statustext(i, MAV_SEVERITY_CRITICAL,
+                                        "Arming denied: Resolve system health failures first")
+                    sim.warn.warning((i, "arm"), "vehicle %d: arming denied: %s (no GCS HEARTBEAT within "
+                                     "COM_DL_LOSS_T)", i + 1, why)
+                    return MavResult.TEMPORARILY_REJECTED
                 f.arm(i, t)
                 sim.after_ack(lambda: sim.send_heartbeat(i))
             return MavResult.ACCEPTED
@@ -282,6 +299,14 @@ def _param_set(sim: Simulator, i: int, msg) -> None:
     sim.links[i].send(_param_value(sim, i, name))
 
 
+# ----- the data link ----------------------------------------------------------------------------------
+
+def _heartbeat(sim: Simulator, i: int, msg) -> None:
+    # PX4 counts a HEARTBEAT of type GCS from any system and component as its data link.
+    if msg.type == MAV_TYPE_GCS:
+        sim.fleet.on_gcs_heartbeat(i, sim.t)
+
+
 # ----- mission, time ---------------------------------------------------------------------------------
 
 def _mission_request_list(sim: Simulator, i: int, msg) -> None:
@@ -309,6 +334,7 @@ def _timesync(sim: Simulator, i: int, msg) -> None:
 
 
 _HANDLERS = {
+    "HEARTBEAT": _heartbeat,
     "COMMAND_LONG": _command_long,
     "COMMAND_INT": _command_int,
     "SET_POSITION_TARGET_LOCAL_NED": _setpoint,

@@ -19,7 +19,7 @@ from .fleet import MODES, Fleet
 from .telemetry import PREARM, SENSORS, heartbeat
 
 __all__ = ["Snapshot", "build_stream", "autopilot_version", "camera_information", "camera_settings",
-           "camera_fov_status", "camera_capture_status"]
+           "camera_fov_status", "camera_capture_status", "statustext"]
 
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0 release
 CAPABILITIES = (m.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | m.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -39,7 +39,7 @@ class Snapshot:
         self.mode = [MODES[k] for k in fleet.mode.tolist()]
         self.armed = fleet.armed.tolist()
         self.in_air = (~fleet.landed()).tolist()
-        self._lpos = self._lla = self._att = None
+        self._lpos = self._lla = self._att = self._armable = None
 
     @classmethod
     def take(cls, fleet: Fleet, origin: GeoOrigin, t: float, home_lla: list | None = None) -> Snapshot:
@@ -65,6 +65,13 @@ class Snapshot:
             self._lla = enu_to_geodetic(self.fleet.pos, self.origin).tolist()
         assert self._lla is not None
         return self._lla
+
+    @property
+    def armable(self) -> list:  # (N,) the preflight checks pass (a data link, see Fleet.armable)
+        if self._armable is None:
+            self._armable = self.fleet.armable(self.t).tolist()
+        assert self._armable is not None
+        return self._armable
 
     @property
     def att(self) -> list:  # (N, 3) roll, pitch, yaw [rad]
@@ -104,7 +111,7 @@ def build_stream(msg_id: int, s: Snapshot, i: int):
     if msg_id == m.MAVLINK_MSG_ID_HEARTBEAT:
         return heartbeat(s.mode[i], s.armed[i], s.in_air[i])
     if msg_id == m.MAVLINK_MSG_ID_SYS_STATUS:
-        return sys_status()
+        return sys_status(s.armable[i])
     if msg_id == m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
         landed = m.MAV_LANDED_STATE_IN_AIR if s.in_air[i] else m.MAV_LANDED_STATE_ON_GROUND
         mode = s.mode[i].name
@@ -125,9 +132,11 @@ def build_stream(msg_id: int, s: Snapshot, i: int):
     raise KeyError(msg_id)
 
 
-def sys_status():
-    return m.MAVLink_sys_status_message(SENSORS, SENSORS, SENSORS | PREARM, 150, 16200, -1, 100, 0, 0, 0, 0,
-                                        0, 0, 0, 0, 0)
+def sys_status(armable: bool = True):
+    """Every sensor present, enabled and healthy; the pre-arm bit of the health field (MAVSDK's 'armable')
+    only while the preflight checks pass (not without a data link, as PX4)."""
+    return m.MAVLink_sys_status_message(SENSORS, SENSORS, SENSORS | (PREARM if armable else 0), 150, 16200, -1,
+                                        100, 0, 0, 0, 0, 0, 0, 0, 0, 0)
 
 
 def home_position(s: Snapshot, i: int):
@@ -140,6 +149,21 @@ def autopilot_version(sysid: int):
     uid = 0x5349_4D00_0000_0000 | sysid  # 'SIM' + sysid: unique per vehicle
     return m.MAVLink_autopilot_version_message(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8,
                                                [0] * 8, 0, 0, uid, [0] * 18)
+
+
+STATUSTEXT_CHUNK = 50  # characters in one STATUSTEXT.text
+
+
+def statustext(severity: int, text: str, text_id: int) -> list:
+    """STATUSTEXT message(s) for `text`: one if it fits in 50 characters, else MAVLink 2 chunks sharing the
+    non-zero `text_id`, numbered by chunk_seq, the last one shorter than 50 (null-terminated)."""
+    raw = text.encode()
+    if len(raw) <= STATUSTEXT_CHUNK:
+        return [m.MAVLink_statustext_message(severity, raw, 0, 0)]
+    chunks = [raw[k:k + STATUSTEXT_CHUNK] for k in range(0, len(raw), STATUSTEXT_CHUNK)]
+    if len(chunks[-1]) == STATUSTEXT_CHUNK:
+        chunks.append(b"")
+    return [m.MAVLink_statustext_message(severity, c, text_id, k) for k, c in enumerate(chunks)]
 
 
 def _name(text: str) -> list[int]:

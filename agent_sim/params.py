@@ -39,6 +39,7 @@ class ParamSpec:
     hi: float
     writable: bool = True
     doc: str = ""
+    values: tuple[int, ...] | None = None  # INT32 enums: the values the simulator implements
 
 
 # Defaults are PX4's (v1.15) unless marked; SIM_* are the simulator's own.
@@ -47,6 +48,15 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("COM_OF_LOSS_T", REAL32, 1.0, 0.0, 60.0, doc="offboard loss timeout [s]"),
     ParamSpec("COM_OBL_RC_ACT", INT32, 0, 0, 5,
               doc="offboard loss action: 0 POSCTL, 1 ALTCTL, 2 MANUAL, 3 RTL, 4 LAND, 5 HOLD"),
+    # The data link (PX4 commander): a GCS HEARTBEAT (MAV_TYPE_GCS) is the link; without one (and
+    # without RC, which the simulator never has) arming is refused; when it stops for COM_DL_LOSS_T the
+    # vehicle runs NAV_DLL_ACT (PX4 also has 5 Terminate and 6 Disarm, not simulated: refused).
+    ParamSpec("COM_DL_LOSS_T", INT32, 10, 5, 300, doc="GCS connection loss time threshold [s]"),
+    ParamSpec("NAV_DLL_ACT", INT32, 0, 0, 6, values=(0, 1, 2, 3),
+              doc="GCS connection loss failsafe: 0 disabled, 1 Hold, 2 Return, 3 Land"),
+    ParamSpec("COM_RC_IN_MODE", INT32, 3, 0, 4,
+              doc="manual control input: 0 RC, 1 MAVLink, 2 RC or MAVLink, 3 keep first, 4 disabled "
+                  "(4 with NAV_DLL_ACT 0: arming needs no data link)"),
     ParamSpec("COM_DISARM_LAND", REAL32, 2.0, -1.0, 20.0, doc="auto-disarm after landing [s], <= 0 off"),
     ParamSpec("COM_DISARM_PRFLT", REAL32, 10.0, -1.0, 60.0, doc="auto-disarm if no takeoff [s], <= 0 off"),
     ParamSpec("MPC_XY_VEL_MAX", REAL32, 12.0, 0.0, 20.0, doc="horizontal speed limit [m/s]"),
@@ -106,5 +116,7 @@ class ParamTable:
                 return f"{name} = {v!r} is not finite"
         if not spec.lo <= v <= spec.hi:
             return f"{name} = {v} is outside [{spec.lo}, {spec.hi}]"
+        if spec.values is not None and v not in spec.values:
+            return f"{name} = {v} is not one of {list(spec.values)} (not simulated)"
         self.values[name][i] = v
         return None

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import selectors
 import signal
 import socket
@@ -62,6 +63,7 @@ class SimConfig:
     zenoh_connect: list[str] = field(default_factory=list)
     origin: GeoOrigin = field(default_factory=GeoOrigin)
     faults: list[Fault] = field(default_factory=list)
+    watch_fd: int | None = None  # stop when this fd reaches EOF (the parent's end of a pipe closed)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed_up) and 0 < self.speed_up <= 1000):
@@ -70,6 +72,11 @@ class SimConfig:
             raise ValueError(f"tick_hz must be within [10, 1000], got {self.tick_hz}")
         if self.lockstep and not self.control_port:
             raise ValueError("lockstep needs a control port (--control-port) to be stepped through")
+        if self.watch_fd is not None:
+            try:
+                os.fstat(self.watch_fd)
+            except OSError as e:
+                raise ValueError(f"--watch-fd {self.watch_fd}: not an open file descriptor ({e})") from None
         n = self.mission.n
         for f in self.faults:
             if not 1 <= f.sysid <= n:
@@ -108,6 +115,8 @@ class Simulator:
         self.links: list[Link] = []
         self.sel = selectors.DefaultSelector()
         self.stop_requested = False
+        self.parent_gone = False  # the watch fd reached EOF
+        self._text_id = 0
         self.lateness: deque[float] = deque(maxlen=200_000)
         self.tick_cost: deque[float] = deque(maxlen=200_000)
         self.resyncs = 0
@@ -130,6 +139,9 @@ class Simulator:
             self._wake_r.setblocking(False)
             self._wake_w.setblocking(False)
             self.sel.register(self._wake_r, selectors.EVENT_READ, "wake")
+            if cfg.watch_fd is not None:
+                os.set_blocking(cfg.watch_fd, False)
+                self.sel.register(cfg.watch_fd, selectors.EVENT_READ, "watch")
             self.zenoh = None
             if cfg.zenoh_port:
                 from .zenoh_bridge import ZenohBridge
@@ -152,6 +164,12 @@ class Simulator:
     def send_heartbeat(self, i: int) -> None:
         f = self.fleet
         self.links[i].send(heartbeat(f.mode_of(i), bool(f.armed[i]), not bool(f.landed()[i])))
+
+    def send_statustext(self, i: int, severity: int, text: str) -> None:
+        """A STATUSTEXT from vehicle i's autopilot (chunked beyond 50 characters), as PX4's mavlink_log."""
+        self._text_id = self._text_id % 65535 + 1
+        for msg in messages.statustext(severity, text, self._text_id):
+            self.links[i].send(msg)
 
     def on_request(self, i: int, mid: int) -> Callable[[], object] | None:
         """MAV_CMD_REQUEST_MESSAGE to the autopilot: a builder for message `mid`, or None."""
@@ -235,6 +253,10 @@ class Simulator:
         events = self.fleet.step(self.t, dt)
         self.t = (self.ticks + 1) * dt
         self.ticks += 1
+        notices, self.fleet.notices = self.fleet.notices, []
+        for k, severity, text in notices:
+            log.info("t=%.2f s vehicle %d: %s", self.t, k + 1, text)
+            self.send_statustext(k, severity, text)
         for ev in events:
             log.info("t=%.2f s vehicle %d -> %s (%s)", self.t, ev.i + 1, ev.mode.label, ev.reason)
             if not self.silenced[ev.i]:
@@ -337,11 +359,28 @@ class Simulator:
                     self._wake_r.recv(64)
                 except OSError:
                     pass
+            elif tag == "watch":
+                self._read_watch(key.fd)
             else:
                 self._read_link(tag, self.links[tag])
 
+    def _read_watch(self, fd: int) -> None:
+        try:
+            data = os.read(fd, 4096)
+        except BlockingIOError:
+            return
+        except OSError:
+            data = b""
+        if data:
+            return  # the parent writes nothing; whatever it is, only EOF matters
+        self.sel.unregister(fd)
+        self.parent_gone = True
+        log.warning("t=%.3f s: the watch pipe closed (the process that started agent-sim is gone): stopping",
+                    self.t)
+        self.request_stop()
+
     def run(self) -> None:
-        """Run until request_stop() (SIGINT/SIGTERM in the CLI)."""
+        """Run until request_stop() (SIGINT/SIGTERM in the CLI, or EOF on the watch fd)."""
         period = self.dt / self.cfg.speed_up
         start = time.monotonic()
         k = 0

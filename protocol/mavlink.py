@@ -17,7 +17,9 @@ from numpy.typing import ArrayLike
 from .frames import enu_to_ned, yaw_enu_to_ned
 
 __all__ = [
-    "AUTOPILOT_COMPID", "CAMERA_COMPID", "DEFAULT_BASE_PORT", "DEFAULT_GCS_PORT", "GCS_SYSID",
+    "AUTOPILOT_COMPID", "CAMERA_COMPID", "DEFAULT_BASE_PORT", "DEFAULT_GCS_PORT", "GCS_HEARTBEAT_PERIOD",
+    "GCS_SYSID", "GcsHeartbeat", "MAV_AUTOPILOT_INVALID", "MAV_SEVERITY_CRITICAL", "MAV_SEVERITY_INFO",
+    "MAV_SEVERITY_WARNING", "MAV_STATE_ACTIVE", "MAV_TYPE_GCS",
     "MAV_FRAME_BODY_NED", "MAV_FRAME_BODY_OFFSET_NED", "MAV_FRAME_LOCAL_NED", "MAV_FRAME_LOCAL_OFFSET_NED",
     "MavCmd", "MavResult", "TYPE_MASK_POSITION", "TYPE_MASK_VELOCITY", "TYPE_MASK_VELOCITY_YAW",
     "TypeMask", "VelocitySetpoint", "client_port", "interval_us", "sysid_for_index", "velocity_setpoint",
@@ -29,10 +31,35 @@ GCS_SYSID = 255
 DEFAULT_BASE_PORT = 14540
 DEFAULT_GCS_PORT = 14550
 
+# The ground station's HEARTBEAT (what QGroundControl sends): PX4 treats it as its data link. Without one
+# it refuses to arm; when it stops for COM_DL_LOSS_T while armed it runs its NAV_DLL_ACT failsafe.
+MAV_TYPE_GCS = 6
+MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_ACTIVE = 4
+GCS_HEARTBEAT_PERIOD = 1.0  # [s] 1 Hz, as QGroundControl and MAVSDK
+# STATUSTEXT severities (MAV_SEVERITY) PX4 uses for its preflight and failsafe messages.
+MAV_SEVERITY_CRITICAL = 2
+MAV_SEVERITY_WARNING = 4
+MAV_SEVERITY_INFO = 6
+
 MAV_FRAME_LOCAL_NED = 1
 MAV_FRAME_LOCAL_OFFSET_NED = 7
 MAV_FRAME_BODY_NED = 8
 MAV_FRAME_BODY_OFFSET_NED = 9
+
+
+@dataclass(frozen=True)
+class GcsHeartbeat:
+    """The fields of a ground station's HEARTBEAT, in pymavlink's `heartbeat_send` order."""
+
+    type: int = MAV_TYPE_GCS
+    autopilot: int = MAV_AUTOPILOT_INVALID
+    base_mode: int = 0
+    custom_mode: int = 0
+    system_status: int = MAV_STATE_ACTIVE
+
+    def as_args(self) -> tuple[int, int, int, int, int]:
+        return self.type, self.autopilot, self.base_mode, self.custom_mode, self.system_status
 
 
 def sysid_for_index(i: int) -> int:
@@ -144,8 +171,8 @@ def velocity_setpoint(v_enu: ArrayLike, yaw_enu: float | None = None) -> Velocit
         raise ValueError(f"v_enu must be 3 finite numbers, got {v_enu!r}")
     n = enu_to_ned(v)
     if yaw_enu is None:
-        return VelocitySetpoint(TYPE_MASK_VELOCITY, MAV_FRAME_LOCAL_NED, *map(float, n), 0.0)
+        return VelocitySetpoint(TYPE_MASK_VELOCITY, MAV_FRAME_LOCAL_NED, float(n[0]), float(n[1]), float(n[2]), 0.0)
     if not math.isfinite(yaw_enu):
         raise ValueError(f"yaw_enu must be finite, got {yaw_enu!r}")
     yaw = float(yaw_enu_to_ned(yaw_enu))
-    return VelocitySetpoint(TYPE_MASK_VELOCITY_YAW, MAV_FRAME_LOCAL_NED, *map(float, n), yaw)
+    return VelocitySetpoint(TYPE_MASK_VELOCITY_YAW, MAV_FRAME_LOCAL_NED, float(n[0]), float(n[1]), float(n[2]), yaw)

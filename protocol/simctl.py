@@ -20,6 +20,10 @@ Request  `{"v": 1, "id": <int>, "op": <op>, ...}`; reply `{"v": 1, "id": <same>,
 
 The server remembers the last reply per client address, so a request re-sent with the same id after a
 lost reply is answered again without being executed twice.
+
+The client's socket is connected to the server's address, so a simulator that is gone (nothing bound to
+the port: the kernel answers ICMP port unreachable) fails a request at once with "connection refused"
+instead of after every timeout.
 """
 
 from __future__ import annotations
@@ -28,17 +32,20 @@ import itertools
 import json
 import math
 import socket
+import time
 from typing import Any
 
 from . import _checks as c
 
-__all__ = ["FAULT_KINDS", "MAX_DATAGRAM", "OPS", "SimControlClient", "SimControlError", "decode_reply",
+__all__ = ["FAULT_KINDS", "MAX_DATAGRAM", "OPS", "PROBE", "SimControlClient", "SimControlError", "decode_reply",
            "decode_request", "encode_reply", "encode_request"]
 
 VERSION = 1
 MAX_DATAGRAM = 65000
 OPS = ("ping", "step", "status", "truth", "fault", "restore")
 FAULT_KINDS = ("silence", "remove")
+PROBE = 0.25  # [s] a request without a reply is re-sent this often
+REFUSED_LIMIT = 2  # "connection refused" this many times for one request: the simulator is gone
 
 
 class SimControlError(RuntimeError):
@@ -55,7 +62,7 @@ def encode_request(req_id: int, op: str, **args: Any) -> bytes:
     return json.dumps(req, allow_nan=False).encode()
 
 
-def decode_request(data: bytes) -> dict:
+def decode_request(data: bytes) -> dict[str, Any]:
     """Validate a request; returns a dict with `id`, `op` and the op's arguments. Raises ValueError."""
     obj = c.load_json_object(data, MAX_DATAGRAM, _Malformed)
     what = "request"
@@ -94,7 +101,7 @@ def encode_reply(req_id: int | None, ok: bool, error: str | None = None, **field
     return json.dumps(rep, allow_nan=False).encode()
 
 
-def decode_reply(data: bytes) -> dict:
+def decode_reply(data: bytes) -> dict[str, Any]:
     obj = c.load_json_object(data, MAX_DATAGRAM, _Malformed)
     if obj.get("v") != VERSION or "ok" not in obj or "id" not in obj:
         raise _Malformed(f"not a control reply: {str(obj)[:200]}")
@@ -120,54 +127,71 @@ class SimControlClient:
         self._ids = itertools.count(1)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind(("127.0.0.1", 0))
+        self._sock.connect(self.address)  # only the server's replies; its absence reported by the kernel
 
-    def request(self, op: str, **args: Any) -> dict:
-        """Send one request and wait for its reply (re-sent up to `retries` times). Raises SimControlError."""
+    def request(self, op: str, **args: Any) -> dict[str, Any]:
+        """Send one request and wait for its reply, at most `timeout` x (1 + `retries`) seconds. Raises
+        SimControlError. The request is re-sent every PROBE seconds without a reply (the server answers a
+        re-sent id from its memory, never executing it twice): a simulator that dies while it holds the
+        request is then seen within PROBE plus milliseconds (connection refused), not after the timeout."""
         req_id = next(self._ids)
         data = encode_request(req_id, op, **args)
-        for _ in range(self.retries + 1):
-            self._sock.sendto(data, self.address)
-            self._sock.settimeout(self.timeout)
+        deadline = time.monotonic() + self.timeout * (self.retries + 1)
+        refused = 0
+        while True:
+            now = time.monotonic()
+            if now >= deadline:
+                break
             try:
+                self._sock.send(data)
+                self._sock.settimeout(max(1e-3, min(PROBE, self.timeout, deadline - now)))
                 while True:
-                    raw, _ = self._sock.recvfrom(MAX_DATAGRAM)
+                    raw = self._sock.recv(MAX_DATAGRAM)
                     rep = decode_reply(raw)
                     if rep["id"] == req_id:
-                        break  # a late reply to an earlier request is dropped
+                        break  # a late reply to an earlier request (or a re-sent one) is dropped
             except TimeoutError:
+                continue
+            except ConnectionRefusedError:  # ICMP port unreachable: no socket on the port
+                refused += 1
+                if refused >= REFUSED_LIMIT:
+                    raise SimControlError(f"{op}: connection refused: nothing listens on the control port "
+                                          f"{self.address[0]}:{self.address[1]} (the simulator is gone)") from None
+                time.sleep(0.02)
                 continue
             if not rep["ok"]:
                 raise SimControlError(f"{op}: {rep.get('error')}")
             return rep
         raise SimControlError(f"{op}: no reply from the simulator at {self.address} "
-                              f"within {self.timeout} s x {self.retries + 1}")
+                              f"within {self.timeout * (self.retries + 1):g} s")
 
-    def ping(self) -> dict:
+    def ping(self) -> dict[str, Any]:
         return self.request("ping")
 
     def step(self, dt: float) -> float:
         """Lockstep: advance the simulation by dt [s]; returns the new sim time [s]."""
-        return float(self.request("step", dt=float(dt))["t"])
+        t: float = float(self.request("step", dt=float(dt))["t"])
+        return t
 
     def advance(self, duration: float, dt: float) -> float:
         """Step repeatedly by dt until `duration` [s] of sim time has passed; returns the sim time."""
-        t = self.ping()["t"]
+        t: float = float(self.ping()["t"])
         end = t + duration
         while t < end - 1e-9:
             t = self.step(min(dt, end - t))
         return t
 
-    def status(self) -> dict:
+    def status(self) -> dict[str, Any]:
         return self.request("status")
 
-    def truth(self) -> dict:
+    def truth(self) -> dict[str, Any]:
         """Ground truth of every vehicle (world ENU), for tests and logs; not what a controller should use."""
         return self.request("truth")
 
-    def fault(self, sysid: int, kind: str = "silence", at: float | None = None) -> dict:
+    def fault(self, sysid: int, kind: str = "silence", at: float | None = None) -> dict[str, Any]:
         return self.request("fault", sysid=int(sysid), kind=kind, at=None if at is None else float(at))
 
-    def restore(self, sysid: int) -> dict:
+    def restore(self, sysid: int) -> dict[str, Any]:
         return self.request("restore", sysid=int(sysid))
 
     def close(self) -> None:

@@ -9,7 +9,7 @@ import pytest
 
 from protocol.camera import hfov_rad, sensor_size_mm
 from protocol.px4 import Px4Mode
-from tests.simtools.mav import MavClient, int_bits, packer, raw_socket_to
+from tests.simtools.mav import MavClient, gcs_heartbeat_frame, int_bits, packer, raw_socket_to
 from tests.simtools.process import SimProcess
 
 DT = 0.02
@@ -271,7 +271,9 @@ def test_two_vehicles_each_obey_only_their_target_system(sim2):
     sim, cli, step = sim2
     ports = sim.ready["local_ports"]
     P = packer()
-    # One peer sends every message to both vehicles' sockets; each must act only on its own.
+    # One peer sends every message to both vehicles' sockets; each must act only on its own. (Its GCS
+    # heartbeat first: both vehicles hear the ground station, the arm command is then the only difference.)
+    raw_socket_to(ports, gcs_heartbeat_frame(P))
     raw_socket_to(ports, P.command_long_encode(2, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(P))
     P.seq += 1
     step()
@@ -299,3 +301,152 @@ def test_two_vehicles_each_obey_only_their_target_system(sim2):
     # GLOBAL_POSITION_INT sits about the configured home: vehicle 2 spawned 4 m north of the origin.
     g = cli.wait(lambda m: m.get_type() == "GLOBAL_POSITION_INT" and m.get_srcSystem() == 2, 2, step)
     assert (g.lat / 1e7 - 47.397742) * math.pi / 180 * 6371000.0 == pytest.approx(4.0, abs=0.02)
+
+
+# ----- the data link: PX4 treats a GCS HEARTBEAT as its data link --------------------------------------
+
+PREARM = 1 << 28  # MAV_SYS_STATUS_PREARM_CHECK
+NO_LINK = "Preflight Fail: No connection to the ground control station"
+DENIED = "Arming denied: Resolve system health failures first"
+
+
+def _set_int(cli, step, name: str, value: int) -> int:
+    """PARAM_SET of an INT32; returns the value in force from the PARAM_VALUE answer."""
+    cli.conn.mav.param_set_send(1, 1, name.encode(), struct_float(value), 6)
+    pv = cli.wait(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name, 1, step)
+    assert pv.param_type == 6
+    return int_bits(pv.param_value)
+
+
+def _advance(sim, cli, seconds: float) -> None:
+    """Step the sim by `seconds` while reading what it sends (an unread socket overflows in a few seconds)."""
+    end = sim.ctl.ping()["t"] + seconds
+    while sim.ctl.step(0.1) < end - 1e-9:
+        cli.drain()
+    cli.drain()
+
+
+def _sys_status(cli, step):
+    cli.drain()
+    return cli.wait(lambda m: m.get_type() == "SYS_STATUS" and m.get_srcSystem() == 1, 2, step)
+
+
+def test_arming_needs_a_gcs_heartbeat():
+    """No GCS HEARTBEAT: arming TEMPORARILY_REJECTED with PX4's two STATUSTEXTs, the pre-arm bit clear;
+    one HEARTBEAT of type GCS (not of another type) and arming is accepted; older than COM_DL_LOSS_T it no
+    longer counts; COM_RC_IN_MODE 4 with NAV_DLL_ACT 0 arms without a data link, as in PX4."""
+    with SimProcess(1, lockstep=True) as sim:
+        cli = MavClient(sim.base_port, gcs_heartbeat=False)
+        step = lambda: sim.ctl.step(DT)  # noqa: E731
+        cli.wait(lambda m: _hb(m), 2, step)
+        assert not _sys_status(cli, step).onboard_control_sensors_health & PREARM
+        ack = cli.command(1, 1, 400, 1, step=step)
+        assert ack.result == 1 and ack.get_srcComponent() == 1  # MAV_RESULT_TEMPORARILY_REJECTED
+        step()
+        texts = cli.statustexts(1)
+        assert (4, NO_LINK) in texts and (2, DENIED) in texts, texts  # WARNING, CRITICAL
+        assert not sim.ctl.truth()["vehicles"][0]["armed"]
+        assert "arming denied" in sim.log()
+        # A HEARTBEAT of another type (an onboard computer, MAV_TYPE_ONBOARD_CONTROLLER) is no data link.
+        cli.conn.mav.heartbeat_send(18, 8, 0, 0, 4)
+        step()
+        assert cli.command(1, 1, 400, 1, step=step).result == 1
+        # The ground station's HEARTBEAT: the link is up at once.
+        cli.heartbeat()
+        step()
+        assert _sys_status(cli, step).onboard_control_sensors_health & PREARM
+        assert cli.command(1, 1, 400, 1, step=step).result == 0
+        assert sim.ctl.truth()["vehicles"][0]["armed"]
+        assert cli.command(1, 1, 400, 0, step=step).result == 0
+        # Silent for more than COM_DL_LOSS_T (10 s): the link is lost, arming refused again.
+        _advance(sim, cli, 10.2)
+        assert cli.command(1, 1, 400, 1, step=step).result == 1
+        assert (6, "Connection to ground station lost") in cli.statustexts(1)
+        # Back: "Data link regained".
+        cli.heartbeat()
+        step()
+        step()
+        assert (6, "Data link regained") in cli.statustexts(1)
+        assert cli.command(1, 1, 400, 1, step=step).result == 0
+        assert cli.command(1, 1, 400, 0, step=step).result == 0
+        # Stick input disabled and no data-link failsafe: PX4 requires no data link to arm.
+        _advance(sim, cli, 10.2)
+        assert _set_int(cli, step, "COM_RC_IN_MODE", 4) == 4
+        assert cli.command(1, 1, 400, 1, step=step).result == 0
+        assert cli.command(1, 1, 400, 0, step=step).result == 0
+        # ... but with a data-link failsafe configured it does.
+        assert _set_int(cli, step, "NAV_DLL_ACT", 1) == 1
+        assert cli.command(1, 1, 400, 1, step=step).result == 1
+        assert "Traceback" not in sim.log()
+        cli.close()
+
+
+def test_data_link_parameters():
+    with SimProcess(1, lockstep=True) as sim:
+        cli = MavClient(sim.base_port)
+        step = lambda: sim.ctl.step(DT)  # noqa: E731
+        cli.wait(lambda m: _hb(m), 2, step)
+        cli.conn.mav.param_request_list_send(1, 1)
+        step()
+        got = {m.param_id: m for m in cli.drain() if m.get_type() == "PARAM_VALUE"}
+        for name, default in (("COM_DL_LOSS_T", 10), ("NAV_DLL_ACT", 0), ("COM_RC_IN_MODE", 3)):
+            assert got[name].param_type == 6 and int_bits(got[name].param_value) == default, name
+        # PX4's ranges: COM_DL_LOSS_T 5..300 s; NAV_DLL_ACT 5 (terminate) and 6 (disarm) are not simulated.
+        assert _set_int(cli, step, "COM_DL_LOSS_T", 2) == 10
+        assert _set_int(cli, step, "COM_DL_LOSS_T", 7) == 7
+        assert _set_int(cli, step, "NAV_DLL_ACT", 5) == 0
+        assert _set_int(cli, step, "NAV_DLL_ACT", 6) == 0
+        assert _set_int(cli, step, "NAV_DLL_ACT", 2) == 2
+        cli.close()
+
+
+@pytest.mark.parametrize("action,mode", [(0, Px4Mode.OFFBOARD), (1, Px4Mode.AUTO_LOITER), (2, Px4Mode.AUTO_RTL),
+                                         (3, Px4Mode.AUTO_LAND)])
+def test_data_link_loss_failsafe(sim1, action, mode):
+    """In OFFBOARD with setpoints streaming, the GCS heartbeats stop: after COM_DL_LOSS_T the vehicle runs
+    NAV_DLL_ACT (0: nothing, it flies on in OFFBOARD), with PX4's STATUSTEXTs; when they come back the
+    link is regained and the failsafe's mode stays."""
+    sim, cli, step = sim1
+    loss_t = 5
+    assert _set_int(cli, step, "COM_DL_LOSS_T", loss_t) == loss_t
+    assert _set_int(cli, step, "NAV_DLL_ACT", action) == action
+    _airborne(sim, cli, step)
+
+    def sp_step():
+        cli.setpoint_velocity_ned(1, 0.2, 0.0, 0.0)
+        sim.ctl.step(DT)
+
+    for _ in range(5):
+        sp_step()
+    assert cli.set_mode(1, Px4Mode.OFFBOARD, step=sp_step).result == 0
+    for _ in range(10):
+        sp_step()
+    cli.gcs_heartbeat = False
+    cli.heartbeat()  # the last one: handled at the start of the next step, at sim time t_last
+    t_last = sim.ctl.ping()["t"]
+    if action == 0:
+        while sim.ctl.ping()["t"] < t_last + loss_t + 1.0:
+            sp_step()
+            cli.drain()
+        assert sim.ctl.truth()["vehicles"][0]["mode"] == "OFFBOARD"
+        texts = [t for _, t in cli.statustexts(1)]
+        assert "Connection to ground station lost" in texts and not [t for t in texts if "Failsafe" in t]
+        return
+    hb = cli.wait(lambda m: _hb(m) and cli.mode_of(m) is not Px4Mode.OFFBOARD, loss_t + 3, sp_step)
+    elapsed = sim.ctl.ping()["t"] - t_last
+    assert cli.mode_of(hb) is mode
+    assert loss_t - DT <= elapsed <= loss_t + 0.05, elapsed
+    step()
+    texts = cli.statustexts(1)
+    assert (6, "Connection to ground station lost") in texts
+    assert (4, f"Failsafe activated: No connection to the ground control station, switching to {mode.label}") \
+        in texts, texts
+    cli.gcs_heartbeat = True
+    cli.heartbeat()
+    for _ in range(3):
+        sp_step()
+        cli.drain()
+    assert (6, "Data link regained") in cli.statustexts(1)
+    assert sim.ctl.truth()["vehicles"][0]["mode"] == mode.label  # the failsafe's mode stays
+    if mode is Px4Mode.AUTO_LAND:
+        cli.wait(lambda m: m.get_type() == "EXTENDED_SYS_STATE" and m.landed_state == 1, 15, step)

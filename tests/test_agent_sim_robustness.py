@@ -184,3 +184,96 @@ def test_ready_line_describes_ports():
         assert r["client_ports"] == [sim.base_port + k for k in range(3)]
         assert r["control_port"] == sim.control_port and r["lockstep"] is True
         assert json.dumps(r)
+
+
+# ----- dying with the parent, and a client that sees a dead simulator at once ---------------------------
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except (FileNotFoundError, IndexError):
+        return False
+
+
+def test_watch_fd_eof_stops_the_simulator_cleanly():
+    """--watch-fd: the read end of a pipe; when its write end closes (the parent is gone, however it died)
+    agent-sim stops cleanly at once, in lockstep too (it waits on the pipe with its sockets)."""
+    r, w = os.pipe()
+    try:
+        with SimProcess(1, lockstep=True, extra=["--watch-fd", str(r), "--log-level", "INFO"],
+                        pass_fds=(r,), watch=False) as sim:
+            os.close(r)
+            r = -1
+            assert sim.ctl.step(0.1) == pytest.approx(0.1)
+            t0 = time.monotonic()
+            os.close(w)
+            w = -1
+            assert sim.proc.wait(timeout=5) == 0
+            took = time.monotonic() - t0
+            assert took < 1.0, took
+            log = sim.log()
+            assert "watch pipe closed" in log and "(parent gone)" in log and "Traceback" not in log, log
+    finally:
+        for fd in (r, w):
+            if fd >= 0:
+                os.close(fd)
+
+
+def test_watch_fd_must_be_open():
+    r = subprocess.run([sys.executable, "-m", "agent_sim", "--gcs-port", "0", "--watch-fd", "987"],
+                       capture_output=True, text=True, timeout=30, env=dict(os.environ))
+    assert r.returncode == 2 and "--watch-fd 987" in r.stderr, r.stderr
+
+
+PARENT = """
+import subprocess, sys, time
+r = int(sys.argv[1])
+child = subprocess.Popen([sys.executable, "-m", "agent_sim", "--gcs-port", "0", "--base-port", sys.argv[2],
+                          "--watch-fd", str(r)], pass_fds=(r,), stdout=subprocess.PIPE,
+                         stderr=open(sys.argv[3], "w"), text=True)
+print(child.pid, child.stdout.readline().strip(), flush=True)
+time.sleep(600)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_parent_death_signal_stops_the_simulator(tmp_path):
+    """SIGKILL of the process that started agent-sim --watch-fd: the kernel's parent-death signal (SIGTERM)
+    stops it cleanly, even while the pipe stays open elsewhere (here: this test holds the write end)."""
+    from tests.simtools.ports import free_udp_block
+
+    r, w = os.pipe()
+    log = tmp_path / "child.log"
+    parent = subprocess.Popen([sys.executable, "-c", PARENT, str(r), str(free_udp_block(1)), str(log)],
+                              stdout=subprocess.PIPE, text=True, pass_fds=(r,), cwd=os.getcwd())
+    try:
+        os.close(r)
+        line = parent.stdout.readline()
+        pid = int(line.split()[0])
+        assert "agent-sim ready" in line and _alive(pid), line
+        t0 = time.monotonic()
+        parent.kill()
+        parent.wait()
+        while _alive(pid) and time.monotonic() - t0 < 5:
+            time.sleep(0.01)
+        took = time.monotonic() - t0
+        assert not _alive(pid), "agent-sim survived its parent"
+        assert took < 2.0, took
+        text = log.read_text()
+        assert "stopped at" in text and "Traceback" not in text, text
+    finally:
+        os.close(w)
+        if parent.poll() is None:
+            parent.kill()
+
+
+def test_control_client_sees_a_dead_simulator_at_once():
+    with SimProcess(1, lockstep=True) as sim:
+        assert sim.ctl.step(0.1) == pytest.approx(0.1)
+        sim.proc.kill()
+        sim.proc.wait()
+        t0 = time.monotonic()
+        with pytest.raises(SimControlError, match="connection refused"):
+            sim.ctl.step(0.1)
+        assert time.monotonic() - t0 < 0.5  # not the 10 s x 3 of the timeouts

@@ -3,13 +3,24 @@ simulator's lockstep time (agent-sim `--lockstep`, stepped by the supervisor ove
 
 Both give `now()` [s] on the mission clock and `wait(dt)`: sleep dt in real time, or advance the
 simulator by dt in lockstep. Code that polls links calls `wait` between polls and runs unchanged on both.
+
+With `--sim` each `wait` first asks the simulator child whether it is still there (`watch`, e.g.
+`SimChild.check`, which raises `SimulatorDied`): every waiting loop of the run (connect, arm, take-off,
+approach, the mission's steps, landing) notices a dead simulator at its next wait, in real time and in
+lockstep, instead of waiting out its timeouts against vehicles that are gone. In lockstep a step that
+fails (the control port refuses or does not answer) is `SimulatorDied` too.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
-from protocol.simctl import SimControlClient
+from protocol.simctl import SimControlClient, SimControlError
+
+from .simchild import SimulatorDied
+
+Watch = Callable[..., None]  # watch(grace=0.0): raises SimulatorDied if the simulator is gone
 
 
 class RealClock:
@@ -17,14 +28,17 @@ class RealClock:
 
     lockstep = False
 
-    def __init__(self, speed_up: float = 1.0):
+    def __init__(self, speed_up: float = 1.0, watch: Watch | None = None):
         self.speed_up = float(speed_up)
+        self.watch = watch
         self._t0 = time.monotonic()
 
     def now(self) -> float:
         return (time.monotonic() - self._t0) * self.speed_up
 
     def wait(self, dt: float) -> None:
+        if self.watch is not None:
+            self.watch()
         if dt > 0:
             time.sleep(dt / self.speed_up)
 
@@ -37,16 +51,29 @@ class LockstepClock:
 
     lockstep = True
 
-    def __init__(self, control: SimControlClient):
+    def __init__(self, control: SimControlClient, watch: Watch | None = None):
         self.control = control
-        self._t = float(control.ping()["t"])
+        self.watch = watch
+        self._t = 0.0
+        self._t = float(self._request(control.ping)["t"])
+
+    def _request(self, call, *args):
+        if self.watch is not None:
+            self.watch()
+        try:
+            return call(*args)
+        except SimControlError as exc:
+            if self.watch is not None:
+                self.watch(grace=1.0)  # it exited: say how (SimulatorDied)
+            raise SimulatorDied(f"the simulator does not answer on its control port at t = {self._t:.2f} s "
+                                f"({exc})") from None
 
     def now(self) -> float:
         return self._t
 
     def wait(self, dt: float) -> None:
         if dt > 1e-9:
-            self._t = float(self.control.step(dt))
+            self._t = float(self._request(self.control.step, dt))
 
     def wait_until(self, t: float) -> None:
         if t - self._t > 1e-9:

@@ -7,6 +7,11 @@ Vehicles that share a link string share one connection; messages are sorted by s
 Telemetry is parsed into `Telemetry` with NaN/inf rejection (the previous value stays, the rejection
 is reported once per message type and then every 100th time). Every frame sent and received goes to
 the tlog. Commands wait for the COMMAND_ACK of the right system and component, with retries.
+
+The supervisor is the vehicles' ground station: `Links.poll()` sends a GCS HEARTBEAT (MAV_TYPE_GCS,
+autopilot INVALID) on every connection once a second of the run's clock, as QGroundControl does. PX4
+takes it as its data link: without it PX4 refuses to arm, and when it stops for COM_DL_LOSS_T it runs
+its NAV_DLL_ACT failsafe. Every wait of the run polls, so the heartbeat goes on in every phase.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import os
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -26,7 +32,7 @@ from pymavlink.dialects.v20 import common as mav
 from protocol.camera import LensRange, ZoomType, encode_zoom
 from protocol.frames import ned_to_enu
 from protocol.geodesy import GeoOrigin, geodetic_to_enu
-from protocol.mavlink import GCS_SYSID, MavCmd, MavResult, velocity_setpoint
+from protocol.mavlink import GCS_HEARTBEAT_PERIOD, GCS_SYSID, GcsHeartbeat, MavCmd, MavResult, velocity_setpoint
 from protocol.px4 import Px4Mode
 
 from .tlog import TlogWriter
@@ -203,7 +209,7 @@ class Links:
         """specs: (agent id, system id, link string) per agent, in mission order."""
         self.tlog = tlog
         self.events = events
-        self.conns: dict[str, object] = {}
+        self.conns: dict[str, Any] = {}
         self.by_conn: dict[str, dict[int, Vehicle]] = {}
         self.vehicles: list[Vehicle] = []
         try:
@@ -222,6 +228,9 @@ class Links:
             self.close()
             raise
         self.received = 0
+        self.heartbeats = 0  # GCS HEARTBEATs sent, all connections
+        self._heartbeat = GcsHeartbeat().as_args()
+        self._heartbeat_t: dict[str, float] = {}  # link string -> run clock [s] of its last heartbeat
 
     def _sent(self, msg) -> None:
         if self.tlog is not None:
@@ -249,6 +258,28 @@ class Links:
                 if v is not None:
                     v.on_message(msg, t)
         self.received += n
+        self.send_heartbeats(t)
+        return n
+
+    def send_heartbeats(self, t: float, force: bool = False) -> int:
+        """A GCS HEARTBEAT on every connection whose last one is GCS_HEARTBEAT_PERIOD old (run clock t [s];
+        `force`: on all). A `udpin` link answers the addresses it has heard from, so it starts once the
+        vehicle's first message has arrived. Returns the number sent."""
+        n = 0
+        for url, conn in self.conns.items():
+            last = self._heartbeat_t.get(url, -math.inf)
+            if not (force or t - last >= GCS_HEARTBEAT_PERIOD or t < last):
+                continue
+            if getattr(conn, "udp_server", False) and not (getattr(conn, "clients", None)
+                                                            or getattr(conn, "last_address", None)):
+                continue  # a udpin link that has heard nobody yet has nowhere to send
+            self._heartbeat_t[url] = t
+            try:
+                conn.mav.heartbeat_send(*self._heartbeat)
+                n += 1
+            except OSError as exc:  # a refused datagram, a serial port gone: the link checks report the rest
+                self.events("link_error", f"{url}: GCS heartbeat not sent: {exc}")
+        self.heartbeats += n
         return n
 
     def close(self) -> None:

@@ -5,6 +5,18 @@ The child gets a minimal mission file with the keys it reads (written into the l
 ground-station port, a control port, and `--lockstep` (the supervisor steps it: fast and repeatable)
 or `--speed-up K`. Its stderr goes to `agent-sim.log` in the log directory. `stop()` sends SIGTERM
 and waits; the process is killed if it does not exit within 10 s.
+
+Lifecycle:
+- The child runs in its own session (`start_new_session`): a terminal's Ctrl-C (SIGINT to the terminal's
+  foreground process group) reaches the supervisor only, which lands the team on the still running
+  simulator and then stops it.
+- It dies with its parent, whatever kills the parent: it inherits the read end of a pipe whose only write
+  end the supervisor holds (`--watch-fd`): at EOF, which the kernel gives when the supervisor exits for any
+  reason, SIGKILL included, agent-sim stops cleanly; on Linux it also asks for SIGTERM at its parent's
+  death (PR_SET_PDEATHSIG). The parent-death signal follows the thread that started the child: start it
+  from the thread that runs the whole flight (the main thread in `gcs run`).
+- `check()` tells at once whether it is still there: it raises `SimulatorDied` (and logs a `simulator`
+  event) once the process has exited; the run's clock calls it in every wait.
 """
 
 from __future__ import annotations
@@ -20,6 +32,22 @@ from pathlib import Path
 
 from gcs.mission import Mission
 from protocol.ports import free_port, free_udp_block
+
+from .link import LinkError
+
+
+class SimulatorDied(LinkError):
+    """The simulator child exited (or stopped answering) during the run: its vehicles are gone with it."""
+
+
+def exit_description(rc: int) -> str:
+    """A Popen return code in words: 'killed by SIGKILL', 'exited with status 2'."""
+    if rc < 0:
+        try:
+            return f"killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"killed by signal {-rc}"
+    return f"exited with status {rc}"
 
 
 def _toml_value(v) -> str:
@@ -48,8 +76,12 @@ class SimChild:
     """The simulator child of one run. `start()` returns the ready line (dict)."""
 
     def __init__(self, mission: Mission, directory: Path, *, lockstep: bool = True, speed_up: float | None = None,
-                 extra_args: list[str] | None = None):
+                 extra_args: list[str] | None = None, events=None):
+        """events: the run's event sink (kind, message, **extra), told once if the child dies."""
         self.mission = mission
+        self.events = events
+        self.dead: str | None = None  # how the child ended, once check() has seen it gone
+        self._watch_w: int | None = None
         self.directory = Path(directory)
         self.lockstep = lockstep
         self.speed_up = speed_up
@@ -71,16 +103,26 @@ class SimChild:
             args.append("--lockstep")
         elif self.speed_up:
             args += ["--speed-up", str(self.speed_up)]
+        # The watch pipe: the child gets the read end; the write end stays here only (not inheritable), so
+        # the child sees EOF exactly when this process is gone.
+        watch_r, self._watch_w = os.pipe()
+        args += ["--watch-fd", str(watch_r)]
         args += self.extra_args
         self._err = (self.directory / "agent-sim.log").open("w", encoding="utf-8")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=self._err, text=True, env=env)
+        try:
+            self.proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=self._err,
+                                         text=True, env=env, pass_fds=(watch_r,), start_new_session=True)
+        finally:
+            os.close(watch_r)
         end = time.monotonic() + timeout
         buf = ""
+        out = self.proc.stdout
+        assert out is not None
         while time.monotonic() < end and not self.ready:
-            r, _, _ = select.select([self.proc.stdout], [], [], 0.2)
+            r, _, _ = select.select([out], [], [], 0.2)
             if r:
-                line = self.proc.stdout.readline()
+                line = out.readline()
                 if line.startswith("agent-sim ready "):
                     self.ready = json.loads(line[len("agent-sim ready "):])
                     break
@@ -95,11 +137,40 @@ class SimChild:
             raise RuntimeError(f"agent-sim did not start (exit {self.proc.returncode}): {buf.strip()} {log[-2000:]}")
         return self.ready
 
+    def check(self, grace: float = 0.0) -> None:
+        """Raise SimulatorDied if the child has exited (waiting up to `grace` s for it to finish exiting);
+        the first time, log a `simulator` event saying how it ended."""
+        if self.dead is not None:
+            raise SimulatorDied(self.dead)
+        if self.proc is None:
+            return
+        rc: int | None
+        if grace > 0:
+            try:
+                rc = self.proc.wait(timeout=grace)
+            except subprocess.TimeoutExpired:
+                return
+        else:
+            rc = self.proc.poll()
+        if rc is None:
+            return
+        self.dead = f"the simulator (agent-sim pid {self.proc.pid}) {exit_description(rc)}"
+        if self.events is not None:
+            self.events("simulator", f"{self.dead}: its vehicles are gone with it; nothing left to land",
+                        pid=self.proc.pid, returncode=rc)
+        raise SimulatorDied(self.dead)
+
     def links(self) -> list[str]:
         return [f"udpin:127.0.0.1:{self.base_port + k}" for k in range(self.mission.n)]
 
+    def _close_watch(self) -> None:
+        if self._watch_w is not None:
+            os.close(self._watch_w)
+            self._watch_w = None
+
     def stop(self) -> int | None:
         if self.proc is None:
+            self._close_watch()
             return None
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
@@ -110,5 +181,6 @@ class SimChild:
                 self.proc.wait()
         if self.proc.stdout:
             self.proc.stdout.close()
+        self._close_watch()  # the child has exited by now: nobody reads it
         self._err.close()
         return self.proc.returncode

@@ -1,4 +1,8 @@
-"""A small pymavlink ground-station client for the tests (MAVLink 2, system id 255)."""
+"""A small pymavlink ground-station client for the tests (MAVLink 2, system id 255).
+
+It sends its GCS HEARTBEAT as QGroundControl and MAVSDK do (agent-sim, as PX4, refuses to arm without a
+data link): before every command, and whenever it reads and HEARTBEAT_EVERY wall seconds have passed.
+`gcs_heartbeat = False` stops them (the data-link tests)."""
 
 from __future__ import annotations
 
@@ -12,27 +16,41 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as m
 
+from protocol.mavlink import GcsHeartbeat
 from protocol.px4 import Px4Mode
+
+# [wall s] In lockstep a test steps 0.02 s of sim time in about a millisecond: this keeps the heartbeats
+# within a few seconds of sim time of each other, well inside COM_DL_LOSS_T (10 s).
+HEARTBEAT_EVERY = 0.2
 
 
 class MavClient:
     """Listens on udpin:127.0.0.1:PORT, where the simulator's vehicles send; keeps the last message of
     each (sysid, compid, type) and every message in `log` for the tests to inspect."""
 
-    def __init__(self, port: int):
+    def __init__(self, port: int, gcs_heartbeat: bool = True):
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255,
                                                source_component=190, dialect="common")
         self.log: list = []
         self.pending: list = []
+        self.gcs_heartbeat = gcs_heartbeat
+        self._hb_wall = -math.inf
+
+    def heartbeat(self) -> None:
+        """One GCS HEARTBEAT (udpin: to the last peer heard; nowhere before the first message)."""
+        self.conn.mav.heartbeat_send(*GcsHeartbeat().as_args())
+        self._hb_wall = time.monotonic()
 
     def _fill(self) -> None:
         while True:
             msg = self.conn.recv_match(blocking=False)
             if msg is None:
-                return
+                break
             if msg.get_type() != "BAD_DATA":
                 self.pending.append(msg)
                 self.log.append(msg)
+        if self.gcs_heartbeat and time.monotonic() - self._hb_wall >= HEARTBEAT_EVERY:
+            self.heartbeat()
 
     def drain(self) -> list:
         """Every message not yet consumed (waiting in the socket or read earlier), without blocking."""
@@ -58,6 +76,8 @@ class MavClient:
 
     def command(self, sysid: int, compid: int, cmd: int, *params: float, step=None, timeout: float = 3.0):
         p = list(params) + [0.0] * (7 - len(params))
+        if self.gcs_heartbeat:
+            self.heartbeat()
         self.conn.mav.command_long_send(sysid, compid, cmd, 0, *p)
         ack = self.wait(lambda msg: msg.get_type() == "COMMAND_ACK" and msg.command == cmd
                         and msg.get_srcSystem() == sysid, timeout, step)
@@ -70,6 +90,22 @@ class MavClient:
                               frame: int = 1):
         self.conn.mav.set_position_target_local_ned_send(0, sysid, 1, frame, mask, 0, 0, 0, vn, ve, vd,
                                                          0, 0, 0, 0, 0)
+
+    def statustexts(self, sysid: int | None = None) -> list[tuple[int, str]]:
+        """(severity, text) of every STATUSTEXT received so far, MAVLink 2 chunks joined."""
+        self._fill()
+        out, parts = [], {}
+        for msg in self.log:
+            if msg.get_type() != "STATUSTEXT" or (sysid is not None and msg.get_srcSystem() != sysid):
+                continue
+            if not msg.id:
+                out.append((msg.severity, msg.text))
+                continue
+            key = (msg.get_srcSystem(), msg.id)
+            parts.setdefault(key, []).append(msg.text)
+            if len(msg.text) < 50:
+                out.append((msg.severity, "".join(parts.pop(key))))
+        return out
 
     def mode_of(self, hb) -> Px4Mode:
         return Px4Mode.from_custom_mode(hb.custom_mode)
@@ -91,6 +127,13 @@ def raw_socket_to(ports: list[int], data: bytes) -> None:
 
 def packer(sysid: int = 255, compid: int = 190):
     return m.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+
+
+def gcs_heartbeat_frame(p) -> bytes:
+    """A GCS HEARTBEAT packed by packer p (for raw_socket_to: every vehicle's own port at once)."""
+    buf = p.heartbeat_encode(*GcsHeartbeat().as_args()).pack(p)
+    p.seq = (p.seq + 1) % 256
+    return buf
 
 
 NAN = math.nan

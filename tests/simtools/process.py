@@ -19,14 +19,18 @@ class SimProcess:
     """`with SimProcess(n=2, lockstep=True) as sim:` -> sim.ready (the ready line), sim.ctl (control client).
 
     Every port is picked free: client ports base..base+n-1 (`sim.base_port`), the control port, and
-    optionally a zenoh port. stderr goes to a file (`sim.log()`), so warnings can be asserted on.
+    optionally a zenoh port. stderr goes to a file (`sim.log()`), so warnings can be asserted on. With
+    `watch` (the default) the simulator dies with the test process (`--watch-fd`), so a killed test run
+    leaves no simulator behind.
     """
 
     def __init__(self, n: int = 1, *, lockstep: bool = False, speed_up: float | None = None,
                  zenoh: bool = False,
                  mission: str | None = None, extra: list[str] | None = None, base_port: int | None = None,
-                 gcs: bool = False):
+                 gcs: bool = False, pass_fds: tuple[int, ...] = (), watch: bool = True):
         self.n = n
+        self._watch_r, self._watch_w = os.pipe() if watch else (-1, -1)
+        self.pass_fds = tuple(pass_fds) + ((self._watch_r,) if watch else ())
         self.base_port = base_port or free_udp_block(n)
         self.control_port, self.gcs_port = free_udp_ports(2)
         self.zenoh_port = free_tcp_port() if zenoh else 0
@@ -38,7 +42,7 @@ class SimProcess:
             args.append("--lockstep")
         if speed_up:
             args += ["--speed-up", str(speed_up)]
-        self.args = args + (extra or [])
+        self.args = args + (["--watch-fd", str(self._watch_r)] if watch else []) + (extra or [])
         self._err = tempfile.NamedTemporaryFile("w+", prefix="agent-sim-", suffix=".log", delete=False)
         self.proc: subprocess.Popen | None = None
         self.ready: dict = {}
@@ -47,7 +51,13 @@ class SimProcess:
 
     def __enter__(self) -> SimProcess:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=self._err, text=True, env=env)
+        try:
+            self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=self._err, text=True, env=env,
+                                         pass_fds=self.pass_fds)
+        finally:
+            if self._watch_r >= 0:
+                os.close(self._watch_r)
+                self._watch_r = -1
         deadline = time.monotonic() + 20.0
         line = ""
         while time.monotonic() < deadline:
@@ -79,6 +89,9 @@ class SimProcess:
                 self.proc.kill()
                 self.proc.wait()
         self.returncode = self.proc.returncode
+        if self._watch_w >= 0:
+            os.close(self._watch_w)
+            self._watch_w = -1
         if self.ctl:
             self.ctl.close()
         if self.proc.stdout:
