@@ -4,6 +4,15 @@ the raw MAVLink frame. pymavlink's `mavlogdump.py` and `mavutil.mavlink_connecti
 
 The file is unbuffered: every record reaches the operating system as it is written, so a crash loses
 nothing that was sent or received.
+
+Stamps come from the wall clock, or from the run's mission clock: in lockstep (agent-sim stepped by the
+supervisor, faster than real time) a wall-clock stamp would squeeze a 12.5 s flight into the 2 s it took
+to compute, so `TlogWriter(path, events, clock=...)` stamps every record with the wall time at which the
+writer was opened plus the simulator's time, and MAVLink tools see the flight's true durations. The wall clock is
+then kept in the mission log: a `tlog_clock` event at the first stamp (wall time, simulator time, the
+stamps' epoch) and a `tlog_end` event when the writer closes.
+
+`read_tlog(path)` reads a tlog back as (stamp [us], frame) records, without decoding the messages.
 """
 
 from __future__ import annotations
@@ -11,33 +20,124 @@ from __future__ import annotations
 import struct
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, BinaryIO
 
 _STAMP = struct.Struct(">Q")
+MAVLINK_V1, MAVLINK_V2 = 0xFE, 0xFD
+_SIGNED = 0x01  # MAVLink 2 incompat flag: a 13-byte signature follows the checksum
 
 
 class TlogWriter:
-    """Appends (stamp, frame) records to `path`. Thread-safe; `write(frame)` stamps with the wall clock."""
+    """Appends (stamp, frame) records to `path`. Thread-safe.
 
-    def __init__(self, path: str | Path):
+    events: the run's event sink (`events(kind, message, **extra)`), where a mission-clock writer logs its
+    mapping to the wall clock. clock: None (stamps are the wall clock), or a function giving the run's
+    clock (an object with `now()` [s], the simulator's time in lockstep) or None while the records are to
+    be stamped with the wall clock; with a clock, a record is stamped with the wall time at which the
+    writer was opened plus the clock's `now()`. Stamps never go backwards.
+    """
+
+    def __init__(self, path: str | Path, events: Callable[..., Any] | None = None,
+                 clock: Callable[[], Any] | None = None):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = self.path.open("wb", buffering=0)
+        self._fh: BinaryIO | None = self.path.open("wb", buffering=0)
         self._lock = threading.Lock()
         self.records = 0
+        self.clock = clock
+        self.events = events
+        self.epoch = time.time()  # [s] the wall time the mission clock's stamps count from
+        self._last_us = 0
+        self._sim_t: float | None = None
+
+    def stamp(self) -> int:
+        """The stamp of a record written now [us since the epoch] (`write` calls it under its lock)."""
+        clk = self.clock() if self.clock is not None else None
+        if clk is None:
+            us = int(time.time() * 1e6)
+        else:
+            c = float(clk.now())
+            if self._sim_t is None:
+                self._event("tlog_clock", f"tlog stamps are wall time {self.epoch:.6f} + simulator time (lockstep); "
+                            f"simulator t = {c:.3f} s at wall time {time.time():.6f}", sim_t=c)
+            self._sim_t = c
+            us = int(round((self.epoch + c) * 1e6))
+        us = max(us, self._last_us)
+        self._last_us = us
+        return us
+
+    def _event(self, kind: str, message: str, **extra: Any) -> None:
+        if self.events is not None:
+            try:
+                self.events(kind, message, wall=time.time(), epoch=self.epoch, **extra)
+            except Exception:  # the log must never stop the telemetry
+                pass
 
     def write(self, frame: bytes | bytearray, stamp_us: int | None = None) -> None:
         if not frame:
             return
-        us = int(time.time() * 1e6) if stamp_us is None else int(stamp_us)
         with self._lock:
             if self._fh is None:
                 return
+            us = self.stamp() if stamp_us is None else int(stamp_us)
             self._fh.write(_STAMP.pack(us) + bytes(frame))
             self.records += 1
 
     def close(self) -> None:
         with self._lock:
-            if self._fh is not None:
-                self._fh.close()
-                self._fh = None
+            if self._fh is None:
+                return
+            self._fh.close()
+            self._fh = None
+        if self._sim_t is not None:
+            self._event("tlog_end", f"tlog closed: {self.records} records, simulator t = {self._sim_t:.3f} s at "
+                        f"wall time {time.time():.6f}", sim_t=self._sim_t, records=self.records)
+
+
+def frame_length(buf: bytes | bytearray | memoryview, at: int = 0) -> int:
+    """Length of the MAVLink frame starting at buf[at] (v1 or v2, signed or not). ValueError if no frame
+    starts there."""
+    if len(buf) - at < 3:
+        raise ValueError(f"offset {at}: truncated MAVLink frame")
+    magic, n = buf[at], buf[at + 1]
+    if magic == MAVLINK_V2:
+        return 12 + n + (13 if buf[at + 2] & _SIGNED else 0)
+    if magic == MAVLINK_V1:
+        return 8 + n
+    raise ValueError(f"offset {at}: no MAVLink frame (byte 0x{magic:02x})")
+
+
+def frame_source(frame: bytes | bytearray) -> tuple[int, int]:
+    """(system id, component id) of a raw frame."""
+    return (frame[5], frame[6]) if frame[0] == MAVLINK_V2 else (frame[3], frame[4])
+
+
+def frame_msgid(frame: bytes | bytearray) -> int:
+    """The message id of a raw frame."""
+    if frame[0] == MAVLINK_V2:
+        return frame[7] | frame[8] << 8 | frame[9] << 16
+    return frame[5]
+
+
+def read_tlog(path: str | Path) -> list[tuple[int, bytes]]:
+    """The records of a tlog: (stamp [us since the epoch], raw frame), in file order. A truncated last
+    record (a crash) is dropped; anything else that is not a record is a ValueError naming the offset."""
+    data = Path(path).read_bytes()
+    out: list[tuple[int, bytes]] = []
+    at = 0
+    while at < len(data):
+        if len(data) - at < _STAMP.size + 3:
+            break
+        (us,) = _STAMP.unpack_from(data, at)
+        try:
+            n = frame_length(data, at + _STAMP.size)
+        except ValueError as exc:
+            raise ValueError(f"{path}: record at byte {at}: {exc}") from None
+        end = at + _STAMP.size + n
+        if end > len(data):
+            break
+        out.append((us, data[at + _STAMP.size:end]))
+        at = end
+    return out
