@@ -22,8 +22,10 @@ from gcs.mission import load_mission
 
 
 def log_label(log: MissionLog) -> str:
-    cbf = log.header.get("cbf", log.mission["cbf"]["enabled"])
-    return f"{log.mission['mission']['name']} ({'with' if cbf else 'without'} barrier)"
+    """The log's own label when its producer gave one (`gcs run`, a rerun, a resim), else mission and barrier."""
+    if log.header.get("label"):
+        return str(log.header["label"])
+    return f"{log.mission['mission']['name']} ({'with' if log.cbf else 'without'} barrier)"
 
 
 def plot_cost(logs: list[MissionLog], path: Path) -> Path:
