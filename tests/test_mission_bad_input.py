@@ -288,7 +288,7 @@ EDGE: list[tuple[str, str]] = [
     ("ids-0-and-65535", sub("id = 1\n", "id = 65535\n")),
     ("254-agents", without_agents() + agents(MAX_AGENTS)),
     ("name-64", sub('name = "paper"', f'name = "{"p" * 64}"')),
-    ("mavlink-256", sub("id = 0\n", f'id = 0\nmavlink = "{"u" * 256}"\n')),
+    ("mavlink-256", sub("id = 0\n", f'id = 0\nmavlink = "udpin:{"h" * 244}:14540"\n')),
     ("negative-zero-min-separation", sub("z_max = 8.0", "z_max = 8.0\nmin_separation = -0.0")),
     ("file-of-max-size", PAPER_TEXT + "#" * (MAX_FILE_BYTES - len(PAPER_TEXT.encode()) - 1) + "\n"),
 ]
