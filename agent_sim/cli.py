@@ -6,10 +6,13 @@ import argparse
 import ctypes
 import json
 import logging
+import os
 import signal
 import sys
 
 from protocol.geodesy import GeoOrigin
+from protocol.mavlink import SigningKeyError, load_signing_keys, parse_signing_keys
+from protocol.simctl import TOKEN_ENV
 
 from .mission import MissionError, default_mission, load_mission
 from .sim import Fault, SimConfig, Simulator, install_signal_handlers
@@ -77,6 +80,15 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--watch-fd", type=int, metavar="FD",
                     help="die with the parent: stop cleanly when FD (the read end of a pipe whose write end the "
                     "parent holds) reaches EOF; on Linux also SIGTERM when the parent dies (PR_SET_PDEATHSIG)")
+    keys = ap.add_mutually_exclusive_group()
+    keys.add_argument("--signing-key-file", metavar="PATH",
+                      help="MAVLink 2 signing: the key file (32 raw bytes, or 64 hex digits per line: one key for all "
+                      "vehicles or one per vehicle; mode 0600); unsigned commands and setpoints are then ignored")
+    keys.add_argument("--signing-key-fd", type=int, metavar="FD",
+                      help="the same keys read from FD until EOF (a pipe from the parent, as gcs run --sim gives)")
+    ap.add_argument("--usb-base-port", type=_port, default=0,
+                    help="vehicle i's USB link on 127.0.0.1:(P+i), where alone SETUP_SIGNING sets its key, as PX4 "
+                    "takes it only over USB (default 0: no USB link)")
     ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return ap
 
@@ -96,6 +108,23 @@ def die_with_parent() -> bool:
         return False
 
 
+def _read_fd(fd: int) -> bytes:
+    try:
+        with os.fdopen(fd, "rb", closefd=True) as fh:
+            return fh.read(64 * 1024)
+    except OSError as e:
+        raise SigningKeyError(f"--signing-key-fd {fd}: cannot read it ({e})") from None
+
+
+def signing_keys(args: argparse.Namespace) -> list[bytes]:
+    """The keys of --signing-key-file / --signing-key-fd (none without either)."""
+    if args.signing_key_file:
+        return load_signing_keys(args.signing_key_file)
+    if args.signing_key_fd is not None:
+        return parse_signing_keys(_read_fd(args.signing_key_fd), f"--signing-key-fd {args.signing_key_fd}")
+    return []
+
+
 def config_from_args(args: argparse.Namespace) -> SimConfig:
     if args.mission:
         mission = load_mission(args.mission)
@@ -105,10 +134,14 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
         mission = default_mission(args.vehicles or 1, args.spacing)
     faults = [Fault(s, "silence", t) for s, t in args.silence]
     faults += [Fault(s, "remove", t) for s, t in args.remove]
+    # The control token comes in the environment (not on the command line, where `ps` shows it); it is
+    # removed from it at once.
+    token = os.environ.pop(TOKEN_ENV, None) or None
     return SimConfig(mission=mission, base_port=args.base_port, gcs_port=args.gcs_port,
                      local_base_port=args.local_base_port, speed_up=args.speed_up, lockstep=args.lockstep,
                      tick_hz=args.tick_hz, control_port=args.control_port, zenoh_port=args.zenoh_port,
-                     zenoh_connect=args.zenoh_connect, origin=args.home, faults=faults, watch_fd=args.watch_fd)
+                     zenoh_connect=args.zenoh_connect, origin=args.home, faults=faults, watch_fd=args.watch_fd,
+                     signing_keys=signing_keys(args), usb_base_port=args.usb_base_port, control_token=token)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -131,7 +164,9 @@ def main(argv: list[str] | None = None) -> int:
              "local_ports": [lk.local_port for lk in sim.links], "gcs_port": cfg.gcs_port or None,
              "control_port": sim.control.port if sim.control else None,
              "zenoh": f"tcp/127.0.0.1:{cfg.zenoh_port}" if cfg.zenoh_port else None,
-             "mission": cfg.mission.name, "lockstep": cfg.lockstep, "speed_up": cfg.speed_up}
+             "mission": cfg.mission.name, "lockstep": cfg.lockstep, "speed_up": cfg.speed_up,
+             "signing": bool(cfg.signing_keys), "usb_ports": [lk.local_port for lk in sim.usb] or None,
+             "control_token": cfg.control_token is not None}
     # One machine-readable line on stdout tells scripts and tests that every socket is bound.
     try:
         print("agent-sim ready " + json.dumps(ready), flush=True)

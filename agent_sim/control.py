@@ -1,4 +1,8 @@
-"""The simulator's side of the control port (wire format and client in protocol.simctl)."""
+"""The simulator's side of the control port (wire format and client in protocol.simctl).
+
+With a token (`gcs run --sim` always gives one) every request must carry it; a request without it, with
+another or that is not even a JSON object is dropped unanswered (counted in `refused`, warned about at
+most every 5 s), so no other local process can step, fault or read the simulator."""
 
 from __future__ import annotations
 
@@ -6,7 +10,7 @@ import logging
 import socket
 from typing import TYPE_CHECKING
 
-from protocol.simctl import MAX_DATAGRAM, decode_request, encode_reply
+from protocol.simctl import MAX_DATAGRAM, Unauthorized, decode_request, encode_reply
 
 if TYPE_CHECKING:
     from .sim import Simulator
@@ -17,7 +21,9 @@ log = logging.getLogger("agent_sim")
 
 
 class ControlServer:
-    def __init__(self, port: int, host: str = "127.0.0.1"):
+    def __init__(self, port: int, host: str = "127.0.0.1", token: str | None = None):
+        self.token = token
+        self.refused = 0  # requests dropped for want of the token
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
         self.sock.setblocking(False)
@@ -37,7 +43,11 @@ class ControlServer:
             except OSError:
                 continue
             try:
-                req = decode_request(data)
+                req = decode_request(data, self.token)
+            except Unauthorized as e:
+                self.refused += 1
+                sim.warn.warning(("ctl", "auth"), "control: request from %s ignored: %s", addr, e)
+                continue
             except ValueError as e:
                 sim.warn.warning(("ctl",), "control: malformed request from %s: %s", addr, e)
                 self._send(encode_reply(None, False, f"malformed request: {e}"), addr)

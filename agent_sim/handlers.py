@@ -32,7 +32,7 @@ from .params import INT32
 if TYPE_CHECKING:
     from .sim import Simulator
 
-__all__ = ["handle"]
+__all__ = ["handle", "param_value"]
 
 log = logging.getLogger("agent_sim")
 
@@ -250,7 +250,7 @@ def _setpoint(sim: Simulator, i: int, msg) -> None:
 
 # ----- parameters ------------------------------------------------------------------------------------
 
-def _param_value(sim: Simulator, i: int, name: str):
+def param_value(sim: Simulator, i: int, name: str):
     P = sim.params
     return m.MAVLink_param_value_message(name.encode(), P.wire_value(name, i), P.specs[name].type, len(P),
                                          P.index[name])
@@ -259,8 +259,7 @@ def _param_value(sim: Simulator, i: int, name: str):
 def _param_request_list(sim: Simulator, i: int, msg) -> None:
     if msg.target_component not in (0, AUTOPILOT_COMPID):
         return
-    for name in sim.params.names:
-        sim.links[i].send(_param_value(sim, i, name))
+    sim.request_param_list(i)  # streamed at a bounded rate by the tick, once however often it is asked
 
 
 def _param_request_read(sim: Simulator, i: int, msg) -> None:
@@ -277,7 +276,7 @@ def _param_request_read(sim: Simulator, i: int, msg) -> None:
         if name not in P.index:
             sim.warn.warning((i, "param"), "vehicle %d: no parameter %r", i + 1, name)
             return
-    sim.links[i].send(_param_value(sim, i, name))
+    sim.links[i].send(param_value(sim, i, name))
 
 
 def _param_set(sim: Simulator, i: int, msg) -> None:
@@ -296,15 +295,22 @@ def _param_set(sim: Simulator, i: int, msg) -> None:
     if why is not None:
         sim.warn.warning((i, "pset"), "vehicle %d: PARAM_SET refused: %s", i + 1, why)
     # Answer with the value now in force, whether or not it changed (PX4 does the same).
-    sim.links[i].send(_param_value(sim, i, name))
+    sim.links[i].send(param_value(sim, i, name))
 
 
 # ----- the data link ----------------------------------------------------------------------------------
 
 def _heartbeat(sim: Simulator, i: int, msg) -> None:
-    # PX4 counts a HEARTBEAT of type GCS from any system and component as its data link.
-    if msg.type == MAV_TYPE_GCS:
+    # PX4 counts a HEARTBEAT of type GCS from any system and component as its data link. With signing on,
+    # an unsigned heartbeat gets through (as in PX4) but does not count: only the key holder is the GCS.
+    if msg.type == MAV_TYPE_GCS and getattr(msg, "trusted", True):
         sim.fleet.on_gcs_heartbeat(i, sim.t)
+
+
+def _setup_signing(sim: Simulator, i: int, msg) -> None:
+    # PX4 takes SETUP_SIGNING only over USB, never on a network link (agent-sim: --usb-base-port).
+    sim.warn.warning((i, "setup_signing_net"), "vehicle %d: SETUP_SIGNING on the network link ignored: keys are "
+                     "set only over the vehicle's USB link (--usb-base-port)", i + 1)
 
 
 # ----- mission, time ---------------------------------------------------------------------------------
@@ -345,4 +351,5 @@ _HANDLERS = {
     "MISSION_CLEAR_ALL": _mission_clear_all,
     "MISSION_COUNT": _mission_count,
     "TIMESYNC": _timesync,
+    "SETUP_SIGNING": _setup_signing,
 }

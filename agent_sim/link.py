@@ -1,9 +1,29 @@
-"""One vehicle's MAVLink 2 link over UDP on loopback, PX4 SITL style.
+"""One vehicle's MAVLink 2 link over UDP on loopback, PX4 SITL style, and what it lets in and out.
 
-The vehicle binds its own socket (127.0.0.1, ephemeral port or a fixed one) and sends everything to
-its default destinations (the offboard client at base+i, the ground station port) and to every peer
-that has sent it a valid MAVLink frame (so it answers whichever peer talks to it). Each peer address
-gets its own parser, so garbage from one peer cannot corrupt another's frames.
+The vehicle binds its own socket (127.0.0.1, ephemeral port or a fixed one) and sends everything to its
+configured destinations (the offboard client at base+i, the ground station port) and to at most MAX_PEERS
+other peers, each one that has sent it a valid HEARTBEAT (signed, when signing is on) within PEER_TIMEOUT
+of sim time; a peer that only sends other messages, or whose heartbeats stop, gets nothing. Each peer
+address gets its own parser, so garbage from one peer cannot corrupt another's frames.
+
+Bounded work and output, whatever arrives:
+- input: every source address has a budget of INPUT_RATE datagrams per second of sim time (burst
+  INPUT_BURST); addresses that are neither configured nor heartbeat peers share one such budget. Beyond
+  it datagrams are dropped unparsed (a recvfrom each, so a flood costs little and a known peer's frames
+  are still read and obeyed);
+- replies: everything the vehicle sends because of an incoming message (acks, parameter values, requested
+  messages, status texts) is drawn from a budget of REPLY_RATE messages per second of sim time (burst
+  REPLY_BURST); beyond it replies are dropped. Telemetry streams are not replies and keep their rates.
+
+Signing (MAVLink 2, as PX4): with a key (`VehicleSigning`, shared by the vehicle's links) every frame it
+sends is signed, and of what it receives only frames signed with the key, newer than the last of their
+stream (link id, system, component), are used; unsigned HEARTBEAT and RADIO_STATUS pass as in PX4, but an
+unsigned heartbeat neither makes its sender a peer nor counts as the ground station's data link. Anything
+else is dropped without an answer, counted by reason and warned about at most every 5 s.
+
+The USB link (`usb=True`): the stand-in of PX4's USB port, where alone SETUP_SIGNING is taken. It has
+no configured destination: it answers only its heartbeat peers, and only with heartbeats (the simulator
+handles nothing but HEARTBEAT and SETUP_SIGNING on it).
 """
 
 from __future__ import annotations
@@ -11,16 +31,32 @@ from __future__ import annotations
 import logging
 import socket
 import time
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from protocol.mavlink import AUTOPILOT_COMPID, CAMERA_COMPID
+from protocol.mavlink import (
+    AUTOPILOT_COMPID,
+    CAMERA_COMPID,
+    MSG_ID_HEARTBEAT,
+    SIGNING_KEY_BYTES,
+    UNSIGNED_ACCEPTED,
+    SignatureCheck,
+    frame_is_signed,
+    signing_timestamp,
+)
 
-__all__ = ["Link", "RateLimitedLog"]
+__all__ = ["Link", "RateLimitedLog", "TokenBucket", "VehicleSigning"]
 
-MAX_PEERS = 8
+MAX_PEERS = 4  # heartbeat peers answered besides the configured destinations
+PEER_TIMEOUT = 10.0  # [s sim] a peer without a valid HEARTBEAT for this long is answered no more
+MAX_PARSERS = 16  # per-address parsers kept (least recently used dropped)
 MAX_DATAGRAMS_PER_READ = 256
+INPUT_RATE = 1000.0  # [datagrams / s sim] parsed per source address (strangers: all of them together)
+INPUT_BURST = 1000.0
+REPLY_RATE = 400.0  # [messages / s sim] sent in answer to incoming messages, per vehicle link
+REPLY_BURST = 200.0
+STRANGERS = ("strangers", 0)  # the shared input budget of addresses that are neither configured nor peers
 log = logging.getLogger("agent_sim")
 
 
@@ -43,67 +79,221 @@ class RateLimitedLog:
         log.warning(msg + (f" ({n} more like it suppressed)" if n else ""), *args)
 
 
+class TokenBucket:
+    """`rate` tokens per second of the clock given to `take`, at most `burst` saved up."""
+
+    __slots__ = ("rate", "burst", "tokens", "t")
+
+    def __init__(self, rate: float, burst: float, t: float = 0.0):
+        self.rate, self.burst, self.tokens, self.t = rate, burst, burst, t
+
+    def take(self, t: float, n: float = 1.0) -> bool:
+        if t > self.t:
+            self.tokens = min(self.burst, self.tokens + (t - self.t) * self.rate)
+            self.t = t
+        if self.tokens < n:
+            return False
+        self.tokens -= n
+        return True
+
+
+class VehicleSigning:
+    """One vehicle's signing: its key (None: signing off, everything accepted) and the replay state of the
+    streams it has heard, shared by all its links (PX4 shares them between its MAVLink instances, so a
+    frame cannot be replayed on another link). Kept in memory only."""
+
+    def __init__(self, key: bytes | None = None):
+        if key is not None and len(key) != SIGNING_KEY_BYTES:
+            raise ValueError(f"a signing key is {SIGNING_KEY_BYTES} bytes, got {len(key)}")
+        self.check = SignatureCheck(key)
+        self.rejected: Counter[str] = Counter()  # reason -> frames dropped
+        self.version = 0  # bumped at every key change (links re-arm their encoders)
+
+    @property
+    def key(self) -> bytes | None:
+        return self.check.key
+
+    @property
+    def active(self) -> bool:
+        return self.check.key is not None
+
+    def set_key(self, key: bytes | None, initial_timestamp: int = 0) -> None:
+        """A new key (SETUP_SIGNING), or None to turn signing off."""
+        self.check.key = key
+        self.check.timestamp = max(self.check.timestamp, int(initial_timestamp), signing_timestamp())
+        self.version += 1
+
+    def __repr__(self) -> str:  # never the key
+        return f"VehicleSigning(active={self.active}, rejected={dict(self.rejected)})"
+
+
 class Link:
     """sysid's socket, encoders for its autopilot (compid 1) and camera (compid 100), and its peers."""
 
     def __init__(self, sysid: int, dests: list[tuple[str, int]], local_port: int = 0,
-                 host: str = "127.0.0.1"):
+                 host: str = "127.0.0.1", *, signing: VehicleSigning | None = None, link_id: int = 0,
+                 usb: bool = False):
         self.sysid = sysid
+        self.usb = usb
+        self.link_id = link_id
+        self.signing = signing if signing is not None else VehicleSigning()
+        self._signing_version = -1
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.sock.bind((host, local_port))
         self.sock.setblocking(False)
         self.default_dests = list(dict.fromkeys(dests))
-        self.peers: OrderedDict[tuple[str, int], mavlink2.MAVLink] = OrderedDict()
-        self.talkers: OrderedDict[tuple[str, int], bool] = OrderedDict()
+        self.parsers: OrderedDict[tuple[str, int], mavlink2.MAVLink] = OrderedDict()
+        self.talkers: dict[tuple[str, int], float] = {}  # heartbeat peer -> sim time of its last valid heartbeat
         self.targets = list(self.default_dests)
+        self.inputs: dict[tuple[str, int], TokenBucket] = {STRANGERS: TokenBucket(INPUT_RATE, INPUT_BURST)}
+        self.replies = TokenBucket(REPLY_RATE, REPLY_BURST)
+        self._replying = False
+        self._reply_t = 0.0
         self.ap = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=AUTOPILOT_COMPID)
         self.cam = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=CAMERA_COMPID)
         self.enabled = True  # False while the link is silenced by a fault
         self.sent = 0
+        self.sent_bytes = 0
         self.received = 0
         self.bad = 0
+        self.dropped = 0  # datagrams over their input budget
+        self.replies_dropped = 0
+        self.peers_refused = 0
 
     @property
     def local_port(self) -> int:
         return self.sock.getsockname()[1]
 
+    # ----- sending --------------------------------------------------------------------------------------
+    def _arm_signing(self) -> None:
+        """Point both encoders at the vehicle's current key (or none)."""
+        key = self.signing.key
+        for mav in (self.ap, self.cam):
+            s = mav.signing
+            s.secret_key = key
+            s.sign_outgoing = key is not None
+            s.link_id = self.link_id
+            s.timestamp = max(int(s.timestamp), self.signing.check.timestamp, signing_timestamp())
+        self._signing_version = self.signing.version
+
+    def begin_reply(self, t: float) -> None:
+        """What is sent until end_reply() answers an incoming message: drawn from the reply budget (sim
+        time t)."""
+        self._replying = True
+        self._reply_t = t
+
+    def end_reply(self) -> None:
+        self._replying = False
+
     def send(self, msg, camera: bool = False) -> None:
-        """Pack `msg` (a pymavlink message object) from the autopilot or the camera and send it to all."""
-        if not self.enabled:
+        """Pack `msg` (a pymavlink message object) from the autopilot or the camera and send it to every
+        target (signed when the vehicle has a key). During a reply, only within the reply budget."""
+        if not self.enabled or not self.targets:
             return
+        if self._replying and not self.replies.take(self._reply_t):
+            self.replies_dropped += 1
+            return
+        if self._signing_version != self.signing.version:
+            self._arm_signing()
         mav = self.cam if camera else self.ap
+        if mav.signing.sign_outgoing:
+            # The signing clock follows the wall clock (pymavlink adds only 1 per frame): a receiver that
+            # starts listening later must not find the stream more than a minute old.
+            mav.signing.timestamp = max(int(mav.signing.timestamp), signing_timestamp())
         buf = msg.pack(mav)
         mav.seq = (mav.seq + 1) % 256  # pack() alone does not advance the sequence number
         for dest in self.targets:
             try:
                 self.sock.sendto(buf, dest)
                 self.sent += 1
+                self.sent_bytes += len(buf)
             except OSError:
                 # Nobody listening yet (ICMP port unreachable) or a full buffer: UDP semantics, drop it.
                 pass
 
+    # ----- peers ----------------------------------------------------------------------------------------
     def _parser_for(self, addr: tuple[str, int]) -> mavlink2.MAVLink:
-        p = self.peers.get(addr)
+        p = self.parsers.get(addr)
         if p is None:
+            # No key on the parser: signatures are checked here (VehicleSigning), not by pymavlink.
             p = mavlink2.MAVLink(None, srcSystem=self.sysid, srcComponent=AUTOPILOT_COMPID)
             p.robust_parsing = True
-            self.peers[addr] = p
-            if len(self.peers) > MAX_PEERS:
-                self.peers.popitem(last=False)
+            self.parsers[addr] = p
+            if len(self.parsers) > MAX_PARSERS:
+                self.parsers.popitem(last=False)
+        else:
+            self.parsers.move_to_end(addr)
         return p
 
-    def _learn(self, addr: tuple[str, int]) -> None:
-        """A peer sent valid MAVLink: send to it from now on (at most MAX_PEERS, oldest dropped)."""
-        if addr in self.talkers:
-            return
-        self.talkers[addr] = True
-        if len(self.talkers) > MAX_PEERS:
-            self.talkers.popitem(last=False)
+    def _retarget(self) -> None:
         self.targets = list(dict.fromkeys(self.default_dests + list(self.talkers)))
 
-    def receive(self, warn: RateLimitedLog) -> list:
-        """Read what is waiting (non-blocking). Returns the valid messages; warns about invalid input."""
+    def expire_peers(self, t: float) -> None:
+        gone = [a for a, seen in self.talkers.items() if t - seen > PEER_TIMEOUT]
+        for a in gone:
+            del self.talkers[a]
+            self.inputs.pop(a, None)
+        if gone:
+            self._retarget()
+
+    def _learn(self, addr: tuple[str, int], t: float, warn: RateLimitedLog) -> None:
+        """A valid HEARTBEAT from addr: answer it from now on (at most MAX_PEERS peers besides the configured
+        destinations; when full, a new peer waits until one falls silent for PEER_TIMEOUT)."""
+        if addr in self.talkers or addr in self.default_dests:
+            if addr in self.talkers:
+                self.talkers[addr] = t
+            return
+        self.expire_peers(t)
+        if len(self.talkers) >= MAX_PEERS:
+            self.peers_refused += 1
+            warn.warning((self.sysid, "peers", self.usb), "vehicle %d: %d peers already answered; %s is not "
+                         "(it is answered once one of them has sent no HEARTBEAT for %g s)", self.sysid,
+                         MAX_PEERS, addr, PEER_TIMEOUT)
+            return
+        self.talkers[addr] = t
+        self.inputs[addr] = TokenBucket(INPUT_RATE, INPUT_BURST, t)
+        self._retarget()
+
+    def _budget(self, addr: tuple[str, int]) -> TokenBucket:
+        b = self.inputs.get(addr)
+        if b is None:
+            if addr in self.default_dests:
+                b = self.inputs[addr] = TokenBucket(INPUT_RATE, INPUT_BURST)
+            else:
+                b = self.inputs[STRANGERS]
+        return b
+
+    # ----- receiving ------------------------------------------------------------------------------------
+    def _reject(self, warn: RateLimitedLog, why: str, m, addr: tuple[str, int]) -> None:
+        self.signing.rejected[why] += 1
+        warn.warning((self.sysid, "auth", why, m.get_msgId()), "vehicle %d: %s %s from %s (system %d) ignored: "
+                     "signing is on",
+                     self.sysid, why, m.get_type(), addr, m.get_srcSystem())
+
+    def _admit(self, m, warn: RateLimitedLog, addr: tuple[str, int]) -> bool:
+        """Signing policy for one parsed message; sets m.trusted (a genuine signed frame, or signing off)."""
+        sg = self.signing
+        if not sg.active:
+            m.trusted = True
+            return True
+        frame = m.get_msgbuf()
+        if frame_is_signed(frame):
+            why = sg.check.verify(frame, m.get_srcSystem(), m.get_srcComponent())
+            if why is None:
+                m.trusted = True
+                return True
+            self._reject(warn, why, m, addr)
+            return False
+        if m.get_msgId() in UNSIGNED_ACCEPTED:
+            m.trusted = False
+            return True
+        self._reject(warn, "unsigned", m, addr)
+        return False
+
+    def receive(self, warn: RateLimitedLog, t: float = 0.0) -> list:
+        """Read what is waiting (non-blocking), within the input budgets at sim time t. Returns the valid,
+        admitted messages (each with `.trusted`); warns about invalid input, counts what it drops."""
         out = []
         for _ in range(MAX_DATAGRAMS_PER_READ):
             try:
@@ -114,6 +304,9 @@ class Link:
                 continue  # e.g. ECONNREFUSED reported for an earlier send
             if not self.enabled:
                 continue  # a silenced vehicle hears nothing
+            if not self._budget(addr).take(t):
+                self.dropped += 1
+                continue
             parser = self._parser_for(addr)
             try:
                 msgs = parser.parse_buffer(data) or []
@@ -131,11 +324,14 @@ class Link:
                     warn.warning((self.sysid, "bad"), "vehicle %d: invalid MAVLink bytes from %s (%s)",
                                  self.sysid, addr, getattr(m, "reason", "bad data"))
                     continue
+                if not self._admit(m, warn, addr):
+                    continue
                 good = True
                 out.append(m)
+                if m.get_msgId() == MSG_ID_HEARTBEAT and m.trusted:
+                    self._learn(addr, t, warn)
             if good:
                 self.received += 1
-                self._learn(addr)
         return out
 
     def close(self) -> None:

@@ -1,9 +1,12 @@
 """The simulator: N vehicles, their links, cameras, clock, faults and control port in one process.
 
 Each tick (1 / tick_hz of sim time): scheduled faults, mode logic and motion of the whole fleet
-(arrays), the cameras' zoom, then the telemetry that is due, then zenoh. Incoming MAVLink is read
-whenever it arrives (real time) or before each tick (lockstep), so in lockstep a setpoint sent before
-a `step` request is always in force during that step.
+(arrays), the cameras' zoom, then the telemetry that is due, the parameter lists being streamed, then
+zenoh. Incoming MAVLink is read whenever it arrives (real time) or before each tick (lockstep), so in
+lockstep a setpoint sent before a `step` request is always in force during that step.
+
+Signing (`SimConfig.signing_keys`, or SETUP_SIGNING on a vehicle's USB link) and the bounds on what the
+vehicles read and send are in `agent_sim.link`; the control port's token in `agent_sim.control`.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import signal
 import socket
 import statistics
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -30,7 +33,7 @@ from . import handlers, messages
 from .camera import CameraBank
 from .control import ControlServer
 from .fleet import Fleet
-from .link import Link, RateLimitedLog
+from .link import Link, RateLimitedLog, VehicleSigning
 from .mission import SimMission
 from .params import ParamTable
 from .telemetry import STREAM_IDS, Streams, camera_heartbeat, heartbeat
@@ -40,6 +43,9 @@ __all__ = ["Fault", "SimConfig", "Simulator"]
 log = logging.getLogger("agent_sim")
 CAMERA_PUBLISH_PERIOD = 1.0  # [s] zoom state keep-alive on zenoh when nothing changes
 CAMERA_MOVING_PERIOD = 0.2  # [s] CAMERA_SETTINGS / FOV_STATUS while the zoom moves
+PARAM_STREAM_RATE = 200.0  # [PARAM_VALUE / s sim] a requested parameter list is streamed at this rate
+PEER_CHECK_PERIOD = 1.0  # [s sim] how often silent heartbeat peers are dropped
+USB_LINK_ID = 1  # the signing link id of the USB link (the network link is 0)
 
 
 @dataclass
@@ -64,6 +70,11 @@ class SimConfig:
     origin: GeoOrigin = field(default_factory=GeoOrigin)
     faults: list[Fault] = field(default_factory=list)
     watch_fd: int | None = None  # stop when this fd reaches EOF (the parent's end of a pipe closed)
+    # MAVLink 2 signing keys: none (signing off until a key is set over USB), one for every vehicle, or one
+    # per vehicle. In memory only; never printed.
+    signing_keys: list[bytes] = field(default_factory=list, repr=False)
+    usb_base_port: int = 0  # vehicle i's USB link (SETUP_SIGNING) on 127.0.0.1:(P+i); 0: none
+    control_token: str | None = field(default=None, repr=False)  # required in every control request
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed_up) and 0 < self.speed_up <= 1000):
@@ -78,6 +89,15 @@ class SimConfig:
             except OSError as e:
                 raise ValueError(f"--watch-fd {self.watch_fd}: not an open file descriptor ({e})") from None
         n = self.mission.n
+        if len(self.signing_keys) not in (0, 1, n):
+            raise ValueError(f"{len(self.signing_keys)} signing keys for {n} vehicles: give one for all or one "
+                             "per vehicle")
+        if any(len(k) != 32 for k in self.signing_keys):
+            raise ValueError("a signing key is 32 bytes")
+        if self.usb_base_port and self.usb_base_port + n - 1 > 65535:
+            raise ValueError(f"usb_base_port {self.usb_base_port} + {n} vehicles runs past port 65535")
+        if self.control_token is not None and not 16 <= len(self.control_token) <= 256:
+            raise ValueError("the control token must be 16 to 256 characters")
         for f in self.faults:
             if not 1 <= f.sysid <= n:
                 raise ValueError(f"fault for sysid {f.sysid}: there are vehicles 1..{n}")
@@ -113,6 +133,12 @@ class Simulator:
         self.cam_pub_due = np.zeros(n)
         self.cam_moving_due = np.zeros(n)
         self.links: list[Link] = []
+        self.usb: list[Link] = []
+        keys = cfg.signing_keys * n if len(cfg.signing_keys) == 1 else list(cfg.signing_keys)
+        self.signing = [VehicleSigning(keys[i] if keys else None) for i in range(n)]
+        self.param_next = np.full(n, -1, dtype=np.int64)  # next index of a parameter list being streamed
+        self.param_credit = np.zeros(n)
+        self.peers_due = 0.0
         self.sel = selectors.DefaultSelector()
         self.stop_requested = False
         self.parent_gone = False  # the watch fd reached EOF
@@ -122,7 +148,7 @@ class Simulator:
         self.resyncs = 0
         try:
             # The control port first: the vehicles' ephemeral ports must not take a port chosen for it.
-            self.control = ControlServer(cfg.control_port) if cfg.control_port else None
+            self.control = ControlServer(cfg.control_port, token=cfg.control_token) if cfg.control_port else None
             for i in range(n):
                 given = mis.client_ports[i] if mis.client_ports else None
                 port = given if given else cfg.base_port + i
@@ -130,9 +156,14 @@ class Simulator:
                 if cfg.gcs_port:
                     dests.append(("127.0.0.1", cfg.gcs_port))
                 local = cfg.local_base_port + i if cfg.local_base_port else 0
-                link = Link(i + 1, dests, local)
+                link = Link(i + 1, dests, local, signing=self.signing[i])
                 self.links.append(link)
                 self.sel.register(link.sock, selectors.EVENT_READ, i)
+                if cfg.usb_base_port:
+                    usb = Link(i + 1, [], cfg.usb_base_port + i, signing=self.signing[i], link_id=USB_LINK_ID,
+                               usb=True)
+                    self.usb.append(usb)
+                    self.sel.register(usb.sock, selectors.EVENT_READ, ("usb", i))
             if self.control:
                 self.sel.register(self.control.sock, selectors.EVENT_READ, "control")
             self._wake_r, self._wake_w = socket.socketpair()
@@ -233,17 +264,49 @@ class Simulator:
 
     # ----- the tick -----------------------------------------------------------------------------------
     def read_links(self) -> None:
+        for i, link in enumerate(self.usb):  # a key set over USB before a step is in force during it
+            self._read_usb(i, link)
         for i, link in enumerate(self.links):
             self._read_link(i, link)
 
     def _read_link(self, i: int, link: Link) -> None:
-        for msg in link.receive(self.warn):
+        for msg in link.receive(self.warn, self.t):
+            link.begin_reply(self.t)  # what the handler sends answers msg: within the reply budget
             try:
                 handlers.handle(self, i, msg)
             except Exception as e:  # hostile input must never stop the simulator
                 self.pending_after_ack.clear()
                 self.warn.warning((i, "handler", msg.get_type()), "vehicle %d: %s message not handled: %r",
                                   i + 1, msg.get_type(), e)
+            finally:
+                link.end_reply()
+
+    def _read_usb(self, i: int, link: Link) -> None:
+        """The USB link takes SETUP_SIGNING (and HEARTBEAT, which makes its sender a peer); nothing else."""
+        for msg in link.receive(self.warn, self.t):
+            if msg.get_type() == "SETUP_SIGNING" and getattr(msg, "target_system", 0) in (0, i + 1):
+                self.setup_signing(i, msg)
+
+    def setup_signing(self, i: int, msg) -> None:
+        """SETUP_SIGNING received on vehicle i's USB link, as PX4 handles it: refused while armed; a new key
+        (or an all-zero key and timestamp: signing off). While a key is set the message has passed the
+        signature check, i.e. it was signed with the current key (PX4: changing a key needs the old one)."""
+        sg = self.signing[i]
+        key = bytes(msg.secret_key)
+        blank = not any(key) and msg.initial_timestamp == 0
+        if self.fleet.armed[i]:
+            self.warn.warning((i, "setup_signing"), "vehicle %d: SETUP_SIGNING refused: armed", i + 1)
+            return
+        if len(key) != 32:
+            return
+        if blank:
+            if sg.active:
+                sg.set_key(None)
+                log.warning("t=%.3f s: vehicle %d: signing turned off over USB (SETUP_SIGNING)", self.t, i + 1)
+            return
+        sg.set_key(key, msg.initial_timestamp)
+        log.warning("t=%.3f s: vehicle %d: signing key set over USB (SETUP_SIGNING); unsigned commands are "
+                    "ignored from now on", self.t, i + 1)
 
     def tick(self) -> None:
         t0 = time.perf_counter()
@@ -267,7 +330,15 @@ class Simulator:
         snap = self.snapshot() if len(due) or changed.any() else None
         for i, k in due.tolist():
             assert snap is not None
-            self.links[i].send(messages.build_stream(STREAM_IDS[k], snap, i))
+            msg = messages.build_stream(STREAM_IDS[k], snap, i)
+            self.links[i].send(msg)
+            if self.usb and STREAM_IDS[k] == m.MAVLINK_MSG_ID_HEARTBEAT:
+                self.usb[i].send(msg)
+        self._stream_params()
+        if self.t >= self.peers_due:
+            self.peers_due = self.t + PEER_CHECK_PERIOD
+            for lk in self.links + self.usb:
+                lk.expire_peers(self.t)
         # Camera: heartbeat at 1 Hz, state while zooming (5 Hz) and once when the zoom settles.
         for i in np.flatnonzero(live & (self.cam_hb_due <= self.t + 1e-9)):
             self.links[i].send(camera_heartbeat(), camera=True)
@@ -280,6 +351,28 @@ class Simulator:
             for i in np.flatnonzero(live & (self.cam_pub_due <= self.t + 1e-9)):
                 self.publish_zoom(int(i))
         self.tick_cost.append(time.perf_counter() - t0)
+
+    def request_param_list(self, i: int) -> None:
+        """PARAM_REQUEST_LIST: stream vehicle i's parameters at PARAM_STREAM_RATE (PX4 also rate-limits its
+        parameter stream). A request while the list is streaming changes nothing: a flood of requests costs
+        one list, not one per request."""
+        if self.param_next[i] < 0:
+            self.param_next[i] = 0
+            self.param_credit[i] = 0.0
+
+    def _stream_params(self) -> None:
+        if not (self.param_next >= 0).any():
+            return
+        names = self.params.names
+        for i in np.flatnonzero(self.param_next >= 0).tolist():
+            per_tick = PARAM_STREAM_RATE * self.dt
+            self.param_credit[i] = min(self.param_credit[i] + per_tick, per_tick + 1.0)
+            while self.param_credit[i] >= 1.0 and self.param_next[i] < len(names):
+                self.links[i].send(handlers.param_value(self, i, names[int(self.param_next[i])]))
+                self.param_next[i] += 1
+                self.param_credit[i] -= 1.0
+            if self.param_next[i] >= len(names):
+                self.param_next[i] = -1
 
     # ----- control port --------------------------------------------------------------------------------
     def handle_control(self, req: dict) -> dict:
@@ -338,8 +431,14 @@ class Simulator:
                                 "max": 1e3 * max(late) if late else None},
                 "tick_ms": {"median": 1e3 * statistics.median(cost) if cost else None,
                             "p99": 1e3 * pct(cost, 0.99) if cost else None},
-                "sent": sum(lk.sent for lk in self.links), "received": sum(lk.received for lk in self.links),
-                "bad": sum(lk.bad for lk in self.links)}
+                "sent": sum(lk.sent for lk in self.links), "sent_bytes": sum(lk.sent_bytes for lk in self.links),
+                "received": sum(lk.received for lk in self.links), "bad": sum(lk.bad for lk in self.links),
+                "dropped": sum(lk.dropped for lk in self.links + self.usb),
+                "replies_dropped": sum(lk.replies_dropped for lk in self.links),
+                "peers_refused": sum(lk.peers_refused for lk in self.links + self.usb),
+                "signing": sum(sg.active for sg in self.signing),
+                "rejected": dict(sum((sg.rejected for sg in self.signing), Counter())),
+                "control_refused": self.control.refused if self.control else 0}
 
     # ----- main loop -------------------------------------------------------------------------------
     def request_stop(self, *_: object) -> None:
@@ -350,7 +449,10 @@ class Simulator:
             pass
 
     def _dispatch(self, timeout: float | None) -> None:
-        for key, _ in self.sel.select(timeout):
+        ready = self.sel.select(timeout)
+        # USB links first: a key set there applies to what the network links brought at the same time.
+        ready.sort(key=lambda ev: not isinstance(ev[0].data, tuple))
+        for key, _ in ready:
             tag = key.data
             if tag == "control" and self.control is not None:
                 self.control.serve(self)
@@ -361,6 +463,8 @@ class Simulator:
                     pass
             elif tag == "watch":
                 self._read_watch(key.fd)
+            elif isinstance(tag, tuple):
+                self._read_usb(tag[1], self.usb[tag[1]])
             else:
                 self._read_link(tag, self.links[tag])
 
@@ -409,7 +513,7 @@ class Simulator:
                 start = time.monotonic() - k * period
 
     def close(self) -> None:
-        for link in self.links:
+        for link in self.links + getattr(self, "usb", []):
             link.close()
         control = getattr(self, "control", None)
         if control is not None:

@@ -1,5 +1,5 @@
-"""The `gcs` command: offline simulation, figures, the MAVLink supervisor (`run`) and one agent's controller
-(`agent`)."""
+"""The `gcs` command: offline simulation, figures, the MAVLink supervisor (`run`), one agent's controller
+(`agent`) and the replays of a recorded mission (`replay`, gcs/replay/)."""
 
 from __future__ import annotations
 
@@ -14,15 +14,17 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from gcs.log import read_log
-from gcs.mission import MissionError, load_mission
+from gcs.mission import MissionError
 
 EXIT_BAD_INPUT = 2
 
 
 def _cmd_simulate(args: argparse.Namespace, console: Console) -> int:
+    from gcs.replay import load_source, refuse_overwrite
     from gcs.simulate import simulate
 
-    mission = load_mission(args.mission)
+    mission = load_source(args.mission)  # a mission file, or a run directory / its mission.jsonl
+    refuse_overwrite(args.mission, args.log)
     if args.duration is not None:
         if not (math.isfinite(args.duration) and args.duration > 0):
             raise MissionError(f"--duration = {args.duration!r}: must be a positive number of seconds")
@@ -90,9 +92,10 @@ def _cmd_run(args: argparse.Namespace, console: Console) -> int:
 
     import numpy as np
 
+    from gcs.replay import load_source, refuse_overwrite
     from gcs.run import MissionRunner, RunOptions
 
-    mission = load_mission(args.mission)
+    mission = load_source(args.mission)  # a mission file, or a run directory / its mission.jsonl
     if args.speed_up is not None and not (0 < args.speed_up <= 1000):
         raise MissionError(f"--speed-up = {args.speed_up!r}: must be within (0, 1000]")
     sim_args = [a for arg in (args.sim_arg or []) for a in shlex.split(arg)]
@@ -106,6 +109,7 @@ def _cmd_run(args: argparse.Namespace, console: Console) -> int:
     if faults and not args.sim:
         raise MissionError("--sim-fault needs --sim")
     log = Path(args.log) if args.log else Path("runs") / f"{mission.name}-run"
+    refuse_overwrite(args.mission, log)
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   console=console, transient=True, disable=args.quiet) as bar:
         task = bar.add_task(f"flying {mission.name}", total=None)
@@ -120,7 +124,7 @@ def _cmd_run(args: argparse.Namespace, console: Console) -> int:
         opts = RunOptions(sim=args.sim, lockstep=args.speed_up is None, speed_up=args.speed_up, sim_args=sim_args,
                           sim_faults=faults, duration=args.duration, log_dir=log, cbf=False if args.no_cbf else None,
                           external_agents=args.external_agents, agents_timeout=args.agents_timeout,
-                          zenoh_port=args.zenoh_port, progress=progress)
+                          zenoh_port=args.zenoh_port, sim_unsigned=args.sim_unsigned, progress=progress)
         s = MissionRunner(mission, opts, say=say).run()
     table = Table(title=f"gcs run {s.mission}: {s.reason}", show_header=False)
     rows = [("flown", f"{s.duration:.2f} s of mission time, {s.steps} steps, {s.wall:.1f} s wall")]
@@ -129,9 +133,14 @@ def _cmd_run(args: argparse.Namespace, console: Console) -> int:
     rows += [("steps with holes", str(s.steps_with_holes)),
              ("least h_ijk", "no triangle" if s.h_min is None else f"{s.h_min:.4f} m^2"),
              ("QP fallbacks / missing commands", f"{s.qp_fallbacks} / {s.missing_commands}"),
-             ("lost", ", ".join(map(str, s.lost)) or "none"),
-             ("landed", ", ".join(map(str, s.landed)) or "none"),
-             ("not landed", ", ".join(map(str, s.not_landed)) or "none")]
+             ("commands refused / clamped", f"{s.commands_refused} / {s.setpoints_clamped}")]
+    # Every agent once: where it ended, and why when that is not simply landed.
+    for name, ids in (("landed", s.landed), ("held", s.held), ("lost", s.lost), ("not landed", s.not_landed)):
+        text = ", ".join(f"{a}" if name == "landed" and not s.inactive.get(a) else f"{a} ({s.outcome_why.get(a, '')})"
+                         for a in ids)
+        rows.append((name, text or "none"))
+    for a, why in s.inactive.items():
+        rows.append((f"agent {a} inactive", why))
     if s.latency_ms:
         lat = np.array(s.latency_ms)
         rows.append(("telemetry -> setpoint", f"median {np.median(lat):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms"))
@@ -143,27 +152,87 @@ def _cmd_run(args: argparse.Namespace, console: Console) -> int:
 
 
 def _cmd_agent(args: argparse.Namespace, console: Console) -> int:
+    from gcs.replay import load_source
     from gcs.run.agent import run_agent
     from gcs.run.settings import run_settings
 
-    mission = load_mission(args.mission)
+    mission = load_source(args.mission)  # a mission file, or a run directory / its mission.jsonl
     st = run_settings(mission)
-    connect = args.connect or [f"tcp/{st.zenoh_host}:{st.zenoh_port or 7447}"]
+    scheme = "tls" if st.tls_root_ca else "tcp"
+    connect = args.connect or [f"{scheme}/{st.zenoh_host}:{st.zenoh_port or 7447}"]
     for ep in connect:
-        if not ep.startswith("tcp/"):
-            raise MissionError(f"--connect = {ep!r}: expected tcp/HOST:PORT")
+        if not ep.startswith(("tcp/", "tls/")):
+            raise MissionError(f"--connect = {ep!r}: expected tcp/HOST:PORT (or tls/HOST:PORT)")
+        if ep.startswith("tls/") and not st.tls_root_ca:
+            raise MissionError(f"--connect = {ep!r}: a tls/ endpoint needs [network] tls_root_ca (the CA "
+                               "certificate that signed the router's)")
     try:
         return run_agent(mission, args.id, connect, cbf=False if args.no_cbf else None, stale_age=st.stale_age,
-                         wait=st.exchange_timeout or 2.0, start_timeout=args.start_timeout)
+                         wait=st.exchange_timeout or 2.0, start_timeout=args.start_timeout,
+                         credentials=args.credentials)
     except ValueError as exc:
         raise MissionError(str(exc)) from exc
+
+
+def _cmd_keys(args: argparse.Namespace, console: Console) -> int:
+    from gcs.run.keys import USERS_FILE, agent_file, init_keys
+
+    if args.agents:
+        ids = [a for text in args.agents for a in re.split(r"[,\s]+", text.strip()) if a]
+    elif args.mission:
+        from gcs.replay import load_source
+
+        ids = [str(i) for i in load_source(args.mission).ids]
+    else:
+        raise MissionError("gcs keys init: give --agents 0,1,2,3 or --mission MISSION (the agents' ids)")
+    from protocol.zenoh_config import agent_user
+
+    for a in ids:
+        try:
+            agent_user(a)
+        except ValueError as exc:
+            raise MissionError(f"--agents: {exc}") from None
+    init_keys(args.dir, ids)
+    d = Path(args.dir).resolve()
+    console.print(f"wrote {d / USERS_FILE} (mode 0600): every user; the supervisor's, in the mission:\n"
+                  f"    [network]\n    credentials = \"{d / USERS_FILE}\"", highlight=False, markup=False,
+                  soft_wrap=True)
+    for a in ids:
+        console.print(f"wrote {d / agent_file(a)} (mode 0600): agent {a}'s login, for "
+                      f"`gcs agent MISSION --id {a} --credentials {agent_file(a)}` on its machine",
+                      highlight=False, markup=False, soft_wrap=True)
+    return 0
+
+
+def _cmd_check(args: argparse.Namespace, console: Console) -> int:
+    from gcs.replay import load_source
+    from gcs.run.check import FAIL, PASS, CheckOptions, group_rows, run_check
+    from gcs.run.settings import run_settings
+
+    mission = load_source(args.mission)  # a mission file, or a run directory / its mission.jsonl
+    if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise MissionError(f"--timeout = {args.timeout!r}: must be a positive number of seconds")
+    opts = CheckOptions(zoom_probe=not args.no_zoom_probe, strict=args.strict, connect_timeout=args.timeout)
+    say = (lambda text: None) if args.quiet else (lambda text: console.print(text, highlight=False, markup=False))
+    report = run_check(mission, run_settings(mission), opts, say=say)
+    title = (f"gcs check {report.mission}: {len(report.failed)} failed, {len(report.warned)} warning(s)"
+             if report.exit_code else f"gcs check {report.mission}: ready ({len(report.warned)} warning(s))")
+    table = Table(title=title)
+    for col in ("agent", "check", "vehicle", "mission needs", "result", "to change"):
+        table.add_column(col, overflow="fold")
+    style = {PASS: "green", FAIL: "bold red"}
+    for r in group_rows(report.rows):
+        table.add_row(r.who, r.item, r.value, r.need, f"[{style.get(r.status, 'yellow')}]{r.status}[/]", r.fix)
+    console.print(table)
+    return report.exit_code
 
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="gcs", description="Coverage supervisor for teams of camera quadcopters.")
     sub = ap.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("simulate", help="fly a mission offline (single integrators), write the mission log")
-    sim.add_argument("mission", help="mission file (TOML)")
+    sim.add_argument("mission", help="mission file (TOML), or a run directory / its mission.jsonl (the logged "
+                     "mission)")
     sim.add_argument("--no-cbf", action="store_true", help="plain gradient ascent, no hole barrier")
     sim.add_argument("--duration", type=float, help="override [mission] duration [s]")
     sim.add_argument("--log", help="directory for the mission log (mission.jsonl)")
@@ -176,11 +245,14 @@ def build_parser() -> argparse.ArgumentParser:
                       "middle, end)")
     plot.set_defaults(func=_cmd_plot)
     run = sub.add_parser("run", help="fly a mission over MAVLink (per-agent controllers on zenoh), then land")
-    run.add_argument("mission", help="mission file (TOML)")
+    run.add_argument("mission", help="mission file (TOML), or a run directory / its mission.jsonl (the logged "
+                     "mission)")
     run.add_argument("--sim", action="store_true", help="start the built-in simulator (agent-sim) as a child on "
                      "free loopback ports, fly it, stop it")
     run.add_argument("--speed-up", type=float, help="with --sim: run the simulator K times faster than real time "
                      "instead of lockstep")
+    run.add_argument("--sim-unsigned", action="store_true", help="with --sim: fly without MAVLink 2 signing (by "
+                     "default the run signs every link with a throw-away key given to the simulator)")
     run.add_argument("--sim-arg", action="append", metavar="ARGS", help="with --sim: extra agent-sim options, "
                      "e.g. --sim-arg='--silence 2@8' (repeatable)")
     run.add_argument("--sim-fault", action="append", metavar="SYSID:KIND@T", help="with --sim: at mission time T "
@@ -198,14 +270,39 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(func=_cmd_run)
     agent = sub.add_parser("agent", help="run one agent's controller as its own process, on the zenoh bus of "
                            "`gcs run --external-agents`")
-    agent.add_argument("mission", help="mission file (TOML), the same as the supervisor's")
+    agent.add_argument("mission", help="mission file (TOML), the same as the supervisor's (or a run directory "
+                       "/ its mission.jsonl)")
     agent.add_argument("--id", type=int, required=True, help="the agent's id ([[agents]] id)")
     agent.add_argument("--connect", action="append", metavar="tcp/HOST:PORT", help="the supervisor's zenoh "
                        "router (default tcp/[network] zenoh_host:zenoh_port); repeatable")
     agent.add_argument("--no-cbf", action="store_true", help="plain gradient ascent, no hole barrier")
     agent.add_argument("--start-timeout", type=float, default=60.0, help="seconds to wait for the supervisor "
                        "(default 60)")
+    agent.add_argument("--credentials", metavar="FILE", help="this agent's zenoh login: a file of user:password "
+                       "lines holding user agent-<id> (`gcs keys init`, mode 0600; default [network] credentials; "
+                       "a run's throw-away one: LOG/zenoh-credentials, waited for up to --start-timeout)")
     agent.set_defaults(func=_cmd_agent)
+    keys = sub.add_parser("keys", help="credentials of the zenoh bus (`gcs keys init DIR`)")
+    keys_sub = keys.add_subparsers(dest="keys_command", required=True)
+    kinit = keys_sub.add_parser("init", help="make DIR/zenoh-users (the supervisor's [network] credentials) and "
+                                "DIR/agent-<id>.cred per agent, mode 0600, never overwriting")
+    kinit.add_argument("dir", help="the directory (created with mode 0700 if missing)")
+    kinit.add_argument("--agents", action="append", metavar="IDS", help="agent ids, comma-separated (repeatable)")
+    kinit.add_argument("--mission", help="or take the ids of this mission file (or run directory)")
+    kinit.set_defaults(func=_cmd_keys)
+    check = sub.add_parser("check", help="pre-flight check of the mission's vehicles over MAVLink, without arming: "
+                           "parameters, camera, position, time sync, link budget")
+    check.add_argument("mission", help="mission file (TOML), or a run directory / its mission.jsonl")
+    check.add_argument("--no-zoom-probe", action="store_true", help="do not zoom the cameras to focal_max and "
+                       "focal_min to see that the lens reaches them")
+    check.add_argument("--strict", action="store_true", help="warnings fail the check too")
+    check.add_argument("--timeout", type=float, help="seconds to wait for every vehicle (default [vehicles] "
+                       "connect_timeout)")
+    check.add_argument("--quiet", action="store_true", help="only the table")
+    check.set_defaults(func=_cmd_check)
+    from gcs.replay.cli import add_parser as add_replay_parser
+
+    add_replay_parser(sub)
     return ap
 
 

@@ -28,6 +28,7 @@ integer too large for a float all raise MissionError. Every number also has a ph
     controller.gain, zoom_gain      0 .. 1e3 (so gain * |dH/dp| stays finite for any density above)
     agents                          1 .. 254 (MAVLink system ids 1..254 on one network)
     agents.id                       0 .. 65535;  mission.name at most 64 characters, agents.mavlink 256
+    agents.mavlink                  a link protocol.links parses (MAVSDK, pymavlink, MAVProxy); one baud a device
 
 (0 .. X means a positive number up to X.) Memory budget (`MEMORY_BUDGET`, 2 GiB): the grid's cells (the
 bounding box of the polygon at the resolution) times `BYTES_PER_CELL` (64: the grid keeps 17 bytes a cell,
@@ -52,6 +53,7 @@ import numpy as np
 from gcs.core.controller import BarrierSettings, ControllerConfig, Gains, Limits
 from gcs.core.grid import Grid, make_grid
 from gcs.core.sensing import SensingModel, fov_radius
+from protocol.links import Link, LinkSyntaxError, parse_link
 from protocol.zenoh_keys import chunk
 
 SCHEMA = 1
@@ -94,7 +96,8 @@ class Agent:
 
 @dataclass(frozen=True)
 class Mission:
-    """A validated mission. Units: metres, seconds, focal length in the lens unit of `r` (mm).
+    """A validated mission. Units: metres, seconds, focal length in the lens unit of `r` (mm); cbf.w_lambda
+    in the paper's unit (per (m/s)^2 of focal-length rate, focal length in metres).
 
     The sections the controller reads are the core's own settings objects, one field per file key:
     sensing [sensing], cbf [cbf], limits [limits], controller [controller]."""
@@ -181,13 +184,17 @@ _SECTIONS: dict[str, dict[str, tuple[str, Any]]] = {
     "density": {"base": ("nonneg", REQUIRED), "gaussian": ("gaussians", [])},
     "sensing": {"r": ("pos", REQUIRED), "kappa": ("pos", REQUIRED), "R": ("pos", REQUIRED),
                 "sigma": ("pos", REQUIRED)},
+    # cbf.w_lambda is the paper's weight of dlambda/dt in the QP's W, for a focal length in metres (per
+    # (m/s)^2); the file's focal lengths are in mm, so the controller uses w_lambda * 1e-6 per (mm/s)^2
+    # (BarrierSettings.w_lens): the paper's 1e5 is 0.1 per (mm/s)^2.
     "cbf": {"enabled": ("bool", REQUIRED), "M": ("pos", REQUIRED), "w_lambda": ("pos", REQUIRED),
             "alpha_gain": ("pos", 1.0), "limits_gain": ("pos", 1.0)},
     "limits": {"speed": ("pos", REQUIRED), "climb": ("pos", REQUIRED), "zoom_rate": ("pos", REQUIRED),
                "z_min": ("pos", REQUIRED), "z_max": ("pos", REQUIRED), "focal_min": ("pos", REQUIRED),
                "focal_max": ("pos", REQUIRED), "min_separation": ("nonneg", 0.0),
                "geofence": ("bool", True)},
-    # Gradient-to-velocity gains: u_nom = gain * dH/d(x, y, z), zoom_gain * dH/dlambda.
+    # Gradient-to-velocity gains K, in the QP's metric: u_nom = W^-1 K dH/dp, i.e. gain * dH/d(x, y, z)
+    # and zoom_gain / (w_lambda * 1e-6) * dH/dlambda [mm/s] (gcs.core.controller).
     "controller": {"gain": ("pos", 1e-3), "zoom_gain": ("pos", 1e-3)},
 }
 _AGENT_KEYS: dict[str, tuple[str, Any]] = {
@@ -544,9 +551,19 @@ def load_mission(source: str | Path | dict[str, Any]) -> Mission:
         raise key_error("agents", f"{len(agents_raw)} tables", f"at most {MAX_AGENTS} agents (MAVLink system ids "
                         f"1..{MAX_AGENTS} on one network)")
     agents: list[Agent] = []
+    radios: dict[str, tuple[str, Link]] = {}  # link key -> (first agent on it, its link)
     for k, a in enumerate(agents_raw):
         where = f"agents[{k}]"
         vals = check_table(a, _AGENT_KEYS, where)
+        if vals["mavlink"] is not None:  # every form of protocol.links, checked here; opened by gcs run / check
+            try:
+                link = parse_link(vals["mavlink"])
+            except LinkSyntaxError as exc:
+                raise key_error(f"{where}.mavlink", vals["mavlink"], exc.why) from None
+            first, seen = radios.setdefault(link.key, (where, link))
+            if seen.baud != link.baud:
+                raise key_error(f"{where}.mavlink", vals["mavlink"], f"{link.device} at {link.baud} baud, but "
+                                f"{first}.mavlink has the same device at {seen.baud} baud")
         x, y, z = vals["position"]
         if not lim["z_min"] <= z <= lim["z_max"]:
             raise key_error(f"{where}.position", list(vals["position"]),

@@ -21,6 +21,13 @@ Request  `{"v": 1, "id": <int>, "op": <op>, ...}`; reply `{"v": 1, "id": <same>,
 The server remembers the last reply per client address, so a request re-sent with the same id after a
 lost reply is answered again without being executed twice.
 
+Authentication: a simulator started with a control token (`AGENT_SIM_CONTROL_TOKEN` in its environment, as
+`gcs run --sim` starts it) answers only requests that carry it, `"token": "<the token>"` in every request;
+anything else (no token, a wrong one, not even JSON) is dropped unanswered, so another local process can
+neither step, fault nor read the simulator, nor learn that it listens. The client sends the token it was
+given, by default `AGENT_SIM_CONTROL_TOKEN` from its own environment. The token travels in the clear on
+127.0.0.1, which only root can capture.
+
 The client's socket is connected to the server's address, so a simulator that is gone (nothing bound to
 the port: the kernel answers ICMP port unreachable) fails a request at once with "connection refused"
 instead of after every timeout.
@@ -28,17 +35,19 @@ instead of after every timeout.
 
 from __future__ import annotations
 
+import hmac
 import itertools
 import json
 import math
+import os
 import socket
 import time
 from typing import Any
 
 from . import _checks as c
 
-__all__ = ["FAULT_KINDS", "MAX_DATAGRAM", "OPS", "PROBE", "SimControlClient", "SimControlError", "decode_reply",
-           "decode_request", "encode_reply", "encode_request"]
+__all__ = ["FAULT_KINDS", "MAX_DATAGRAM", "OPS", "PROBE", "TOKEN_ENV", "SimControlClient", "SimControlError",
+           "Unauthorized", "decode_reply", "decode_request", "encode_reply", "encode_request"]
 
 VERSION = 1
 MAX_DATAGRAM = 65000
@@ -46,6 +55,7 @@ OPS = ("ping", "step", "status", "truth", "fault", "restore")
 FAULT_KINDS = ("silence", "remove")
 PROBE = 0.25  # [s] a request without a reply is re-sent this often
 REFUSED_LIMIT = 2  # "connection refused" this many times for one request: the simulator is gone
+TOKEN_ENV = "AGENT_SIM_CONTROL_TOKEN"  # the control token, passed in the environment (not visible in `ps`)
 
 
 class SimControlError(RuntimeError):
@@ -56,15 +66,34 @@ class _Malformed(ValueError):
     pass
 
 
-def encode_request(req_id: int, op: str, **args: Any) -> bytes:
+class Unauthorized(ValueError):
+    """A request without the server's control token (or with another): to be dropped unanswered."""
+
+
+def encode_request(req_id: int, op: str, token: str | None = None, **args: Any) -> bytes:
     req = {"v": VERSION, "id": req_id, "op": op, **args}
-    decode_request(json.dumps(req).encode())  # validate what we send with the server's own check
+    if token is not None:
+        req["token"] = token
+    decode_request(json.dumps(req).encode(), token)  # validate what we send with the server's own check
     return json.dumps(req, allow_nan=False).encode()
 
 
-def decode_request(data: bytes) -> dict[str, Any]:
-    """Validate a request; returns a dict with `id`, `op` and the op's arguments. Raises ValueError."""
-    obj = c.load_json_object(data, MAX_DATAGRAM, _Malformed)
+def decode_request(data: bytes, token: str | None = None) -> dict[str, Any]:
+    """Validate a request; returns a dict with `id`, `op` and the op's arguments. Raises ValueError; with a
+    `token`, first Unauthorized unless the request is a JSON object carrying exactly that token."""
+    try:
+        obj = c.load_json_object(data, MAX_DATAGRAM, _Malformed)
+    except _Malformed:
+        if token is not None:
+            raise Unauthorized("not a request") from None
+        raise
+    if token is not None:
+        given = obj.get("token")
+        if not isinstance(given, str) or not hmac.compare_digest(given.encode(), token.encode()):
+            raise Unauthorized("no control token" if given is None else "wrong control token")
+    elif "token" in obj and not isinstance(obj["token"], str):
+        raise _Malformed("request: token must be a string")
+    obj.pop("token", None)
     what = "request"
     if obj.get("v") != VERSION:
         raise _Malformed(f"unsupported control version {obj.get('v')!r}, this side speaks {VERSION}")
@@ -116,12 +145,15 @@ class SimControlClient:
     0.02
     """
 
-    def __init__(self, port: int, host: str = "127.0.0.1", timeout: float = 5.0, retries: int = 2):
+    def __init__(self, port: int, host: str = "127.0.0.1", timeout: float = 5.0, retries: int = 2,
+                 token: str | None = None):
+        """token: the simulator's control token (default: $AGENT_SIM_CONTROL_TOKEN, or none)."""
         if not 1 <= port <= 65535:
             raise ValueError(f"control port must be within 1..65535, got {port}")
         if not (math.isfinite(timeout) and timeout > 0):
             raise ValueError(f"timeout must be > 0, got {timeout}")
         self.address = (host, port)
+        self.token = token if token is not None else (os.environ.get(TOKEN_ENV) or None)
         self.timeout = timeout
         self.retries = retries
         self._ids = itertools.count(1)
@@ -135,7 +167,7 @@ class SimControlClient:
         re-sent id from its memory, never executing it twice): a simulator that dies while it holds the
         request is then seen within PROBE plus milliseconds (connection refused), not after the timeout."""
         req_id = next(self._ids)
-        data = encode_request(req_id, op, **args)
+        data = encode_request(req_id, op, self.token, **args)
         deadline = time.monotonic() + self.timeout * (self.retries + 1)
         refused = 0
         while True:

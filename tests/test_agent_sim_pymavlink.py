@@ -133,10 +133,16 @@ def struct_float(v: int) -> float:
 def test_params_list_complete_and_int32_exact(sim1):
     sim, cli, step = sim1
     cli.conn.mav.param_request_list_send(1, 1)
+    cli.conn.mav.param_request_list_send(1, 1)  # asked twice while it streams: still one list
     step()
-    got = {m.param_id: m for m in cli.drain() if m.get_type() == "PARAM_VALUE"}
+    first = [m for m in cli.drain() if m.get_type() == "PARAM_VALUE"]
+    assert 1 <= len(first) <= 5  # streamed at 200 per second of sim time (2 per 10 ms tick), not at once
+    for _ in range(10):
+        step()
+    values = first + [m for m in cli.drain() if m.get_type() == "PARAM_VALUE"]
+    got = {m.param_id: m for m in values}
     count = next(iter(got.values())).param_count
-    assert len(got) == count >= 5
+    assert len(got) == count == len(values) >= 5
     assert sorted(m.param_index for m in got.values()) == list(range(count))
     for name in ("MIS_TAKEOFF_ALT", "COM_OF_LOSS_T", "COM_OBL_RC_ACT", "MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP"):
         assert name in got
@@ -387,7 +393,7 @@ def test_data_link_parameters():
         step = lambda: sim.ctl.step(DT)  # noqa: E731
         cli.wait(lambda m: _hb(m), 2, step)
         cli.conn.mav.param_request_list_send(1, 1)
-        step()
+        sim.ctl.step(0.2)  # the list streams at 200 per second of sim time
         got = {m.param_id: m for m in cli.drain() if m.get_type() == "PARAM_VALUE"}
         for name, default in (("COM_DL_LOSS_T", 10), ("NAV_DLL_ACT", 0), ("COM_RC_IN_MODE", 3)):
             assert got[name].param_type == 6 and int_bits(got[name].param_value) == default, name

@@ -277,3 +277,36 @@ def test_control_client_sees_a_dead_simulator_at_once():
         with pytest.raises(SimControlError, match="connection refused"):
             sim.ctl.step(0.1)
         assert time.monotonic() - t0 < 0.5  # not the 10 s x 3 of the timeouts
+
+
+# ----- the control port answers its parent only ----------------------------------------------------------
+
+def test_control_port_ignores_requests_without_the_token():
+    """Without the token (or with another one, or not JSON at all) a request is dropped unanswered and does
+    nothing: no step, no fault, no truth; the token's holder is served as before."""
+    import socket
+
+    from protocol.simctl import SimControlClient, encode_request
+
+    with SimProcess(2, lockstep=True) as sim:
+        t0 = sim.ctl.step(0.1)
+        raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        raw.settimeout(0.3)
+        raw.bind(("127.0.0.1", 0))
+        for data in (encode_request(1, "fault", sysid=1, kind="remove", at=None),
+                     encode_request(2, "step", token="0" * 32, dt=5.0),
+                     encode_request(3, "truth"), b"not json", b'{"v": 1, "id": 4, "op": "ping", "token": 7}'):
+            raw.sendto(data, ("127.0.0.1", sim.control_port))
+            with pytest.raises(TimeoutError):
+                raw.recv(65535)
+        raw.close()
+        for token in ("", "f" * 32):  # "": no token (and none in the environment)
+            with SimControlClient(sim.control_port, timeout=0.3, retries=0, token=token or None) as other:
+                other.token = token or None
+                with pytest.raises(SimControlError, match="no reply"):
+                    other.truth()
+        assert sim.ctl.ping()["t"] == pytest.approx(t0)  # nothing was stepped
+        assert {v["link"] for v in sim.ctl.truth()["vehicles"]} == {"up"}  # nothing was faulted
+        st = sim.ctl.status()["stats"]
+        assert st["control_refused"] >= 5 + 2, st
+        assert "control: request from" in sim.log() and "Traceback" not in sim.log()

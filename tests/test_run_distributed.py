@@ -30,8 +30,10 @@ def _fly(tmp_path: Path, name: str, duration: float, mission: Path, stall: int |
                             "--zenoh-port", str(port), "--duration", str(duration), "--log", str(log), "--quiet",
                             "--agents-timeout", "30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                            cwd=ROOT, env=_env())
+    # The run's throw-away logins, written by the supervisor into its log directory (waited for).
     agents = [subprocess.Popen([sys.executable, "-m", "gcs.cli", "agent", str(mission), "--id", str(k), "--connect",
-                                f"tcp/127.0.0.1:{port}", "--start-timeout", "30"], stdout=subprocess.DEVNULL,
+                                f"tcp/127.0.0.1:{port}", "--start-timeout", "30", "--credentials",
+                                str(log / "zenoh-credentials")], stdout=subprocess.DEVNULL,
                                stderr=subprocess.PIPE, text=True, cwd=ROOT, env=_env()) for k in range(4)]
     try:
         if stall is not None:
@@ -85,4 +87,6 @@ def test_stalled_controller_stops_setpoints_and_vehicle_leaves_offboard(tmp_path
     first_missing = min(e["t"] for e in run.events if e["kind"] == "no_command" and e["agent"] == 2)
     assert 0.8 <= lost[0]["t"] - first_missing <= 1.6
     assert run.active[:, [0, 1, 3]].all()
-    assert rc == 0, out  # everyone, the stalled agent's vehicle too, landed
+    # Everyone, the stalled agent's vehicle too, landed; but a vehicle left the mission, so the run says so.
+    assert rc == 1, out
+    assert "marked inactive" in out and "all landed" in out, out

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import secrets
 import selectors
 import socket
 import statistics
@@ -31,9 +32,10 @@ sys.path.insert(0, str(ROOT))
 from pymavlink.dialects.v20 import common as m  # noqa: E402
 
 from protocol.ports import free_port, free_udp_block  # noqa: E402
-from protocol.simctl import SimControlClient  # noqa: E402
+from protocol.simctl import TOKEN_ENV, SimControlClient  # noqa: E402
 
 LPOS = m.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+TOKEN = secrets.token_hex(16)  # the simulator's control token (given in its environment)
 
 
 def _start(n: int, lockstep: bool, tick_hz: float = 100.0) -> tuple[subprocess.Popen, int, dict]:
@@ -47,7 +49,7 @@ def _start(n: int, lockstep: bool, tick_hz: float = 100.0) -> tuple[subprocess.P
     pin = len(cpus) > 1 and not lockstep
     pre = (lambda: os.sched_setaffinity(0, {cpus[0]})) if pin else None
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
-                            preexec_fn=pre)
+                            preexec_fn=pre, env=dict(os.environ, **{TOKEN_ENV: TOKEN}))
     line = proc.stdout.readline()
     if not line.startswith("agent-sim ready "):
         proc.kill()
@@ -95,7 +97,7 @@ def real_time(n: int, seconds: float) -> dict:
         counts = [0] * n
         gaps: list[float] = []
         last0 = None
-        ctl = SimControlClient(ctl_port, timeout=5.0)
+        ctl = SimControlClient(ctl_port, timeout=5.0, token=TOKEN)
         warm = time.monotonic() + 1.0
         t_end = warm + seconds
         next_sp = time.monotonic()
@@ -156,7 +158,7 @@ def lockstep(n: int, sim_seconds: float, dt: float = 0.02, tick_hz: float = 100.
         rate, sp = _frames(ready)
         for k, s in enumerate(socks):
             s.sendto(rate[k], dests[k])
-        ctl = SimControlClient(ctl_port, timeout=5.0)
+        ctl = SimControlClient(ctl_port, timeout=5.0, token=TOKEN)
         received = 0
         steps = round(sim_seconds / dt)
         w0 = time.perf_counter()

@@ -33,6 +33,7 @@ from gcs.mission import Mission, MissionError
 from protocol.camera import hfov_rad, sensor_size_mm
 from protocol.exchange import decode_agent_command
 from protocol.payloads import AgentState, PayloadError, ZoomState, encode
+from protocol.zenoh_config import SUPERVISOR_USER as SUPERVISOR_USER_NAME
 from protocol.zenoh_config import config_dict, loopback_config
 from protocol.zenoh_keys import agent_command_key, agent_state_key, alive_key, camera_zoom_key
 
@@ -67,20 +68,30 @@ def velocities(log: MissionLog, dt: float) -> np.ndarray:
 
 def session_config(mission: Mission, listen: list[str] | None, connect: list[str] | None) -> tuple[Any, str, str]:
     """(zenoh config, mode, endpoint description). Client of `connect` if given, else a router on `listen`
-    (default the mission's [network] endpoint)."""
+    (default the mission's [network] endpoint). With `[network] credentials` the replay is the supervisor
+    on the bus: its router requires the file's logins under the mission's access control, as `gcs run`'s
+    does, and as a client it logs in as the supervisor's user (`gcs`). Without, an open bus."""
+    from gcs.run.bus import router_config
+    from gcs.run.keys import login_for, run_credentials
     from gcs.run.settings import run_settings
 
+    st = run_settings(mission)
+    creds = run_credentials(st, mission.ids)
     if connect:
         mode, lis, con = "client", [], list(connect)
     else:
-        st = run_settings(mission)
         lis = list(listen or [f"tcp/{st.zenoh_host}:{st.zenoh_port or 7447}"])
         mode, con = "router", []
     try:
         config_dict(mode, lis, con)  # the checks, with a clear message
     except ValueError as exc:
         raise MissionError(f"zenoh endpoints: {exc}") from exc
-    return loopback_config(mode, lis, con), mode, ", ".join(lis or con)
+    if creds is None:
+        return loopback_config(mode, lis, con), mode, ", ".join(lis or con)
+    if mode == "router":
+        return router_config(mission.name, mission.ids, lis, str(creds.users_file)), mode, ", ".join(lis)
+    login = login_for(creds.users_file, SUPERVISOR_USER_NAME, "network.credentials")
+    return loopback_config(mode, lis, con, login=login), mode, ", ".join(con)
 
 
 def publish(log: MissionLog, mission: Mission, *, speed: float = 1.0, listen: list[str] | None = None,

@@ -11,6 +11,14 @@ No lag when every message of the step arrives in time (then the result is the of
 the same states); a neighbour's data that is late is replaced by its newest data younger than
 `stale_age`, and anything older is left out.
 
+Time-sane inputs: only the mission's agents' keys are heard, a payload must carry its key's id, and a
+state or edges sample stamped more than `future_tolerance` after the step being computed is refused
+(`future_state`, `future_edges`); the inbox keeps the last few samples of each agent in arrival order
+and every read picks by time (the sample of the step, else the newest before it within `stale_age`), so
+a bad sample never hides the good ones. In `gcs agent` the step to compute comes from the agent's own
+state stream, through `StepGate`: a stamp more than `future_tolerance` (at least 2 dt) past the last
+accepted one is refused unless a second sample confirms the jump (a late start, a restart).
+
 `AgentController` runs inside `gcs run` (all agents in the supervisor's session) or alone in
 `gcs agent MISSION --id K` (`run_agent`), against the supervisor's zenoh router.
 """
@@ -24,6 +32,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -33,11 +42,14 @@ from gcs.core.grid import Grid
 from gcs.mission import Mission
 from protocol.exchange import AgentCommand, AgentEdges, decode_agent_edges, encode_exchange
 from protocol.payloads import AgentState, decode_agent_state
+from protocol.zenoh_config import TlsFiles, UserPassword, agent_user
 from protocol.zenoh_keys import agent_command_key, agent_edges_key, agent_state_key, alive_key, id_from_key
 
-from .bus import Bus, keep_newest, open_config
+from .bus import EPS, Bus, TimedSamples, open_config
+from .events import RunEvents
 
 SUPERVISOR_TOKEN = "gcs"  # alive_key(mission, "gcs"): the supervisor's liveliness token
+FUTURE_TOLERANCE = 0.5  # [s] default: a sample stamped more than this after the current step is refused
 EventSink = Callable[..., None]
 
 
@@ -51,27 +63,80 @@ class _Pending:
 
 
 class Inbox:
-    """The newest agent states and edges heard on the bus, decoded once per sample.
+    """The last few agent states and edges heard on the bus, per agent, decoded once per sample.
 
     The controllers of one process share one inbox: with n controllers each subscribing for itself,
     every sample would be decoded n times (n^2 decodes per step), which is what limited large teams.
+    `now` is the step being computed (set by the controllers); a sample stamped more than
+    `future_tolerance` after it is refused on arrival, with an event.
     """
 
-    def __init__(self, bus: Bus, mission_name: str):
-        self.states: dict[int, AgentState] = {}
-        self.edges: dict[int, AgentEdges] = {}
+    def __init__(self, bus: Bus, mission_name: str, ids=None, *, events: EventSink | None = None,
+                 future_tolerance: float = FUTURE_TOLERANCE, depth: int = 8):
+        """ids: the mission's agent ids (None: any id, no key check)."""
+        self.states = TimedSamples(depth)
+        self.edges = TimedSamples(depth)
         self.cond = threading.Condition()
-        bus.subscribe(agent_state_key(mission_name), decode_agent_state, self._on_state)
-        bus.subscribe(agent_edges_key(mission_name), decode_agent_edges, self._on_edges)
+        self.now: float | None = None
+        self.future_tolerance = float(future_tolerance)
+        self.events = events
+        self.refused = 0
+        id_list = None if ids is None else [int(i) for i in ids]
+        bus.subscribe(agent_state_key(mission_name), decode_agent_state, self._on_state, ids=id_list)
+        bus.subscribe(agent_edges_key(mission_name), decode_agent_edges, self._on_edges, ids=id_list)
+
+    def advance(self, t: float) -> None:
+        with self.cond:
+            if self.now is None or t > self.now:
+                self.now = t
 
     # zenoh threads
+    def _add(self, store: TimedSamples, item, what: str) -> None:
+        with self.cond:
+            now = self.now
+            future = now is not None and item.t > now + self.future_tolerance + EPS
+            if future:
+                self.refused += 1
+                n = self.refused
+            else:
+                store.add(item)
+                self.cond.notify_all()
+        if future and self.events is not None:
+            self.events(f"future_{what}", f"{what} of agent {item.id} stamped t = {item.t:.6g} s refused: more than "
+                        f"{self.future_tolerance:g} s after the step t = {now:.3f} s ({n} so far)", agent=item.id,
+                        stamp=item.t, count=n)
+
     def _on_state(self, s: AgentState) -> None:
         if not isinstance(s.id, int):
             return
-        keep_newest(self.states, self.cond, s)
+        self._add(self.states, s, "state")
 
     def _on_edges(self, e: AgentEdges) -> None:
-        keep_newest(self.edges, self.cond, e)
+        self._add(self.edges, e, "edges")
+
+
+class StepGate:
+    """Which of an agent's own state stamps to compute a step for (`gcs agent`, where the step comes from
+    the bus). A stamp is accepted if it is later than the last accepted one by at most `jump` [s]; the
+    first one if it is within `jump` of the mission's start; a stamp outside that is refused, unless the
+    next refused-or-accepted stamp confirms it (later by at most `jump`), which resynchronises after a
+    late start or a stall. One sample stamped 1e9 (or 0 late in the run) is refused and changes nothing."""
+
+    def __init__(self, jump: float):
+        self.jump = float(jump)
+        self.t: float | None = None
+        self.candidate: float | None = None
+
+    def _follows(self, t: float, ref: float | None) -> bool:
+        return ref is not None and ref + EPS < t <= ref + self.jump + EPS
+
+    def offer(self, t: float) -> bool:
+        ok = (-EPS <= t <= self.jump + EPS) if self.t is None else self._follows(t, self.t)
+        if ok or self._follows(t, self.candidate):
+            self.t, self.candidate = t, None
+            return True
+        self.candidate = t
+        return False
 
 
 class AgentController:
@@ -79,13 +144,16 @@ class AgentController:
     inbox: shared with the other controllers of this process (default: its own)."""
 
     def __init__(self, agent_id: int, mission: Mission, cfg: ControllerConfig, grid: Grid, bus: Bus, *,
-                 stale_age: float, wait: float, events: EventSink, inbox: Inbox | None = None):
+                 stale_age: float, wait: float, events: EventSink, inbox: Inbox | None = None,
+                 future_tolerance: float = FUTURE_TOLERANCE):
         self.id = int(agent_id)
         self.mission, self.cfg, self.grid, self.bus = mission, cfg, grid, bus
         self.stale_age, self.wait = float(stale_age), float(wait)
+        self._gathered = False
         self.events = events
         self.qp = cfg.make_qp()
-        self.inbox = inbox if inbox is not None else Inbox(bus, mission.name)
+        self.inbox = inbox if inbox is not None else Inbox(bus, mission.name, mission.ids, events=events,
+                                                           future_tolerance=future_tolerance)
         self.states, self.edges, self.cond = self.inbox.states, self.inbox.edges, self.inbox.cond
         self._pending: _Pending | None = None
         self._dropped: set[tuple[str, int]] = set()
@@ -119,32 +187,49 @@ class AgentController:
 
     # --- the two phases ----------------------------------------------------------------------------------
     def own_state(self, t: float) -> AgentState | None:
+        """This agent's own state of step t (stamped exactly t), or None."""
         with self.cond:
-            s = self.states.get(self.id)
-        return s if s is not None and s.t >= t - 1e-9 else None
+            return self.states.exact(self.id, t)
 
     def gather(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """This agent's inputs for step t: its own state p (4,) and the fresh, active neighbours' ids (m,)
-        and states (m, 4), after waiting (at most `wait`) for the step's states. None without its own."""
+        and states (m, 4), after waiting (at most `wait`) for the step's states. None without its own
+        state of step t. Only samples stamped t, or before t within `stale_age`, are used."""
         deadline = time.monotonic() + self.wait
-        eps = 1e-9
+        self.inbox.advance(t)
+        states = self.states
 
         def recent() -> list[int]:
-            return [j for j, s in self.states.items() if s.active and t - s.t <= self.stale_age + eps]
+            out = []
+            for j in states.ids():
+                s = states.pick(j, t, self.stale_age)
+                if s is not None and s.active:
+                    out.append(j)
+            return out
+
+        # At its first step a controller has heard from nobody yet, so "everyone recently heard" would be
+        # nobody: it then also waits (within the same deadline) for every agent of the mission, or it would
+        # decide its first step from whichever states happened to arrive first.
+        first = not self._gathered
+        self._gathered = True
+        everyone = [int(j) for j in self.mission.ids if int(j) != self.id]
 
         def ready() -> bool:
-            own = self.states.get(self.id)
-            return own is not None and own.t >= t - eps and all(self.states[j].t >= t - eps for j in recent())
+            expected = everyone if first else recent()
+            return states.exact(self.id, t) is not None and all(states.exact(j, t) is not None for j in expected)
 
         self._wait_for(ready, deadline)
         with self.cond:
-            states = dict(self.states)
-        own = states.get(self.id)
-        if own is None or own.t < t - eps or not own.active:
+            own = states.exact(self.id, t)
+            picked = {j: (states.pick(j, t, self.stale_age), states.newest_before(j, t)) for j in states.ids()
+                      if j != self.id}
+        if own is None or not own.active:
             return None
         ids, rows = [], []
-        for j, s in sorted(states.items()):
-            if j == self.id:
+        for j, (s, newest) in sorted(picked.items()):
+            if s is None:
+                if newest is not None:
+                    self._fresh("state", j, newest.t, t)  # an event: too old
                 continue
             if not s.active:
                 self._drop("state", j, t, "inactive")
@@ -179,19 +264,23 @@ class AgentController:
         if pend is None or abs(pend.t - t) > 1e-9:
             return None
         needed = {j for tri in pend.perception.triangles for j in tri}
-        eps = 1e-9
+        edges = self.edges
 
         def ready() -> bool:
-            return all(j in self.edges and self.edges[j].t >= t - eps for j in needed)
+            return all(edges.exact(j, t) is not None for j in needed)
 
         self._wait_for(ready, time.monotonic() + self.wait)
         with self.cond:
-            edges = dict(self.edges)
+            picked = {int(j): (edges.pick(int(j), t, self.stale_age), edges.newest_before(int(j), t))
+                      for j in pend.nbr_ids}
         nbr_edges = {}
-        for j in pend.nbr_ids:
-            e = edges.get(int(j))
-            if e is not None and self._fresh("edges", int(j), e.t, t):
-                nbr_edges[int(j)] = frozenset(e.edges)
+        for j, (e, newest) in picked.items():
+            if e is None:
+                if newest is not None:
+                    self._fresh("edges", j, newest.t, t)  # an event: too old
+                continue
+            if self._fresh("edges", j, e.t, t):
+                nbr_edges[j] = frozenset(e.edges)
         d = decide(self.id, pend.p, pend.perception, pend.nbr_ids, pend.nbr_states, nbr_edges, self.cfg, self.qp)
         if d.status != "solved":
             self.events("qp_fallback", d.status, agent=self.id)
@@ -212,9 +301,10 @@ class AgentController:
             pass
 
 
-def _stderr_events(kind: str, message: str, agent: int | None = None, **extra) -> None:
-    print(json.dumps({"t_wall": time.time(), "kind": kind, "agent": agent, "message": message, **extra},
-                     default=str), file=sys.stderr, flush=True)
+def _stderr_record(rec: dict) -> None:
+    """One event as a JSON line on stderr (`gcs agent`), from the events' writer thread."""
+    out = {"t_wall": time.time(), **{k: v for k, v in rec.items() if k not in ("t", "phase")}}
+    print(json.dumps(out, default=str), file=sys.stderr, flush=True)
 
 
 def warm_up(mission: Mission, cfg: ControllerConfig, grid: Grid) -> None:
@@ -226,31 +316,97 @@ def warm_up(mission: Mission, cfg: ControllerConfig, grid: Grid) -> None:
     decide(int(ids[0]), states[0], per, ids[others], states[others], {}, cfg, cfg.make_qp())
 
 
+REFUSED_AFTER = 5.0  # [s] a router that accepts TCP but refuses the session this long refuses the login
+
+
+def _listening(connect: list[str]) -> bool:
+    """Whether some endpoint accepts a TCP connection (the router is up, whatever it thinks of us)."""
+    import socket
+
+    for ep in connect:
+        host, _, port = ep.split("/", 1)[1].rpartition(":")
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=0.5):
+                return True
+        except (OSError, ValueError):
+            continue
+    return False
+
+
 def _open_retrying(connect: list[str], events: EventSink, timeout: float, stop: threading.Event,
-                   agent_id: int) -> Bus | None:
-    """A client session to the supervisor's router, retried until `timeout` (the router may start later)."""
+                   agent_id: int, login: UserPassword | None = None, tls: TlsFiles | None = None) -> Bus | None:
+    """A client session to the supervisor's router, retried until `timeout` (the router may start later).
+    A router that is up but refuses the session for `REFUSED_AFTER` s refuses the login: given up at once."""
     import zenoh
 
     end = time.monotonic() + timeout
+    refused_since: float | None = None
     while True:
         try:
-            return Bus(open_config("client", connect=connect), events)
+            return Bus(open_config("client", connect=connect, login=login, tls=tls), events)
         except zenoh.ZError as exc:
-            if stop.is_set() or time.monotonic() >= end:
+            now = time.monotonic()
+            if _listening(connect):
+                refused_since = now if refused_since is None else refused_since
+            else:
+                refused_since = None
+            if refused_since is not None and now - refused_since >= REFUSED_AFTER:
+                who = f"as user {login.user!r}" if login else "without credentials (give --credentials FILE)"
+                events("agent_refused", f"agent {agent_id}: the router at {', '.join(connect)} is up but refuses "
+                       f"this session {who}: wrong or missing credentials, or another mission's router",
+                       agent=agent_id)
+                return None
+            if stop.is_set() or now >= end:
                 events("agent_timeout", f"agent {agent_id}: cannot reach the supervisor's router at "
                        f"{', '.join(connect)} within {timeout} s ({exc})", agent=agent_id)
                 return None
             time.sleep(0.2)
 
 
+def agent_login(mission: Mission, agent_id: int, credentials: str | Path | None, *, timeout: float = 0.0,
+                stop: threading.Event | None = None) -> UserPassword | None:
+    """Agent `agent_id`'s bus login: user `agent-<id>` from `credentials` (its own file, or a file of every
+    user), else from the mission's `[network] credentials`; None when neither names a file (an
+    unauthenticated session, which the supervisor's router refuses). A file named by `credentials` that
+    does not exist yet is waited for up to `timeout` s (the supervisor writes a run's throw-away agents'
+    file when it starts). Raises CredentialsError (a MissionError) for a file that cannot be used."""
+    from .keys import login_for
+    from .settings import run_settings
+
+    if credentials is None:
+        path = run_settings(mission).credentials
+        if not path:
+            return None
+        return login_for(path, agent_user(agent_id), "network.credentials")
+    end = time.monotonic() + timeout
+    while not Path(credentials).exists() and time.monotonic() < end and not (stop is not None and stop.is_set()):
+        time.sleep(0.1)
+    return login_for(credentials, agent_user(agent_id), "--credentials")
+
+
 def run_agent(mission: Mission, agent_id: int, connect: list[str], *, cbf: bool | None = None,
               stale_age: float = 0.25, wait: float = 2.0, start_timeout: float = 60.0,
-              events: EventSink = _stderr_events) -> int:
+              future_tolerance: float | None = None, events: EventSink | None = None,
+              credentials: str | Path | None = None) -> int:
     """`gcs agent`: run agent `agent_id`'s controller against the supervisor's router until the
-    supervisor's token goes away, the agent is marked inactive, or SIGINT/SIGTERM. Returns an exit code."""
+    supervisor's token goes away, the agent is marked inactive, or SIGINT/SIGTERM. Returns an exit code.
+    events: default JSON lines on stderr, rate-limited per kind and written off zenoh's threads.
+    future_tolerance: default `[network] future_tolerance` of the mission.
+    credentials: the file with this agent's login (`agent_login`); tls/ endpoints are checked against
+    `[network] tls_root_ca`."""
     if agent_id not in set(int(i) for i in mission.ids):
         raise ValueError(f"--id {agent_id}: not an agent of mission {mission.name!r} "
                          f"(ids: {', '.join(map(str, mission.ids))})")
+    from .settings import run_settings
+
+    if future_tolerance is None:
+        future_tolerance = run_settings(mission).future_tolerance
+    # The login first: a file that may not be used is an error before anything else (exit 2).
+    login = agent_login(mission, agent_id, credentials, timeout=start_timeout)
+    tls = TlsFiles(root_ca=run_settings(mission).tls_root_ca) if any(ep.startswith("tls/") for ep in connect) \
+        else None
+    own_events = RunEvents(sink=_stderr_record) if events is None else None
+    ev: EventSink = own_events if own_events is not None else events  # type: ignore[assignment]
     cfg = mission.controller_config(cbf=cbf)
     grid = mission.grid()
     warm_up(mission, cfg, grid)
@@ -262,12 +418,12 @@ def run_agent(mission: Mission, agent_id: int, connect: list[str], *, cbf: bool 
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        bus = _open_retrying(connect, events, start_timeout, stop, agent_id)
+        bus = _open_retrying(connect, ev, start_timeout, stop, agent_id, login, tls)
         if bus is None:
             return 1
         with bus:
             ctl = AgentController(agent_id, mission, cfg, grid, bus, stale_age=stale_age, wait=wait,
-                                  events=events)
+                                  events=ev, future_tolerance=future_tolerance)
 
             def on_alive(key: str, alive: bool) -> None:
                 if id_from_key(key) == SUPERVISOR_TOKEN:
@@ -277,37 +433,48 @@ def run_agent(mission: Mission, agent_id: int, connect: list[str], *, cbf: bool 
                         ctl.cond.notify_all()
 
             bus.liveliness(alive_key(mission.name, SUPERVISOR_TOKEN), on_alive)
-            events("agent_ready", f"agent {agent_id} controller up, connected to {', '.join(connect)}",
-                   agent=agent_id)
-            t_last = -1.0
+            ev("agent_ready", f"agent {agent_id} controller up, connected to {', '.join(connect)} "
+               f"{'as user ' + login.user if login else 'without credentials'}", agent=agent_id)
+            gate = StepGate(max(future_tolerance, 2 * mission.dt))
+            seen = 0  # arrival number of the last own state looked at
             started = time.monotonic()
             steps = 0
-            def woken(after: float) -> bool:
-                own = ctl.states.get(agent_id)
-                return stop.is_set() or (supervisor["seen"] and not supervisor["alive"]) or (
-                    own is not None and own.t > after + 1e-9)
+
+            def woken() -> bool:
+                return stop.is_set() or (supervisor["seen"] and not supervisor["alive"]) or bool(
+                    ctl.states.since(agent_id, seen))
 
             while not stop.is_set():
                 with ctl.cond:
-                    ctl.cond.wait_for(lambda after=t_last: woken(after), timeout=0.5)
-                    own = ctl.states.get(agent_id)
+                    ctl.cond.wait_for(woken, timeout=0.5)
+                    fresh = ctl.states.since(agent_id, seen)
                 if supervisor["seen"] and not supervisor["alive"]:
-                    events("agent_done", f"agent {agent_id}: supervisor gone after {steps} steps", agent=agent_id)
+                    ev("agent_done", f"agent {agent_id}: supervisor gone after {steps} steps", agent=agent_id)
                     break
-                if own is None or own.t <= t_last + 1e-9:
+                if not fresh:
                     if not supervisor["seen"] and time.monotonic() - started > start_timeout:
-                        events("agent_timeout", f"agent {agent_id}: no supervisor within {start_timeout} s",
-                               agent=agent_id)
+                        ev("agent_timeout", f"agent {agent_id}: no supervisor within {start_timeout} s", agent=agent_id)
                         return 1
                     continue
+                seen = fresh[-1][0]
+                own = None
+                for _, s in fresh:  # in arrival order
+                    if gate.offer(s.t):
+                        own = s
+                    else:
+                        ev("state_refused", f"agent {agent_id}: own state stamped t = {s.t:.6g} s does not follow "
+                           f"step t = {gate.t} s (within {gate.jump:g} s); not computed", agent=agent_id, stamp=s.t)
+                if own is None:
+                    continue
                 if not own.active:
-                    events("agent_done", f"agent {agent_id}: marked inactive by the supervisor", agent=agent_id)
+                    ev("agent_done", f"agent {agent_id}: marked inactive by the supervisor", agent=agent_id)
                     break
-                t_last = own.t
                 if ctl.step(own.t) is not None:
                     steps += 1
             ctl.close()
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        if own_events is not None:
+            own_events.close()
     return 0

@@ -1,38 +1,112 @@
 """The zenoh bus of a run: one session, the mission's key expressions, decoded samples to handlers.
 
-The supervisor (`gcs run`) opens a `router` on tcp/127.0.0.1:PORT (multicast scouting off); controllers
-in the same process use that session, `gcs agent` processes connect to it as clients. Every handler
-gets decoded payloads only: a malformed sample is reported through `events` (once per key, then every
-100th) and dropped. Close the bus (or use it as a context manager): zenoh runs plain-function handlers
-on non-daemon threads, and an open session would keep the interpreter alive.
+The supervisor (`gcs run`) opens a `router` on tcp/127.0.0.1:PORT (multicast scouting off; `router_config`:
+every session logs in, access control per agent); controllers in the same process use that session,
+`gcs agent` processes connect to it as clients with their own login. Every handler
+gets decoded payloads only, and only of the mission's agents: a sample on the key of an id that is no
+agent of the mission is dropped before it is decoded (`unknown_agent`), a malformed one, or one whose
+payload id is not its key's id, is dropped (`bad_payload`); both are counted and reported through
+`events`, which rate-limits them per kind. Close the bus (or use it as a context manager): zenoh runs
+plain-function handlers on non-daemon threads, and an open session would keep the interpreter alive.
+
+`TimedSamples` keeps what arrived per agent for readers that pick by time: a sample stamped far in the
+future or the past never hides the good ones (the "keep the newest by t" rule it replaces let one sample
+stamped t = 1e9 block an agent for good).
 """
 
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
+from collections import deque
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import zenoh
 
 from protocol.payloads import PayloadError
-from protocol.zenoh_config import loopback_config
+from protocol.zenoh_config import TlsFiles, UserPassword, bus_access_control, loopback_config
 
 EventSink = Callable[..., None]
+EPS = 1e-9  # [s] two stamps this close are the same step
 
 
-def open_config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None):
-    return loopback_config(mode, listen=listen or [], connect=connect or [])
+def open_config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None, *,
+                login: UserPassword | None = None, tls: TlsFiles | None = None):
+    """A session's config; login: a client's user and password (the supervisor's router requires one)."""
+    return loopback_config(mode, listen=listen or [], connect=connect or [], login=login, tls=tls)
 
 
-def keep_newest(store: dict, cond: threading.Condition, item: Any) -> None:
-    """store[item.id] = item unless an entry with a later time `t` is there; wake whoever waits on cond.
-    (Samples can arrive out of order across zenoh's threads: an older one must not replace a newer one.)"""
-    with cond:
-        old = store.get(item.id)
-        if old is None or item.t >= old.t:
-            store[item.id] = item
-            cond.notify_all()
+def router_config(mission_name: str, agent_ids: Iterable[int | str], listen: list[str], users_file: str | None,
+                  tls: TlsFiles | None = None):
+    """The supervisor's router: every session must log in with a user of `users_file` (zenoh's
+    `dictionary_file`), and the mission's access control applies (protocol.zenoh_config.bus_access_control:
+    default deny, each agent puts only its own edges and command and declares only its own token).
+    users_file None: no authentication, no access control (an open bus, for tests of the bus itself)."""
+    if users_file is None:
+        return loopback_config("router", listen=listen, tls=tls)
+    return loopback_config("router", listen=listen, dictionary_file=str(users_file),
+                           access_control=bus_access_control(mission_name, agent_ids), tls=tls)
+
+
+def key_id(key: str) -> str | None:
+    """The <id> chunk of coverage/<mission>/<kind>/<id>/..., or None."""
+    parts = key.split("/")
+    return parts[3] if len(parts) >= 4 else None
+
+
+class TimedSamples:
+    """The last `depth` samples (anything with `.id` and `.t`) of each id, in arrival order, with an
+    arrival number. Not locked: the owner holds its condition around every call."""
+
+    def __init__(self, depth: int = 8):
+        self.depth = int(depth)
+        self._by_id: dict[int, deque[tuple[int, Any]]] = {}
+        self.seq = 0
+
+    def add(self, item: Any) -> int:
+        dq = self._by_id.get(item.id)
+        if dq is None:
+            dq = self._by_id[item.id] = deque(maxlen=self.depth)
+        self.seq += 1
+        dq.append((self.seq, item))
+        return self.seq
+
+    def ids(self) -> list[int]:
+        return sorted(self._by_id)
+
+    def __contains__(self, j: object) -> bool:
+        return j in self._by_id
+
+    def since(self, j: int, seq: int) -> list[tuple[int, Any]]:
+        """(arrival number, sample) of id j that arrived after arrival number `seq`, oldest first."""
+        return [(n, x) for n, x in self._by_id.get(j, ()) if n > seq]
+
+    def exact(self, j: int, t: float) -> Any | None:
+        """Id j's sample stamped t (the last to arrive if several), or None."""
+        for _, x in reversed(self._by_id.get(j, ())):
+            if abs(x.t - t) <= EPS:
+                return x
+        return None
+
+    def pick(self, j: int, t: float, max_age: float) -> Any | None:
+        """Id j's sample for step t: the one stamped t, else the newest stamped before t and no older than
+        `max_age`; never one stamped after t (it belongs to a later step, or to nobody)."""
+        x = self.exact(j, t)
+        if x is not None:
+            return x
+        best = None
+        for _, y in self._by_id.get(j, ()):
+            if t - max_age - EPS <= y.t < t and (best is None or y.t > best.t):
+                best = y
+        return best
+
+    def newest_before(self, j: int, t: float) -> Any | None:
+        """Id j's newest sample stamped at or before t (+ EPS), however old, or None."""
+        best = None
+        for _, y in self._by_id.get(j, ()):
+            if y.t <= t + EPS and (best is None or y.t > best.t):
+                best = y
+        return best
 
 
 class Bus:
@@ -43,7 +117,8 @@ class Bus:
         self.session = zenoh.open(config)
         self._declared: list[Any] = []
         self._pubs: dict[str, Any] = {}
-        self._bad: dict[str, int] = {}
+        self.bad = 0  # samples dropped as malformed or with a payload id that is not the key's
+        self.unknown = 0  # samples dropped for a key of no agent of the mission
         self._lock = threading.Lock()
         self.closed = False
 
@@ -53,22 +128,41 @@ class Bus:
             pub = self._pubs[key] = self.session.declare_publisher(key)
         pub.put(data)
 
-    def _bad_sample(self, key: str, exc: Exception) -> None:
+    def _bad_sample(self, key: str, exc: Exception | str) -> None:
         with self._lock:
-            n = self._bad.get(key, 0) + 1
-            self._bad[key] = n
-        if n == 1 or n % 100 == 0:
-            self.events("bad_payload", f"{key}: {exc} ({n} so far; dropped)", key=key, count=n)
+            self.bad += 1
+            n = self.bad
+        self.events("bad_payload", f"{key[:200]}: {str(exc)[:300]} ({n} so far; dropped)", key=key[:200], count=n)
 
-    def subscribe(self, key: str, decode: Callable[[bytes], Any], handler: Callable[[Any], None]) -> None:
-        """handler(decoded) for every sample on `key` (a key expression); undecodable samples are dropped."""
+    def _unknown(self, key: str) -> None:
+        with self._lock:
+            self.unknown += 1
+            n = self.unknown
+        self.events("unknown_agent", f"{key[:200]}: no agent of this mission has that id ({n} so far; dropped)",
+                    key=key[:200], count=n)
+
+    def subscribe(self, key: str, decode: Callable[[bytes], Any], handler: Callable[[Any], None],
+                  ids: Iterable[int | str] | None = None) -> None:
+        """handler(decoded) for every sample on `key` (a key expression); undecodable samples are dropped.
+        ids: the agent ids whose keys are heard (the key's <id> chunk; others are dropped undecoded), and
+        whose payload must carry the key's id; None: any key, no id check."""
+        allowed = None if ids is None else {str(i) for i in ids}
 
         def on_sample(sample) -> None:
             k = str(sample.key_expr)
+            kid = None
+            if allowed is not None:
+                kid = key_id(k)
+                if kid not in allowed:
+                    self._unknown(k)
+                    return
             try:
                 obj = decode(sample.payload.to_bytes())
             except PayloadError as exc:
                 self._bad_sample(k, exc)
+                return
+            if kid is not None and str(getattr(obj, "id", kid)) != kid:
+                self._bad_sample(k, f"payload id {getattr(obj, 'id', None)!r} on the key of agent {kid}")
                 return
             try:
                 handler(obj)

@@ -1,7 +1,9 @@
 """Vehicle links over MAVLink (pymavlink), one per vehicle, for a whole team in one process.
 
 Each vehicle is reached through a link string: `udpin:HOST:PORT` (PX4 SITL: the vehicle sends to
-14540 + i, we listen), `udpout:HOST:PORT`, `tcp:HOST:PORT`, or `serial:DEVICE[:BAUD]` (a telemetry radio).
+14540 + i, we listen), `udpout:HOST:PORT`, `tcp:HOST:PORT`, or `serial:DEVICE[:BAUD]` (a telemetry radio),
+or any MAVSDK, pymavlink or MAVProxy form of them (`protocol.links`: `udpin://0.0.0.0:14540`,
+`serial:///dev/ttyUSB0:57600`, `/dev/ttyUSB0,57600`, ...).
 Vehicles that share a link string share one connection; messages are sorted by system id.
 
 Telemetry is parsed into `Telemetry` with NaN/inf rejection (the previous value stays, the rejection
@@ -12,12 +14,23 @@ The supervisor is the vehicles' ground station: `Links.poll()` sends a GCS HEART
 autopilot INVALID) on every connection once a second of the run's clock, as QGroundControl does. PX4
 takes it as its data link: without it PX4 refuses to arm, and when it stops for COM_DL_LOSS_T it runs
 its NAV_DLL_ACT failsafe. Every wait of the run polls, so the heartbeat goes on in every phase.
+
+MAVLink 2 signing (`signing_keys`, one 32-byte key per agent; agents sharing a link string share its key):
+every frame sent on a connection is signed (link id = the connection's index, timestamps from the signing
+clock, 10 us since 2015, never behind the wall clock), and only frames signed with the key and newer than
+the last of their stream (link id, system, component) are used: unsigned frames (but RADIO_STATUS, which a
+radio cannot sign), badly signed ones and replays are dropped, counted (`Links.rejected`) and reported as
+a `mavlink_rejected` event at most every REJECT_EVENT_PERIOD s per link. A `udpin` link answers only the
+addresses from which a valid frame of one of its vehicles has come (pymavlink answers any sender), so a
+stranger who writes to the supervisor's port gets nothing back. The keys come from `[vehicles]
+signing_key` / `signing_keys` files (`signing_keys_for`); they are never logged.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import secrets
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -29,10 +42,24 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav
 
+from gcs.mission import MissionError
 from protocol.camera import LensRange, ZoomType, encode_zoom
 from protocol.frames import ned_to_enu
 from protocol.geodesy import GeoOrigin, geodetic_to_enu
-from protocol.mavlink import GCS_HEARTBEAT_PERIOD, GCS_SYSID, GcsHeartbeat, MavCmd, MavResult, velocity_setpoint
+from protocol.links import LinkSyntaxError, parse_link
+from protocol.mavlink import (
+    GCS_HEARTBEAT_PERIOD,
+    GCS_SYSID,
+    SIGNING_KEY_BYTES,
+    GcsHeartbeat,
+    MavCmd,
+    MavResult,
+    SigningKeyError,
+    install_signing,
+    load_signing_keys,
+    signing_timestamp,
+    velocity_setpoint,
+)
 from protocol.px4 import Px4Mode
 
 from .tlog import TlogWriter
@@ -46,6 +73,9 @@ REQUIRED_SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSO
                     | mav.MAV_SYS_STATUS_SENSOR_GPS)
 
 EventSink = Callable[..., None]  # (kind, message, agent=None, **extra)
+REJECT_EVENT_PERIOD = 5.0  # [s wall] at most one mavlink_rejected event per link this often
+MAX_DATAGRAMS_PER_POLL = 1000  # per UDP connection and poll: a flood cannot hold the run in poll()
+ACCEPT_UNSIGNED = frozenset({mav.MAVLINK_MSG_ID_RADIO_STATUS})  # what a radio sends and cannot sign
 
 
 class LinkError(RuntimeError):
@@ -53,20 +83,55 @@ class LinkError(RuntimeError):
 
 
 def open_connection(url: str):
-    """A pymavlink connection for a link string (see the module docstring)."""
-    if url.startswith("serial:"):
-        rest = url[len("serial:"):]
-        device, _, baud = rest.rpartition(":") if rest.rsplit(":", 1)[-1].isdigit() else (rest, "", "57600")
-        return mavutil.mavlink_connection(device, baud=int(baud), source_system=GCS_SYSID,
-                                          source_component=GCS_COMPID, dialect="common")
-    if not url.startswith(("udpin:", "udpout:", "udp:", "tcp:", "tcpin:")):
-        raise LinkError(f"mavlink = {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or "
-                        "serial:DEVICE[:BAUD]")
+    """A pymavlink connection for a link string: any form protocol.links parses (MAVSDK's udpin:// udp://
+    udpout:// tcp:// serial://, pymavlink's and MAVProxy's udpin: udpout: tcp: tcpin: /dev/X,BAUD, and
+    serial:DEVICE[:BAUD]). A string that is not a link, or a link that cannot be opened, is a LinkError."""
     try:
-        return mavutil.mavlink_connection(url, source_system=GCS_SYSID, source_component=GCS_COMPID,
+        link = parse_link(url)
+    except LinkSyntaxError as exc:
+        raise LinkError(f"mavlink = {url!r}: {exc.why}") from None
+    try:
+        if link.is_serial:  # mavserial itself: mavlink_connection reads a device path with ':' in it as UDP
+            mavutil.set_dialect("common")
+            conn = mavutil.mavserial(link.device, baud=link.baud, source_system=GCS_SYSID, source_component=GCS_COMPID)
+            if link.flow_control:
+                conn.set_rtscts(True)
+            return conn
+        return mavutil.mavlink_connection(link.pymavlink(), source_system=GCS_SYSID, source_component=GCS_COMPID,
                                           dialect="common")
-    except OSError as exc:
-        raise LinkError(f"mavlink = {url!r}: cannot open: {exc}") from exc
+    except ImportError as exc:  # pyserial is a dependency (pyproject.toml); a broken install says so here
+        raise LinkError(f"mavlink = {url!r}: serial links need pyserial ({exc})") from exc
+    except OSError as exc:  # includes serial.SerialException: no such device, permission denied, busy
+        raise LinkError(f"mavlink = {url!r} ({link}): cannot open: {exc}") from exc
+
+
+def signing_keys_for(settings: Any, n: int, *, sim: bool = False, unsigned: bool = False) -> list[bytes] | None:
+    """The signing key of each of the n agents: from `[vehicles] signing_keys` (one file per agent) or
+    `signing_key` (one file for all); with `sim` and no key configured, a throw-away key for this run only
+    (so `gcs run --sim` flies signed links); None: signing off (always with `sim` and `unsigned`). Key files
+    are checked (a regular file of this user, no access for group or others, one 32-byte key); a bad one
+    raises MissionError naming the key."""
+    if sim and unsigned:
+        return None
+    per_agent = list(getattr(settings, "signing_keys", ()) or ())
+    one = getattr(settings, "signing_key", "") or ""
+    paths = per_agent or ([one] * n if one else [])
+    if not paths:
+        return [secrets.token_bytes(SIGNING_KEY_BYTES)] * n if sim else None
+    keys: list[bytes] = []
+    cache: dict[str, bytes] = {}
+    for k, path in enumerate(paths):
+        name = f"vehicles.signing_keys[{k}]" if per_agent else "vehicles.signing_key"
+        if path not in cache:
+            try:
+                found = load_signing_keys(path)
+            except SigningKeyError as exc:
+                raise MissionError(f"{name} = {path!r}: {exc}") from None
+            if len(found) != 1:
+                raise MissionError(f"{name} = {path!r}: {len(found)} keys in the file, expected one")
+            cache[path] = found[0]
+        keys.append(cache[path])
+    return keys
 
 
 def _finite(*values: float) -> bool:
@@ -205,21 +270,33 @@ class Links:
     """All vehicle links of a run. `poll()` drains every connection without blocking."""
 
     def __init__(self, specs: list[tuple[int, int, str]], *, tlog: TlogWriter | None, autopilot: int, camera: int,
-                 lens: LensRange, origin: GeoOrigin, events: EventSink):
-        """specs: (agent id, system id, link string) per agent, in mission order."""
+                 lens: LensRange, origin: GeoOrigin, events: EventSink, signing_keys: list[bytes] | None = None):
+        """specs: (agent id, system id, link string) per agent, in mission order; signing_keys: None (signing
+        off) or one 32-byte key per agent."""
         self.tlog = tlog
         self.events = events
         self.conns: dict[str, Any] = {}
         self.by_conn: dict[str, dict[int, Vehicle]] = {}
         self.vehicles: list[Vehicle] = []
+        self.signed = signing_keys is not None
+        self.rejected = 0  # frames dropped for want of a valid signature, all connections
+        self._rejects: dict[str, list] = {}  # link string -> [count, count at the last event, wall time of it]
+        if signing_keys is not None and len(signing_keys) != len(specs):
+            raise LinkError(f"{len(signing_keys)} signing keys for {len(specs)} agents")
         try:
             for k, (agent_id, sysid, url) in enumerate(specs):
                 if url not in self.conns:
                     conn = open_connection(url)
                     if tlog is not None:
                         conn.mav.set_send_callback(self._sent)
+                    if signing_keys is not None:
+                        install_signing(conn.mav, signing_keys[k], link_id=len(self.conns) % 256,
+                                        accept_unsigned=ACCEPT_UNSIGNED)
                     self.conns[url] = conn
                     self.by_conn[url] = {}
+                elif signing_keys is not None and self.conns[url].mav.signing.secret_key != signing_keys[k]:
+                    raise LinkError(f"agent {agent_id} shares the link {url} with another agent but not its signing "
+                                    "key: one link, one key")
                 v = Vehicle(k, agent_id, sysid, url, self.conns[url], autopilot=autopilot, camera=camera, lens=lens,
                             origin=origin, events=events)
                 self.by_conn[url][sysid] = v
@@ -227,6 +304,12 @@ class Links:
         except BaseException:
             self.close()
             raise
+        if self.signed:
+            events("signing", f"MAVLink 2 signing on ({len(self.conns)} link(s)): everything sent is signed; unsigned, "
+                   "badly signed and replayed frames from the vehicles are rejected", links=len(self.conns))
+        else:
+            events("signing", "MAVLink 2 signing off: anyone who reaches a vehicle's MAVLink port can command it "
+                   "([vehicles] signing_key)", links=len(self.conns))
         self.received = 0
         self.heartbeats = 0  # GCS HEARTBEATs sent, all connections
         self._heartbeat = GcsHeartbeat().as_args()
@@ -239,8 +322,14 @@ class Links:
     def poll(self, t: float) -> int:
         """Read everything waiting on every connection; returns the number of messages."""
         n = 0
+        now_ts = signing_timestamp() if self.signed else 0
         for url, conn in self.conns.items():
             table = self.by_conn[url]
+            if self.signed:  # the signing clock never falls behind the wall clock (pymavlink adds 1 per frame)
+                conn.mav.signing.timestamp = max(int(conn.mav.signing.timestamp), now_ts)
+            if isinstance(conn, mavutil.mavudp):
+                n += self._poll_udp(url, conn, table, t)
+                continue
             while True:
                 try:
                     msg = conn.recv_msg()
@@ -249,17 +338,77 @@ class Links:
                     break
                 if msg is None:
                     break
-                if msg.get_type() == "BAD_DATA":
-                    continue
-                n += 1
-                if self.tlog is not None:
-                    self.tlog.write(msg.get_msgbuf())
-                v = table.get(msg.get_srcSystem())
-                if v is not None:
-                    v.on_message(msg, t)
+                if self._use(url, conn, table, msg, t):
+                    n += 1
         self.received += n
         self.send_heartbeats(t)
         return n
+
+    def _use(self, url: str, conn, table: dict[int, Vehicle], msg, t: float) -> bool:
+        """One parsed message: a rejected (unsigned, badly signed, replayed) frame is counted; a valid one
+        goes to the tlog and to its vehicle. True if it was valid."""
+        if msg.get_type() == "BAD_DATA":
+            if str(getattr(msg, "reason", "")).startswith("Invalid signature"):
+                self._rejected(url, conn, msg)
+            return False
+        if self.tlog is not None:
+            self.tlog.write(msg.get_msgbuf())
+        v = table.get(msg.get_srcSystem())
+        if v is not None:
+            v.on_message(msg, t)
+        return True
+
+    def _poll_udp(self, url: str, conn, table: dict[int, Vehicle], t: float) -> int:
+        """A UDP connection, one datagram at a time (pymavlink's recv_msg cannot say which address a message
+        came from): a udpin link answers only the addresses that delivered a valid frame of its vehicles."""
+        n = 0
+        for _ in range(MAX_DATAGRAMS_PER_POLL):
+            try:
+                data, addr = conn.port.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except ConnectionRefusedError:  # ICMP port unreachable for an earlier send: nobody there yet
+                continue
+            except OSError as exc:
+                self.events("link_error", f"{url}: {exc}")
+                break
+            if conn.first_byte:
+                conn.auto_mavlink_version(data)
+            mav_ = conn.mav
+            try:
+                msgs = mav_.parse_buffer(data) or []
+            except Exception as exc:  # pymavlink raises a variety of errors on hostile input
+                msgs = []
+                self.events("link_error", f"{url}: unparseable datagram from {addr}: {exc}")
+            # A datagram holds whole frames: whatever is left of one does not continue in the next.
+            mav_.buf, mav_.buf_index, mav_.expected_length = bytearray(), 0, 8
+            ours = False
+            for msg in msgs:
+                if self._use(url, conn, table, msg, t):
+                    conn.post_message(msg)
+                    n += 1
+                    ours = ours or msg.get_srcSystem() in table
+            if conn.udp_server:
+                if ours and addr not in conn.clients:
+                    conn.clients.add(addr)
+                if ours:
+                    conn.clients_last_alive[addr] = time.time()
+        return n
+
+    def _rejected(self, url: str, conn, msg) -> None:
+        self.rejected += 1
+        why = getattr(conn.mav, "signature_error", None) or "invalid signature"
+        data = bytes(getattr(msg, "data", b"") or b"")
+        src = data[5] if len(data) > 6 and data[0] == 0xFD else (data[3] if len(data) > 4 else None)
+        rec = self._rejects.setdefault(url, [0, 0, -math.inf])
+        rec[0] += 1
+        now = time.monotonic()
+        if now - rec[2] >= REJECT_EVENT_PERIOD:
+            new, rec[1], rec[2] = rec[0] - rec[1], rec[0], now
+            agent = next(iter(self.by_conn[url].values())).agent_id if len(self.by_conn[url]) == 1 else None
+            self.events("mavlink_rejected", f"{url}: {new} MAVLink frame(s) rejected (signing is on): {why}, the last "
+                        f"from system {src}; {rec[0]} so far on this link", agent=agent, count=rec[0], why=why,
+                        sysid=src)
 
     def send_heartbeats(self, t: float, force: bool = False) -> int:
         """A GCS HEARTBEAT on every connection whose last one is GCS_HEARTBEAT_PERIOD old (run clock t [s];

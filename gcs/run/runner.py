@@ -7,10 +7,14 @@ and focal length -> the mission: every control period each active agent's newest
 on zenoh, its controller's command comes back, and one velocity setpoint and one zoom command go to
 the vehicle -> hold, land, wait until landed. Ctrl-C, SIGTERM and errors jump to hold-and-land.
 
-A vehicle whose HEARTBEAT stops for `network.link_timeout`, or that leaves OFFBOARD by itself (its
-offboard-loss failsafe), becomes inactive: logged, published as inactive (its neighbours drop it), no
-setpoints any more. It is never re-admitted during the run; if its link comes back that is logged and
-it is landed with the others at the end.
+Every step the supervisor watches each vehicle (`step`): a vehicle whose HEARTBEAT stops for
+`network.link_timeout`, that is disarmed, leaves OFFBOARD (its offboard-loss failsafe, or taken over by
+someone else), whose position stream stops, that leaves the envelope (altitude range and geofence, with
+`vehicles.envelope_margin`) or does not follow its setpoints becomes inactive at once: logged with the
+reason, published as inactive (its neighbours drop it), no setpoints any more, held where the reason
+allows it. It is never re-admitted during the run; if its link comes back that is logged and it is
+landed with the others at the end (a taken-over vehicle is left to whoever took it). At the end each
+agent is in exactly one of landed, held, lost, not landed (`_outcome`), and the exit status says it.
 
 This module opens the run's resources (log, tlog, simulator, clock, links, zenoh, controllers), runs the
 phases in order and closes everything; the flight procedure is `flight`, one control step `step`, the
@@ -24,7 +28,9 @@ import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
+
+import numpy as np
 
 from gcs.core.controller import ControllerConfig
 from gcs.log import MissionLogWriter
@@ -32,17 +38,20 @@ from gcs.mission import Mission, MissionError
 from protocol.camera import LensRange
 from protocol.mavlink import client_port
 from protocol.ports import free_port
+from protocol.px4 import Px4Mode
 from protocol.simctl import SimControlClient
+from protocol.zenoh_config import TlsFiles
 from protocol.zenoh_keys import alive_key
 
 from .agent import SUPERVISOR_TOKEN, AgentController, Inbox, warm_up
-from .bus import Bus, open_config
+from .bus import Bus, router_config
 from .clock import LockstepClock, RealClock
 from .events import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, Interrupted, RunEvents, RunSummary, StopRequest
-from .flight import Flight
-from .link import LinkError, Links
+from .flight import Flight, Landing
+from .keys import AGENTS_FILE, RunCredentials, run_credentials
+from .link import LANDED_ON_GROUND, LinkError, Links, signing_keys_for
 from .settings import RunSettings, run_settings
-from .simchild import SimChild
+from .simchild import SimChild, SimulatorDied
 from .step import CommandInbox, ControlStep
 from .tlog import TlogWriter
 
@@ -50,6 +59,16 @@ __all__ = ["EXIT_FAILED", "EXIT_INTERRUPTED", "EXIT_OK", "Interrupted", "Mission
            "RunOptions", "RunSummary", "preflight"]
 
 TLOG_FILE = "mission.tlog"
+
+
+class _LinksView:
+    """Some of a run's vehicles, on the run's links (what the flight procedure reads of `Links`)."""
+
+    def __init__(self, links: Links, vehicles: list):
+        self._links, self.vehicles = links, vehicles
+
+    def poll(self, t: float) -> int:
+        return self._links.poll(t)
 
 
 class PreflightError(MissionError):
@@ -62,6 +81,7 @@ class RunOptions:
     lockstep: bool = True
     speed_up: float | None = None
     sim_args: list[str] = field(default_factory=list)
+    sim_unsigned: bool = False  # with sim: no MAVLink 2 signing (by default a throw-away key signs the run)
     sim_faults: list[tuple[int, str, float]] = field(default_factory=list)  # (sysid, kind, mission time [s])
     duration: float | None = None
     log_dir: Path = Path("runs/run")
@@ -99,6 +119,11 @@ class MissionRunner:
         self.m = mission
         self.opts = opts
         self.settings: RunSettings = run_settings(mission)
+        self.signing = signing_keys_for(self.settings, mission.n, sim=opts.sim, unsigned=opts.sim_unsigned)
+        # The zenoh bus's users file, checked before anything starts (None: throw-away ones, made at _open).
+        self.credentials: RunCredentials | None = run_credentials(self.settings, mission.ids,
+                                                                  external_agents=opts.external_agents)
+        self._agent_hint = "--credentials FILE"
         self.cfg = mission.controller_config(cbf=opts.cbf)
         self.lens = LensRange(mission.limits.focal_min, mission.limits.focal_max)
         self.events = RunEvents(say)
@@ -135,13 +160,76 @@ class MissionRunner:
                     self.events("error", sm.reason)
                     raise
                 finally:
-                    if self.links is not None and any(v.tel.armed for v in self.links.vehicles):
-                        self._land()
-                    if sm.exit_code == EXIT_OK and sm.not_landed:
-                        sm.exit_code, sm.reason = EXIT_FAILED, f"not landed: {sm.not_landed}"
+                    landing = None
+                    armed = self.links is not None and any(v.tel.armed for v in self.links.vehicles)
+                    if armed and not self._sim_dead():
+                        try:
+                            landing = self._land()
+                        except SimulatorDied:  # died during the landing: the outcome says so
+                            pass
+                    self._outcome(landing)
             finally:
                 self._close()
         return sm
+
+    # --- the truth at the end ----------------------------------------------------------------------------
+    def _outcome(self, landing: Landing | None) -> None:
+        """Each agent in exactly one of landed, held, lost, not_landed, from what its vehicle reports at the
+        end; the exit status: 0 only if every step of the mission was flown, no vehicle was marked
+        inactive and all landed; 1 if a vehicle was lost, held or not landed (whatever else happened)."""
+        sm, s = self.summary, self.settings
+        sm.landed, sm.held, sm.lost, sm.not_landed = [], [], [], []
+        if self.links is None:  # nothing was reached
+            for a in self.m.agents:
+                sm.lost.append(int(a.id))
+                sm.outcome_why[int(a.id)] = "never connected"
+        else:
+            now = self.clock.now() if self.clock is not None else 0.0
+            tried = set(landing.landed + landing.not_landed) if landing is not None else set()
+            for v in self.links.vehicles:
+                aid, kind, tel = v.agent_id, sm.inactive_kind.get(v.agent_id), v.tel
+                reachable = tel.heartbeat_t is not None and v.heartbeat_age(now) <= s.link_timeout
+                on_ground = tel.landed_state == LANDED_ON_GROUND or not tel.armed
+                if tel.heartbeat_t is None:
+                    where, why = sm.lost, "never answered"
+                elif self._sim_dead():
+                    where, why = sm.lost, self._sim_dead() or "the simulator died"
+                elif kind == "disarmed":
+                    where, why = sm.lost, "disarmed in the air"
+                elif not reachable:
+                    where, why = sm.lost, f"no HEARTBEAT for {v.heartbeat_age(now):.1f} s at the end"
+                elif on_ground:
+                    where, why = sm.landed, "on the ground" + (" (landed by whoever took it over)"
+                                                               if kind == "taken_over" else "")
+                elif kind == "taken_over":
+                    where, why = sm.lost, "taken over, left to whoever took it"
+                elif tel.mode is Px4Mode.AUTO_LOITER:
+                    where, why = sm.held, "holding (AUTO.LOITER), not landed"
+                else:
+                    mode = tel.mode.label if tel.mode else str(tel.custom_mode)
+                    where, why = sm.not_landed, f"still flying in {mode}" + ("" if aid in tried else
+                                                                             ", no land command sent")
+                where.append(aid)
+                sm.outcome_why[aid] = why
+            self.events("outcome", f"landed {sm.landed}, held {sm.held}, lost {sm.lost}, not landed "
+                        f"{sm.not_landed}", landed=sm.landed, held=sm.held, lost=sm.lost, not_landed=sm.not_landed,
+                        why={str(k): v for k, v in sm.outcome_why.items()})
+        bad = sorted(sm.lost + sm.held + sm.not_landed)
+        if bad:
+            parts = [f"{name}: {', '.join(map(str, ids))}" for name, ids in
+                     (("lost", sm.lost), ("held", sm.held), ("not landed", sm.not_landed)) if ids]
+            if sm.exit_code in (EXIT_OK, EXIT_INTERRUPTED):
+                base = "mission flown" if sm.exit_code == EXIT_OK else sm.reason
+                sm.exit_code, sm.reason = EXIT_FAILED, f"{base}; " + "; ".join(parts)
+            else:
+                sm.reason = f"{sm.reason} ({'; '.join(parts)})"
+        elif sm.exit_code == EXIT_OK and (sm.inactive or not sm.mission_flown):
+            notes = []
+            if sm.inactive:
+                notes.append(f"agent(s) {', '.join(map(str, sm.inactive))} marked inactive during the mission")
+            if not sm.mission_flown:
+                notes.append(f"mission cut short after {sm.steps} of {sm.planned_steps} steps")
+            sm.exit_code, sm.reason = EXIT_FAILED, "; ".join(notes) + "; all landed"
 
     # --- the phases --------------------------------------------------------------------------------------
     def _phases(self) -> None:
@@ -166,12 +254,14 @@ class MissionRunner:
         self.stop.check()
         if missing:
             raise LinkError(f"agent controller(s) {missing} did not come up within {self.opts.agents_timeout} s "
-                            f"(start `gcs agent MISSION --id K --connect {self.summary.zenoh_endpoint}`)")
+                            f"(start `gcs agent MISSION --id K --connect {self.summary.zenoh_endpoint} "
+                            f"{self._agent_hint}`)")
         self.events("agents_up", f"{len(want)} external controller(s) alive")
 
     def _mission(self, focal: dict[int, float]) -> None:
         m, o, ev, sm = self.m, self.opts, self.events, self.summary
         steps = int(round(m.duration / m.dt)) + 1
+        sm.planned_steps = steps
         step = ControlStep(m, cfg=self.cfg, settings=self.settings, vehicles=self.links.vehicles, bus=self.bus,
                            controllers=self.controllers, inbox=self.inbox, focal=focal, events=ev,
                            writer=self.writer, summary=sm, wait=self.settings.command_wait(m.dt, self.clock.lockstep))
@@ -199,14 +289,30 @@ class MissionRunner:
             sm.loop_ms.append((time.monotonic() - loop_start) * 1e3)
             if o.progress:
                 o.progress(k + 1, steps)
+        else:
+            sm.mission_flown = True
         sm.wall = time.monotonic() - wall0
-        ev("mission_end", f"{sm.steps} steps flown")
+        loop = np.array(sm.loop_ms) if sm.loop_ms else np.zeros(1)
+        ev("mission_end", f"{sm.steps} of {steps} steps flown; control loop median {np.median(loop):.1f} ms, "
+           f"p99 {np.percentile(loop, 99):.1f} ms, max {loop.max():.1f} ms", steps=sm.steps,
+           loop_ms_median=float(np.median(loop)), loop_ms_p99=float(np.percentile(loop, 99)),
+           loop_ms_max=float(loop.max()), commands_refused=sm.commands_refused,
+           setpoints_clamped=sm.setpoints_clamped, tracking_max=sm.tracking_max)
 
-    def _land(self) -> None:
+    def _sim_dead(self) -> str | None:
+        """How the simulator child ended, if it died during the run: its vehicles are gone with it."""
+        return self.sim.dead if self.sim is not None else None
+
+    def _land(self) -> Landing:
+        """Hold and land every vehicle we may still command: not one taken over (left to whoever took it)."""
         self.events.phase = "landing"
-        landing = self.flight.land()
-        self.summary.not_landed += landing.not_landed
-        self.summary.landed += landing.landed
+        links, flight = self.links, self.flight
+        assert links is not None and flight is not None
+        mine = [v for v in links.vehicles if self.summary.inactive_kind.get(v.agent_id) != "taken_over"]
+        if len(mine) < len(links.vehicles):
+            flight = Flight(self.m, self.settings, cast(Links, _LinksView(links, mine)), self.clock, self.events,
+                            self.stop)
+        return flight.land()
 
     # --- resources ---------------------------------------------------------------------------------------
     def _open(self) -> None:
@@ -218,38 +324,58 @@ class MissionRunner:
             o.log_dir, resolved, source="gcs run", cbf=self.cfg.cbf.enabled, sim=o.sim,
             lockstep=bool(o.sim and o.lockstep), external_agents=o.external_agents, tlog=TLOG_FILE,
             label=f"{m.name} flown ({'with' if self.cfg.cbf.enabled else 'without'} barrier, gcs run)")
-        self.tlog = TlogWriter(o.log_dir / TLOG_FILE)
+        self.tlog = TlogWriter(o.log_dir / TLOG_FILE, ev, clock=lambda: self.clock if o.sim and o.lockstep else None)
         if o.sim:
-            self.sim = SimChild(m, o.log_dir, lockstep=o.lockstep, speed_up=o.speed_up, extra_args=o.sim_args)
+            self.sim = SimChild(m, o.log_dir, lockstep=o.lockstep, speed_up=o.speed_up, extra_args=o.sim_args,
+                                events=ev, signing_keys=self.signing)
             ready = self.sim.start()
             ev("sim_started", f"agent-sim pid {self.sim.proc.pid}, vehicles send to 127.0.0.1:{self.sim.base_port}+k, "
                f"control port {self.sim.control_port}", ready=ready)
             urls = self.sim.links()
-            self.simctl = SimControlClient(self.sim.control_port, timeout=10.0)
+            self.simctl = self.sim.control_client(timeout=10.0)
         else:
             urls = [a.mavlink or f"udpin:127.0.0.1:{client_port(k)}" for k, a in enumerate(m.agents)]
         if o.sim and o.lockstep:
-            self.clock = LockstepClock(self.simctl)
+            self.clock = LockstepClock(self.simctl, watch=self.sim.check)
         else:
-            self.clock = RealClock(o.speed_up if o.sim and o.speed_up else 1.0)
+            self.clock = RealClock(o.speed_up if o.sim and o.speed_up else 1.0,
+                                   watch=self.sim.check if self.sim else None)
         ev.clock = self.clock
         specs = [(a.id, s.sysids[k], urls[k]) for k, a in enumerate(m.agents)]
         self.links = Links(specs, tlog=self.tlog, autopilot=s.autopilot_compid, camera=s.camera_compid,
-                           lens=self.lens, origin=s.origin, events=ev)
+                           lens=self.lens, origin=s.origin, events=ev, signing_keys=self.signing)
         self.flight = Flight(m, s, self.links, self.clock, ev, self.stop)
         port = o.zenoh_port if o.zenoh_port is not None else s.zenoh_port
         port = port or free_port(socket.SOCK_STREAM)
-        endpoint = f"tcp/{s.zenoh_host}:{port}"
+        tls = TlsFiles(s.tls_certificate, s.tls_private_key, s.tls_root_ca) if s.tls_certificate else None
+        endpoint = f"{'tls' if tls else 'tcp'}/{s.zenoh_host}:{port}"
         self.summary.zenoh_endpoint = endpoint
-        self.bus = Bus(open_config("router", listen=[endpoint]), ev)
-        self.inbox = CommandInbox(self.bus, m.name, ev)
+        # Every session logs in (usrpwd) and is held to the mission's access control; without a users
+        # file in the mission, throw-away credentials for this run, in a private temporary directory.
+        if self.credentials is None:
+            self.credentials = RunCredentials.make_throwaway(m.ids)
+        creds = self.credentials
+        self.bus = Bus(router_config(m.name, m.ids, [endpoint], str(creds.users_file), tls), ev)
+        creds.router_opened()  # zenoh has read the file: throw-away ones leave the disk at once
+        self.inbox = CommandInbox(self.bus, m.name, ev, ids=m.ids)
         self.bus.token(alive_key(m.name, SUPERVISOR_TOKEN))
-        ev("zenoh_up", f"zenoh router on {endpoint}", endpoint=endpoint)
+        if creds.throwaway:
+            how = "throw-away credentials for this run"
+            if o.external_agents:
+                agents_file = creds.write_agents_file(o.log_dir / AGENTS_FILE, m.ids)
+                self._agent_hint = f"--credentials {agents_file}"
+                how += f"; external agents log in with `--credentials {agents_file}` (removed at the end)"
+        else:
+            how = f"users of {s.credentials}"
+            self._agent_hint = "--credentials agent-K.cred (or [network] credentials)"
+        ev("zenoh_up", f"zenoh router on {endpoint}, login required ({how}), access control per agent",
+           endpoint=endpoint, auth="throwaway" if creds.throwaway else "credentials_file")
         if not o.external_agents:
             grid = m.grid()
             wait = s.exchange_wait(m.dt, self.clock.lockstep)
             warm_up(m, self.cfg, grid)
-            inbox = Inbox(self.bus, m.name)  # one decode per sample for all in-process controllers
+            # one decode per sample for all in-process controllers
+            inbox = Inbox(self.bus, m.name, m.ids, events=ev, future_tolerance=s.future_tolerance)
             self.controllers = [AgentController(a.id, m, self.cfg, grid, self.bus, stale_age=s.stale_age, wait=wait,
                                                 events=ev, inbox=inbox) for a in m.agents]
 
@@ -262,11 +388,14 @@ class MissionRunner:
                     closer.close()
                 except Exception as exc:
                     self.events.say(f"teardown: {exc}")
+        if self.credentials is not None:
+            self.credentials.close()  # throw-away credentials (and their copy for external agents) go
         if self.simctl is not None:
             self.simctl.close()
         if self.sim is not None:
             rc = self.sim.stop()
             self.events("sim_stopped", f"agent-sim exited with {rc}")
+        self.events.close()  # what is queued reaches the log before it closes
         if self.tlog is not None:
             self.tlog.close()
         if self.writer is not None:

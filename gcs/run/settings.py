@@ -11,6 +11,16 @@
     command_timeout = 0.5      # [s] COMMAND_ACK wait per attempt
     command_retries = 3        # attempts per command
     origin = [47.397742, 8.545594, 488.0]   # lat, lon [deg], alt [m AMSL] of world (0, 0, 0)
+    future_tolerance = 0.5     # [s] a state or edges sample stamped more than this after the step a
+                               #   controller computes is refused (the supervisor takes a command for
+                               #   exactly the current step only)
+    credentials = ""           # the zenoh bus's users file (`gcs keys init DIR`: DIR/zenoh-users, mode 0600):
+                               #   the supervisor's router requires these logins; `gcs agent` takes its own
+                               #   line from it when no --credentials is given. "" = throw-away credentials
+                               #   made for each run
+    tls_certificate = ""       # TLS for links between machines: the router's certificate (PEM) ...
+    tls_private_key = ""       #   ... and its private key (PEM, mode 0600): the router listens on tls/HOST:PORT
+    tls_root_ca = ""           # the CA certificate (PEM) `gcs agent` checks the router's certificate with
 
     [vehicles]
     sysids = []                # system id per agent, in file order (default: 1, 2, ... as PX4 SITL)
@@ -21,6 +31,18 @@
     takeoff_timeout = 60.0     # [s] take off and reach the start (each)
     land_timeout = 90.0        # [s] every vehicle landed after the land command
     connect_timeout = 10.0     # [s] first HEARTBEAT and valid telemetry of every vehicle
+    envelope_margin = 0.5      # [m] a vehicle below z_min, above z_max or outside the geofence (the domain
+                               #   polygon) by more than this is marked inactive and held
+    position_timeout = 1.0     # [s] LOCAL_POSITION_NED older than this while the HEARTBEAT still comes (one
+                               #   0.25 s old, or two, since the last position): the vehicle is marked
+                               #   inactive (stale) and held
+    tracking_window = 1.0      # [s] the window of the setpoint-tracking check
+    tracking_tolerance = 0.5   # [m/s] a vehicle whose velocity is off its setpoints (the nearest of those
+                               #   sent over the last 0.3 s: its response lags) by more than this on average
+                               #   over the window is not following: inactive and held (0 = off)
+    signing_key = ""           # MAVLink 2 signing: a key file (32 raw bytes or 64 hex digits, mode 0600, this
+                               #   user's) for every vehicle; "" = signing off (gcs run --sim: a throw-away key)
+    signing_keys = []          # or one key file per agent, in file order (overrides signing_key)
 
 A bad key or value raises MissionError naming it (`network.link_timeout = -1: must be positive`).
 """
@@ -37,10 +59,13 @@ from protocol.mavlink import AUTOPILOT_COMPID, CAMERA_COMPID
 
 _NETWORK: dict[str, Any] = {"zenoh_port": 0, "zenoh_host": "127.0.0.1", "link_timeout": 3.0, "stale_age": 0.25,
                             "exchange_timeout": 0.0, "command_timeout": 0.5, "command_retries": 3,
-                            "origin": [47.397742, 8.545594, 488.0]}
+                            "origin": [47.397742, 8.545594, 488.0], "future_tolerance": 0.5,
+                            "credentials": "", "tls_certificate": "", "tls_private_key": "", "tls_root_ca": ""}
 _VEHICLES: dict[str, Any] = {"sysids": [], "autopilot_compid": AUTOPILOT_COMPID, "camera_compid": CAMERA_COMPID,
                              "start_tolerance": 0.15, "focal_tolerance": 0.05, "takeoff_timeout": 60.0,
-                             "land_timeout": 90.0, "connect_timeout": 10.0}
+                             "land_timeout": 90.0, "connect_timeout": 10.0, "envelope_margin": 0.5,
+                             "position_timeout": 1.0, "tracking_window": 1.0, "tracking_tolerance": 0.5,
+                             "signing_key": "", "signing_keys": []}
 
 
 # --- value checks -------------------------------------------------------------------------------------------
@@ -59,6 +84,15 @@ def _pos(key: str, v: Any) -> float:
 def _nonneg(key: str, v: Any) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
         raise _fail(key, v, "must be a number >= 0")
+    return float(v)
+
+
+def _within(key: str, v: Any, lo: float, hi: float, unit: str, positive: bool = True) -> float:
+    """A number within (lo, hi] (positive) or [lo, hi]: the physical bounds of a key."""
+    if (isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v)
+            or not (lo < v <= hi if positive else lo <= v <= hi)):
+        span = f"{'>' if positive else '>='} {lo:g} and <= {hi:g} {unit}"
+        raise _fail(key, v, f"must be a number {span}")
     return float(v)
 
 
@@ -99,6 +133,17 @@ class RunSettings:
     takeoff_timeout: float = 60.0
     land_timeout: float = 90.0
     connect_timeout: float = 10.0
+    future_tolerance: float = 0.5
+    envelope_margin: float = 0.5
+    position_timeout: float = 1.0
+    tracking_window: float = 1.0
+    tracking_tolerance: float = 0.5
+    signing_key: str = ""  # a key file's path (never the key)
+    signing_keys: tuple[str, ...] = ()
+    credentials: str = ""  # the zenoh users file's path (never a password)
+    tls_certificate: str = ""
+    tls_private_key: str = ""
+    tls_root_ca: str = ""
 
     def exchange_wait(self, dt: float, lockstep: bool) -> float:
         """Wall seconds a controller waits for each phase's data (the states, then the neighbours' edges)."""
@@ -128,6 +173,22 @@ def run_settings(m: Mission) -> RunSettings:
     if not isinstance(sysids, list) or (sysids and len(sysids) != m.n):
         raise _fail("vehicles.sysids", sysids, f"must be a list of {m.n} system ids (one per agent) or empty")
     sysids = [_int(f"vehicles.sysids[{k}]", s, 1, 254) for k, s in enumerate(sysids)]
+    key = veh["signing_key"]
+    if not isinstance(key, str) or "\0" in key:
+        raise _fail("vehicles.signing_key", key, "must be the path of a key file (a string), or \"\"")
+    keys = veh["signing_keys"]
+    if (not isinstance(keys, list) or (keys and len(keys) != m.n)
+            or not all(isinstance(x, str) and x and "\0" not in x for x in keys)):
+        raise _fail("vehicles.signing_keys", keys, f"must be a list of {m.n} key file paths (one per agent) or empty")
+    paths = {}
+    for name in ("credentials", "tls_certificate", "tls_private_key", "tls_root_ca"):
+        v = net[name]
+        if not isinstance(v, str) or "\0" in v:
+            raise _fail(f"network.{name}", v, "must be the path of a file (a string), or \"\"")
+        paths[name] = v
+    if bool(paths["tls_certificate"]) != bool(paths["tls_private_key"]):
+        raise _fail("network.tls_certificate", paths["tls_certificate"],
+                    "tls_certificate and tls_private_key go together (the router's certificate and its key)")
     if len(set(sysids)) != len(sysids):
         raise _fail("vehicles.sysids", sysids, "system ids must be unique")
     return RunSettings(
@@ -146,4 +207,11 @@ def run_settings(m: Mission) -> RunSettings:
         takeoff_timeout=_pos("vehicles.takeoff_timeout", veh["takeoff_timeout"]),
         land_timeout=_pos("vehicles.land_timeout", veh["land_timeout"]),
         connect_timeout=_pos("vehicles.connect_timeout", veh["connect_timeout"]),
+        future_tolerance=_within("network.future_tolerance", net["future_tolerance"], 0, 3600, "s"),
+        envelope_margin=_within("vehicles.envelope_margin", veh["envelope_margin"], 0, 100, "m", positive=False),
+        position_timeout=_within("vehicles.position_timeout", veh["position_timeout"], 0, 60, "s"),
+        tracking_window=_within("vehicles.tracking_window", veh["tracking_window"], 0, 60, "s"),
+        tracking_tolerance=_within("vehicles.tracking_tolerance", veh["tracking_tolerance"], 0, 100, "m/s",
+                                   positive=False),
+        signing_key=key, signing_keys=tuple(keys), **paths,
     )

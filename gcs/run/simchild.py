@@ -17,12 +17,20 @@ Lifecycle:
   from the thread that runs the whole flight (the main thread in `gcs run`).
 - `check()` tells at once whether it is still there: it raises `SimulatorDied` (and logs a `simulator`
   event) once the process has exited; the run's clock calls it in every wait.
+
+Secrets, never on the command line (`ps` shows it to every user) nor in a file:
+- the control token: a random one per run (or the supervisor's own `AGENT_SIM_CONTROL_TOKEN`, so that a
+  harness that starts `gcs run --sim` may read the simulator's truth too) in the child's environment; the
+  child then answers only control requests that carry it (`control_client()` does);
+- the signing keys (`signing_keys`, one per agent: the mission's, or a throw-away key for the run): hex,
+  one per line, written into a pipe the child inherits (`--signing-key-fd`) and reads to EOF at start.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import secrets
 import select
 import signal
 import subprocess
@@ -32,6 +40,7 @@ from pathlib import Path
 
 from gcs.mission import Mission
 from protocol.ports import free_port, free_udp_block
+from protocol.simctl import TOKEN_ENV, SimControlClient
 
 from .link import LinkError
 
@@ -76,8 +85,9 @@ class SimChild:
     """The simulator child of one run. `start()` returns the ready line (dict)."""
 
     def __init__(self, mission: Mission, directory: Path, *, lockstep: bool = True, speed_up: float | None = None,
-                 extra_args: list[str] | None = None, events=None):
-        """events: the run's event sink (kind, message, **extra), told once if the child dies."""
+                 extra_args: list[str] | None = None, events=None, signing_keys: list[bytes] | None = None):
+        """events: the run's event sink (kind, message, **extra), told once if the child dies; signing_keys:
+        the vehicles' MAVLink 2 keys (one per agent), None: the child runs unsigned."""
         self.mission = mission
         self.events = events
         self.dead: str | None = None  # how the child ended, once check() has seen it gone
@@ -90,6 +100,15 @@ class SimChild:
         self.ready: dict = {}
         self.base_port = 0
         self.control_port = 0
+        self.control_token = os.environ.get(TOKEN_ENV) or secrets.token_hex(16)
+        self._signing_keys = list(signing_keys) if signing_keys is not None else None
+
+    def __repr__(self) -> str:  # never the token or the keys
+        return f"SimChild(pid={self.proc.pid if self.proc else None}, signed={self._signing_keys is not None})"
+
+    def control_client(self, timeout: float = 10.0) -> SimControlClient:
+        """A client of the child's control port, with its token."""
+        return SimControlClient(self.control_port, timeout=timeout, token=self.control_token)
 
     def start(self, timeout: float = 30.0) -> dict:
         self.directory.mkdir(parents=True, exist_ok=True)
@@ -107,14 +126,27 @@ class SimChild:
         # the child sees EOF exactly when this process is gone.
         watch_r, self._watch_w = os.pipe()
         args += ["--watch-fd", str(watch_r)]
+        fds = [watch_r]
+        if self._signing_keys is not None:
+            # The keys through a pipe the child inherits: written in full and closed here first (a few hundred
+            # bytes fit in any pipe buffer), so the child reads them to EOF.
+            key_r, key_w = os.pipe()
+            fds.append(key_r)
+            lines = self._signing_keys[:1] if len(set(self._signing_keys)) == 1 else self._signing_keys
+            try:
+                os.write(key_w, "".join(k.hex() + "\n" for k in lines).encode("ascii"))
+            finally:
+                os.close(key_w)
+            args += ["--signing-key-fd", str(key_r)]
         args += self.extra_args
         self._err = (self.directory / "agent-sim.log").open("w", encoding="utf-8")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **{TOKEN_ENV: self.control_token})
         try:
             self.proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=self._err,
-                                         text=True, env=env, pass_fds=(watch_r,), start_new_session=True)
+                                         text=True, env=env, pass_fds=tuple(fds), start_new_session=True)
         finally:
-            os.close(watch_r)
+            for fd in fds:
+                os.close(fd)
         end = time.monotonic() + timeout
         buf = ""
         out = self.proc.stdout

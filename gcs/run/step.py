@@ -1,9 +1,17 @@
 """One control step of the mission for the whole team, and the controllers' commands it waits for.
 
-Step k at mission time t = k dt: drop the vehicles whose link or OFFBOARD is gone -> publish every active
-agent's newest telemetry on zenoh (its controller's only input) -> the in-process controllers perceive
-and decide -> wait for every active agent's command of step t -> one velocity setpoint and one zoom
+Step k at mission time t = k dt: watch every active vehicle (link, armed, mode, position freshness,
+envelope, setpoint tracking) and mark inactive, with the reason, the ones that fail -> publish every
+active agent's newest telemetry on zenoh (its controller's only input) -> the in-process controllers
+perceive and decide -> wait for every active agent's command of step t (exactly t, from its own key) ->
+each command through the envelope (`envelope.clamp_command`), then one velocity setpoint and one zoom
 command per vehicle -> the team's coverage cost and holes on the newest states, one log line.
+
+What the supervisor does with a vehicle it marks inactive depends on why (`ACTIONS`): a vehicle out of
+the envelope, with a stale position, or not following its setpoints is held (AUTO.LOITER, sent without
+blocking the loop and retried); a disarmed one or one without a link cannot be commanded; one in its
+own offboard-loss failsafe is left to it until the landing; one taken over (its mode changed by
+someone else while our setpoints streamed) is left to whoever took it, and not landed by us.
 """
 
 from __future__ import annotations
@@ -11,48 +19,96 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from gcs.core.controller import ControllerConfig, reaching
-from gcs.core.coverage import FieldCache, coverage_cost, team_local_coverage
-from gcs.core.holes import count_holes
+from gcs.core.coverage import FieldCache, team_local_coverage
+from gcs.evaluate import step_metrics
 from gcs.log import MissionLogWriter
 from gcs.mission import Mission
-from protocol.camera import LensRange
 from protocol.exchange import AgentCommand, decode_agent_command
+from protocol.mavlink import MavCmd
 from protocol.payloads import AgentState, ZoomState, encode
-from protocol.px4 import Px4Mode
+from protocol.px4 import Px4Mode, set_mode_params
 from protocol.zenoh_keys import agent_command_key, agent_state_key, alive_key, camera_zoom_key, id_from_key
 
 from .agent import AgentController
-from .bus import Bus, keep_newest
+from .bus import EPS, Bus
+from .envelope import Envelope, check_state, clamp_command
 from .events import RunEvents, RunSummary, StopRequest
 from .link import Vehicle
 from .settings import RunSettings
 
-LINK_BACK_AGE = 1.5  # [s] a lost vehicle whose HEARTBEAT is younger than this has its link back
+LINK_BACK_AGE = 1.5  # [s] a vehicle lost for its link whose HEARTBEAT is younger than this has its link back
+TRACKING_LAG = 0.3  # [s] a vehicle's velocity may lag its setpoints by this much (response, acceleration limits,
+#                      the link): it is compared with the nearest of the setpoints sent over this long
+STREAM_GRACE = 0.25  # [s] a HEARTBEAT this old with no position since: the position stream has stopped
+OFFBOARD_GAP = 0.5  # [s] a vehicle that leaves OFFBOARD longer than this after our last setpoint is in its
+#                      offboard-loss failsafe (COM_OF_LOSS_T, 1 s by default); sooner, someone else took it
+# What the supervisor does with a vehicle marked inactive, by reason.
+ACTIONS = {"link": "none", "disarmed": "none", "failsafe": "none", "taken_over": "leave", "stale": "hold",
+           "envelope": "hold", "not_following": "hold"}
 
 
 class CommandInbox:
-    """The controllers' newest commands and their liveliness tokens, as heard on the bus (zenoh's threads
-    write, the supervisor's loop waits on `cond`)."""
+    """The controllers' commands of the current step and their liveliness tokens, as heard on the bus
+    (zenoh's threads write, the supervisor's loop waits on `cond`). A command is taken only from its own
+    agent's key (the key's id, checked by the bus), for exactly the step opened by `open_step`, and only
+    the first one per agent and step; anything else is refused, counted and reported (rate-limited)."""
 
-    def __init__(self, bus: Bus, mission_name: str, events: RunEvents):
+    def __init__(self, bus: Bus, mission_name: str, events: RunEvents, ids=None):
         self.events = events
+        self.ids = None if ids is None else {int(i) for i in ids}
         self.commands: dict[int, AgentCommand] = {}
+        self.step_t: float | None = None
+        self.refused = 0
         self.alive: set[int] = set()
         self.cond = threading.Condition()
-        bus.subscribe(agent_command_key(mission_name), decode_agent_command, self._on_command)
+        bus.subscribe(agent_command_key(mission_name), decode_agent_command, self._on_command,
+                      ids=None if self.ids is None else sorted(self.ids))
         bus.liveliness(alive_key(mission_name), self._on_alive)
 
+    def open_step(self, t: float) -> None:
+        """From now on take the commands of step t only."""
+        with self.cond:
+            self.step_t = t
+            self.commands = {}
+
     def _on_command(self, c: AgentCommand) -> None:
-        keep_newest(self.commands, self.cond, c)
+        why = None
+        with self.cond:
+            st = self.step_t
+            if st is None or abs(c.t - st) > EPS:
+                why = "late_command" if st is not None and c.t < st else "command_refused"
+            elif c.id in self.commands:
+                why = "duplicate_command"
+            else:
+                self.commands[c.id] = c
+                self.cond.notify_all()
+            if why is not None:
+                self.refused += 1
+            n = self.refused
+        if why is None:
+            return
+        now = "no step open" if st is None else f"the current step is t = {st:.3f} s"
+        if why == "late_command":
+            msg = f"agent {c.id}: command for t = {c.t:.3f} s arrived after its step ({now}); dropped"
+        elif why == "command_refused":
+            msg = f"agent {c.id}: command stamped t = {c.t:.6g} s refused ({now})"
+        else:
+            msg = (f"agent {c.id}: a second command for step t = {st:.3f} s refused (the first one stands; is "
+                   "someone else publishing on its key?)")
+        self.events(why, msg + f" ({n} refused so far)", agent=c.id, stamp=c.t, count=n)
 
     def _on_alive(self, key: str, alive: bool) -> None:
         try:
             j = int(id_from_key(key))
         except ValueError:  # the supervisor's own token, or a stranger's
+            return
+        if self.ids is not None and j not in self.ids:
             return
         with self.cond:
             (self.alive.add if alive else self.alive.discard)(j)
@@ -76,7 +132,8 @@ class CommandInbox:
         deadline = time.monotonic() + timeout
         with self.cond:
             while True:
-                got = {j for j in want if j in self.commands and abs(self.commands[j].t - t) < 1e-9}
+                ok = self.step_t is not None and abs(self.step_t - t) <= EPS
+                got = {j for j in want if j in self.commands} if ok else set()
                 left = deadline - time.monotonic()
                 if got == want or left <= 0:
                     break
@@ -84,35 +141,67 @@ class CommandInbox:
             return {j: self.commands[j] for j in got}
 
 
+@dataclass
+class Watch:
+    """What the supervisor keeps per vehicle to judge it: our last setpoint, the tracking errors, the hold
+    it was sent, the HEARTBEAT it was lost at."""
+
+    window: int
+    lag: int = 1
+    last_setpoint: float | None = None  # run clock [s]
+    sent: deque = field(default_factory=deque)  # the velocities sent over the last TRACKING_LAG (world ENU)
+    errors: deque = field(default_factory=deque)
+    hold: bool = False
+    hold_tries: int = 0
+    hold_next: float = 0.0
+    held: bool = False
+    hold_failed: bool = False
+    lost_heartbeat: float | None = None
+    back: bool = False
+    local_seq: int = -1  # the position message count at the last check
+    heartbeat_t: float | None = None  # the HEARTBEAT time at the last check
+    heartbeats_since_position: int = 0  # HEARTBEATs seen (at distinct checks) since the last new position
+    first_heartbeat_after_position: float | None = None  # run clock [s]
+
+    def __post_init__(self) -> None:
+        self.errors = deque(maxlen=max(1, self.window))
+        self.sent = deque(maxlen=max(1, self.lag))
+
+
 class ControlStep:
     """`step(k, t, now)` flies step k of the mission; it keeps what lasts from step to step (the newest
-    states, the focal lengths commanded, the initial cost) and adds each step's numbers to `summary`."""
+    states, the focal lengths commanded, the initial cost, each vehicle's watch) and adds each step's
+    numbers to `summary`."""
 
     def __init__(self, m: Mission, *, cfg: ControllerConfig, settings: RunSettings, vehicles: list[Vehicle], bus: Bus,
                  controllers: list[AgentController], inbox: CommandInbox, focal: dict[int, float],
-                 events: RunEvents, writer: MissionLogWriter, summary: RunSummary, wait: float):
+                 events: RunEvents, writer: MissionLogWriter | None, summary: RunSummary, wait: float):
         """focal: agent id -> the focal length last commanded; wait: wall seconds for a step's commands."""
         self.m, self.cfg, self.settings, self.vehicles = m, cfg, settings, vehicles
         self.bus, self.controllers, self.inbox = bus, controllers, inbox
         self.events, self.writer, self.summary, self.wait = events, writer, summary, wait
         self.focal = focal
-        self.lens = LensRange(m.limits.focal_min, m.limits.focal_max)
+        self.env = Envelope.of(m.limits, m.polygon, settings.envelope_margin, m.dt)
         self.grid = m.grid()
         self.ids = m.ids
         # An agent's row keeps its last state once it is lost: the log still places it.
         self.states = np.array([[*v.world()[0], focal[v.agent_id]] for v in vehicles])
-        self.came_back: set[int] = set()
+        window = max(1, int(round(settings.tracking_window / m.dt)))
+        lag = max(2, int(round(TRACKING_LAG / m.dt)))
+        self.watch = {v.agent_id: Watch(window, lag) for v in vehicles}
         self.H0: float | None = None
 
     def __call__(self, k: int, t: float, now: float) -> bool:
         """Step k at mission time t; `now` is the run's clock after this step's poll. False when no
         vehicle is active any more (nothing was sent)."""
         vs = self.vehicles
-        self._check_links(now)
+        self._check(t, now)
+        self._holds(now)
         active = np.array([v.active for v in vs])
         if not active.any():
-            self.events("no_vehicle", "no active vehicle left; ending the mission")
+            self.events("no_vehicle", f"no active vehicle left at t = {t:.2f} s; ending the mission")
             return False
+        self.inbox.open_step(t)
         self._publish(t)
         self._perceive_all(t, [c for c in self.controllers if vs[int(np.flatnonzero(self.ids == c.id)[0])].active])
         for c in self.controllers:
@@ -120,32 +209,122 @@ class ControlStep:
         cmds = self.inbox.collect({v.agent_id for v in vs if v.active}, t, self.wait)
         grad, u_nom, u, h_all = self._send(t, now, cmds)
         self._evaluate(k, t, active, grad, u_nom, u, h_all)
+        self.summary.commands_refused = self.inbox.refused
         return True
 
-    # --- the team's links --------------------------------------------------------------------------------
-    def _check_links(self, now: float) -> None:
-        s = self.settings
+    # --- watching the vehicles ---------------------------------------------------------------------------
+    def _verdict(self, v: Vehicle, w: Watch, now: float) -> tuple[str, str] | None:
+        """(reason, message) if active vehicle v must be marked inactive now, else None."""
+        s, tel = self.settings, v.tel
+        hb = v.heartbeat_age(now)
+        if hb > s.link_timeout:
+            return "link", f"no HEARTBEAT for {hb:.1f} s (link_timeout {s.link_timeout} s)"
+        if not tel.armed:
+            return "disarmed", "disarmed in the air (its HEARTBEAT no longer has the armed flag)"
+        if tel.mode is not Px4Mode.OFFBOARD:
+            mode = tel.mode.label if tel.mode else str(tel.custom_mode)
+            gap = math.inf if w.last_setpoint is None else now - w.last_setpoint
+            if gap > OFFBOARD_GAP:
+                return "failsafe", (f"left OFFBOARD (now {mode}) {gap:.1f} s after its last setpoint: its "
+                                    "offboard-loss failsafe")
+            return "taken_over", (f"left OFFBOARD (now {mode}) while its setpoints streamed: taken over (another "
+                                  "client, RC or a failsafe of its own); left to it")
+        # The position stream stopped while the link is alive: a HEARTBEAT came after the last position and
+        # STREAM_GRACE later there is still none (after a stall of the vehicle or the link the first message
+        # may be a HEARTBEAT, but the position follows within a tick), or two HEARTBEATs came.
+        if tel.local_seq != w.local_seq:
+            w.local_seq, w.heartbeats_since_position, w.first_heartbeat_after_position = tel.local_seq, 0, None
+        elif tel.heartbeat_t != w.heartbeat_t:
+            w.heartbeats_since_position += 1
+            if w.first_heartbeat_after_position is None:
+                w.first_heartbeat_after_position = now
+        w.heartbeat_t = tel.heartbeat_t
+        pos_age = math.inf if tel.local_t is None else now - tel.local_t
+        first = w.first_heartbeat_after_position
+        link_alive = w.heartbeats_since_position >= 2 or (first is not None and now - first >= STREAM_GRACE)
+        if pos_age > s.position_timeout and link_alive:
+            return "stale", (f"no LOCAL_POSITION_NED for {pos_age:.1f} s (position_timeout {s.position_timeout} s) "
+                             f"while its HEARTBEAT comes ({hb:.1f} s ago)")
+        world = v.world()
+        if world is None:  # no position yet: nothing to judge it on (cannot happen after connect)
+            return None
+        pos, vel = world
+        why = check_state(pos, self.env)
+        if why is not None:
+            return "envelope", f"outside the envelope: {why}"
+        if len(w.sent) == w.sent.maxlen and s.tracking_tolerance > 0:  # after TRACKING_LAG of the mission
+            w.errors.append(min(float(np.linalg.norm(vel - v_cmd)) for v_cmd in w.sent))
+            if len(w.errors) == w.errors.maxlen:
+                mean = float(np.mean(w.errors))
+                self.summary.tracking_max = max(self.summary.tracking_max, mean)
+                if mean > s.tracking_tolerance:
+                    return "not_following", (f"not following its setpoints: velocity off by {mean:.2f} m/s on "
+                                             f"average over {s.tracking_window:g} s (tracking_tolerance "
+                                             f"{s.tracking_tolerance:g} m/s)")
+        return None
+
+    def _check(self, t: float, now: float) -> None:
         for v in self.vehicles:
-            if v.active and v.heartbeat_age(now) > s.link_timeout:
-                self.lose(v, f"no HEARTBEAT for {v.heartbeat_age(now):.1f} s (link_timeout {s.link_timeout} s)")
-            elif v.active and v.tel.mode is not Px4Mode.OFFBOARD:
-                mode = v.tel.mode.label if v.tel.mode else str(v.tel.custom_mode)
-                self.lose(v, f"left OFFBOARD (now {mode})")
-            elif not v.active and v.agent_id not in self.came_back and v.heartbeat_age(now) < LINK_BACK_AGE:
-                self.came_back.add(v.agent_id)
+            w = self.watch[v.agent_id]
+            if v.active:
+                verdict = self._verdict(v, w, now)
+                if verdict is not None:
+                    self.lose(v, *verdict, t=t, now=now)
+            elif (not w.back and w.lost_heartbeat is not None and v.tel.heartbeat_t is not None
+                  and v.tel.heartbeat_t > w.lost_heartbeat + EPS and v.heartbeat_age(now) < LINK_BACK_AGE):
+                w.back = True
                 self.events("link_back", f"agent {v.agent_id}: link back, not re-admitted (held until the "
                             "operator's next run; landed at the end)", agent=v.agent_id)
 
-    def lose(self, v: Vehicle, why: str) -> None:
-        """Vehicle v is out of the formation for the rest of the run; its neighbours hear it inactive."""
+    def lose(self, v: Vehicle, reason: str, why: str, *, t: float, now: float) -> None:
+        """Vehicle v is out of the formation for the rest of the run; its neighbours hear it inactive; what
+        happens to it depends on the reason (`ACTIONS`)."""
         v.active = False
-        self.summary.lost.append(v.agent_id)
-        self.events("vehicle_lost", f"agent {v.agent_id} (system {v.sysid}) inactive: {why}", agent=v.agent_id)
-        pos = v.world()
-        if pos is not None:
-            self.bus.put(agent_state_key(self.m.name, v.agent_id), encode(AgentState(
-                v.agent_id, self.events.mission_t(), tuple(pos[0]), tuple(pos[1]), self.focal[v.agent_id],
-                active=False)))
+        aid, sm, w = v.agent_id, self.summary, self.watch[v.agent_id]
+        sm.inactive[aid] = f"t = {t:.2f} s: {why}"
+        sm.inactive_kind[aid] = reason
+        action = ACTIONS.get(reason, "none")
+        if reason == "link":
+            w.lost_heartbeat = v.tel.heartbeat_t
+        self.events("vehicle_lost", f"agent {aid} (system {v.sysid}) inactive: {why}"
+                    + ("; holding it" if action == "hold" else ""), agent=aid, reason=reason, action=action)
+        world = v.world()
+        if world is not None:
+            p, vel = world
+            self.bus.put(agent_state_key(self.m.name, aid), encode(AgentState(
+                aid, t, (float(p[0]), float(p[1]), float(p[2])), (float(vel[0]), float(vel[1]), float(vel[2])),
+                self.focal[aid], active=False)))
+        if action == "hold":
+            w.hold = True
+            self._hold(v, w, now)
+
+    def _hold(self, v: Vehicle, w: Watch, now: float) -> None:
+        """One step of holding v (AUTO.LOITER): sent without waiting, re-sent after command_timeout, up to
+        command_retries times, confirmed by its HEARTBEAT's mode."""
+        s = self.settings
+        if w.held or w.hold_failed:
+            return
+        if v.tel.mode is Px4Mode.AUTO_LOITER:
+            w.held = True
+            self.events("held", f"agent {v.agent_id}: holding (AUTO.LOITER)", agent=v.agent_id)
+            return
+        if now < w.hold_next:
+            return
+        if w.hold_tries >= s.command_retries:
+            w.hold_failed = True
+            mode = v.tel.mode.label if v.tel.mode else str(v.tel.custom_mode)
+            self.events("hold_failed", f"agent {v.agent_id}: not in AUTO.LOITER after {w.hold_tries} attempts "
+                        f"(mode {mode}); landed with the others at the end", agent=v.agent_id)
+            return
+        v.send_command(MavCmd.DO_SET_MODE, set_mode_params(Px4Mode.AUTO_LOITER), confirmation=min(w.hold_tries, 255))
+        w.hold_tries += 1
+        w.hold_next = now + s.command_timeout
+
+    def _holds(self, now: float) -> None:
+        for v in self.vehicles:
+            w = self.watch[v.agent_id]
+            if w.hold:
+                self._hold(v, w, now)
 
     # --- the controllers ---------------------------------------------------------------------------------
     def _publish(self, t: float) -> None:
@@ -195,27 +374,41 @@ class ControlStep:
 
     # --- the vehicles ------------------------------------------------------------------------------------
     def _send(self, t: float, now: float, cmds: dict[int, AgentCommand]):
-        """Each active vehicle's command as a velocity setpoint and a zoom command. Returns grad, u_nom, u
-        (n, 4), zeros for agents without a command, and the least barrier value of each command."""
+        """Each active vehicle's command, through the envelope, as a velocity setpoint and a zoom command.
+        Returns grad, u_nom, u (n, 4; u as sent), zeros for agents without a command, and the least
+        barrier value of each command."""
         n, sm = len(self.vehicles), self.summary
         grad, u_nom, u = np.zeros((n, 4)), np.zeros((n, 4)), np.zeros((n, 4))
         h_all = []
         for a, v in enumerate(self.vehicles):
             if not v.active:
                 continue
-            c = cmds.get(v.agent_id)
+            aid = v.agent_id
+            c = cmds.get(aid)
             if c is None:
                 sm.missing_commands += 1
-                self.events("no_command", f"agent {v.agent_id}: no command for t = {t:.2f} s; no setpoint sent",
-                            agent=v.agent_id)
+                self.events("no_command", f"agent {aid}: no command for t = {t:.2f} s; no setpoint sent", agent=aid)
                 continue
-            uu = np.array(c.u)
-            v.send_velocity(uu[:3], int(now * 1000))
-            target = self.lens.clamp(self.focal[v.agent_id] + uu[3] * self.m.dt)
-            v.send_zoom(target)
+            w = v.world()
+            out = clamp_command(c.u, self.focal[aid], self.env, None if w is None else w[0])
+            if out is None:
+                self.inbox.refused += 1
+                self.events("command_refused", f"agent {aid}: command for t = {t:.2f} s not finite; no setpoint "
+                            "sent", agent=aid)
+                continue
+            if out.notes:
+                sm.setpoints_clamped += 1
+                self.events("setpoint_clamped", f"agent {aid}: command for t = {t:.2f} s clamped: "
+                            + "; ".join(out.notes) + f" ({sm.setpoints_clamped} so far)", agent=aid,
+                            u=list(c.u), sent=out.u.tolist())
+            v.send_velocity(out.velocity, int(now * 1000))
+            v.send_zoom(out.focal)
+            watch = self.watch[aid]
+            watch.last_setpoint = now
+            watch.sent.append(out.velocity)
             sm.latency_ms.append((time.monotonic() - v.tel.local_wall) * 1e3)
-            self.focal[v.agent_id] = target
-            grad[a], u_nom[a], u[a] = c.grad, c.u_nom, uu
+            self.focal[aid] = out.focal
+            grad[a], u_nom[a], u[a] = c.grad, c.u_nom, out.u
             if c.h_min is not None:
                 h_all.append(c.h_min)
             if c.status != "solved":
@@ -226,10 +419,10 @@ class ControlStep:
                   h_all: list[float]) -> None:
         """The team's coverage cost and holes on the active agents' newest states: the log line, the summary."""
         act = self.states[active]
-        cost = coverage_cost(act, self.grid, self.cfg.model)
-        holes = count_holes(act, self.grid, self.cfg.model.r)
+        cost, holes = step_metrics(act, self.grid, self.cfg, self.m.polygon)
         h_min = min(h_all) if h_all else None
-        self.writer.step(t, self.ids, self.states, active, grad, u_nom, u, cost.H, cost.H_C, cost.H_O, holes, h_min)
+        self.events.log_step(t, self.ids, self.states, active, grad, u_nom, u, cost.H, cost.H_C, cost.H_O, holes,
+                             h_min)
         self.H0 = cost.H if self.H0 is None else self.H0
         sm = self.summary
         sm.steps, sm.duration, sm.H_initial, sm.H_final = k + 1, t, self.H0, cost.H

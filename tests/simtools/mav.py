@@ -16,7 +16,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as m
 
-from protocol.mavlink import GcsHeartbeat
+from protocol.mavlink import GcsHeartbeat, install_signing
 from protocol.px4 import Px4Mode
 
 # [wall s] In lockstep a test steps 0.02 s of sim time in about a millisecond: this keeps the heartbeats
@@ -28,9 +28,11 @@ class MavClient:
     """Listens on udpin:127.0.0.1:PORT, where the simulator's vehicles send; keeps the last message of
     each (sysid, compid, type) and every message in `log` for the tests to inspect."""
 
-    def __init__(self, port: int, gcs_heartbeat: bool = True):
+    def __init__(self, port: int, gcs_heartbeat: bool = True, signing_key: bytes | None = None, link_id: int = 0):
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255,
                                                source_component=190, dialect="common")
+        if signing_key is not None:  # sign what it sends, drop what is not signed with the key
+            install_signing(self.conn.mav, signing_key, link_id)
         self.log: list = []
         self.pending: list = []
         self.gcs_heartbeat = gcs_heartbeat
@@ -125,13 +127,56 @@ def raw_socket_to(ports: list[int], data: bytes) -> None:
             s.sendto(data, ("127.0.0.1", p))
 
 
-def packer(sysid: int = 255, compid: int = 190):
-    return m.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+def packer(sysid: int = 255, compid: int = 190, signing_key: bytes | None = None, link_id: int = 0):
+    """A pymavlink encoder (frames for raw_socket_to), signing with `signing_key` if given."""
+    p = m.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    if signing_key is not None:
+        install_signing(p, signing_key, link_id)
+    return p
 
 
 def gcs_heartbeat_frame(p) -> bytes:
     """A GCS HEARTBEAT packed by packer p (for raw_socket_to: every vehicle's own port at once)."""
     buf = p.heartbeat_encode(*GcsHeartbeat().as_args()).pack(p)
+    p.seq = (p.seq + 1) % 256
+    return buf
+
+
+class Attacker:
+    """A peer with its own socket: sends frames to the vehicle's port, counts whatever comes back."""
+
+    def __init__(self, port: int):
+        self.dest = ("127.0.0.1", port)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.sent = 0
+
+    def send(self, *frames: bytes) -> None:
+        for f in frames:
+            try:
+                self.sock.sendto(f, self.dest)
+                self.sent += 1
+            except ConnectionRefusedError:  # an ICMP port unreachable for an earlier datagram: nobody there
+                pass
+
+    def received(self) -> list[bytes]:
+        got = []
+        while True:
+            try:
+                got.append(self.sock.recv(65535))
+            except ConnectionRefusedError:  # (not a datagram: the kernel's report of an earlier one)
+                continue
+            except BlockingIOError:
+                return got
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def frame(p, msg) -> bytes:
+    """msg packed by packer p (its sequence number advanced)."""
+    buf = msg.pack(p)
     p.seq = (p.seq + 1) % 256
     return buf
 

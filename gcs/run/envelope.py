@@ -1,0 +1,193 @@
+"""The supervisor's safety envelope: the last line of defence between the controllers and the vehicles.
+
+Pure functions on numbers (no I/O, no clock), independent of the controllers, so that whatever a
+controller (or an impostor on its zenoh key) commands, a vehicle is never commanded outside the
+mission's limits:
+
+- `clamp_command(u, focal, env, position)`: a command u = (vx, vy, vz [m/s, world ENU], dlambda/dt
+  [lens unit/s]) clamped to `[limits]` (horizontal speed, climb, zoom rate), the zoom target
+  focal + dlambda/dt dt to the lens range; with the vehicle's own position, the velocity that would carry
+  it further out of the altitude range or the geofence is reduced (`BRAKE_GAIN` x the distance left
+  to the boundary, nothing at or beyond it). Non-finite input is refused (None).
+- `check_state(position, env)`: None inside the envelope (altitude range and geofence, each widened by
+  `margin`), else the reason. The supervisor holds a vehicle outside it.
+
+The brake is looser than the controller's own barriers (limits_gain 1/s in the paper's mission): a
+correct controller is never braked, only a wrong one.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from gcs.core.controller import Limits
+
+__all__ = ["BRAKE_GAIN", "Clamped", "Envelope", "check_state", "clamp_command", "fence_distance"]
+
+BRAKE_GAIN = 4.0  # [1/s] outward velocity allowed per metre left to the envelope's boundary
+_TOL = 1e-6  # relative excess below which a clamp is numerical noise (the QP's tolerance), not reported
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """What the supervisor enforces: the mission's limits, its geofence (the domain polygon, ccw, which
+    the fields of view's centres, i.e. the vehicles' x, y, stay in), the margin [m] beyond which a
+    vehicle's own state is out, and the control period dt [s]."""
+
+    speed: float
+    climb: float
+    zoom_rate: float
+    z_min: float
+    z_max: float
+    focal_min: float
+    focal_max: float
+    polygon: np.ndarray
+    margin: float
+    dt: float
+
+    @classmethod
+    def of(cls, limits: Limits, polygon: np.ndarray, margin: float, dt: float) -> Envelope:
+        poly = np.asarray(polygon, dtype=float).reshape(-1, 2)
+        if _signed_area(poly) < 0:
+            poly = poly[::-1].copy()
+        return cls(float(limits.speed), float(limits.climb), float(limits.zoom_rate), float(limits.z_min),
+                   float(limits.z_max), float(limits.focal_min), float(limits.focal_max), poly, float(margin),
+                   float(dt))
+
+
+@dataclass(frozen=True)
+class Clamped:
+    """A command after the envelope: velocity (3,) world ENU [m/s], zoom rate, the zoom target focal
+    length, and what was changed (empty: the command was within the limits)."""
+
+    velocity: np.ndarray
+    zoom_rate: float
+    focal: float
+    notes: tuple[str, ...]
+
+    @property
+    def u(self) -> np.ndarray:
+        return np.array([*self.velocity, self.zoom_rate])
+
+
+def _signed_area(poly: np.ndarray) -> float:
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+
+
+def _edges(poly: np.ndarray):
+    """(start point, unit direction, outward unit normal, length) of each edge of a ccw polygon."""
+    for a, b in zip(poly, np.roll(poly, -1, axis=0), strict=True):
+        d = b - a
+        n = float(np.hypot(*d))
+        if n <= 0:
+            continue
+        d = d / n
+        yield a, d, np.array([d[1], -d[0]]), n
+
+
+def fence_distance(xy, polygon: np.ndarray) -> float:
+    """Signed distance [m] from a point to the boundary of a convex polygon: > 0 inside, < 0 outside."""
+    p = np.asarray(xy, dtype=float)[:2]
+    poly = np.asarray(polygon, dtype=float)
+    if _signed_area(poly) < 0:
+        poly = poly[::-1]
+    inside = True
+    best = math.inf
+    for a, d, nrm, length in _edges(poly):
+        rel = p - a
+        if float(rel @ nrm) > 0:
+            inside = False
+        s = min(max(float(rel @ d), 0.0), length)
+        best = min(best, float(np.hypot(*(rel - s * d))))
+    return best if inside else -best
+
+
+def check_state(position, env: Envelope) -> str | None:
+    """None if the vehicle's world position (x, y, z) is inside the envelope widened by env.margin, else
+    the reason (altitude or geofence, with the numbers)."""
+    p = np.asarray(position, dtype=float)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        return f"position {p.tolist()} is not 3 finite numbers"
+    z, m = float(p[2]), env.margin
+    if z < env.z_min - m:
+        return f"altitude {z:.2f} m below z_min {env.z_min:g} m - margin {m:g} m"
+    if z > env.z_max + m:
+        return f"altitude {z:.2f} m above z_max {env.z_max:g} m + margin {m:g} m"
+    d = fence_distance(p[:2], env.polygon)
+    if d < -m:
+        return f"({p[0]:.2f}, {p[1]:.2f}) is {-d:.2f} m outside the geofence (margin {m:g} m)"
+    return None
+
+
+def _brake(v: np.ndarray, position: np.ndarray, env: Envelope, notes: list[str]) -> np.ndarray:
+    """Outward velocity limited to BRAKE_GAIN x the distance left to the boundary (0 at or beyond it)."""
+    v = v.copy()
+    z = float(position[2])
+    up_room, down_room = env.z_max - z, z - env.z_min
+    if v[2] > BRAKE_GAIN * max(up_room, 0.0):
+        notes.append(f"climb {v[2]:.2f} m/s braked at z = {z:.2f} m (z_max {env.z_max:g} m)")
+        v[2] = BRAKE_GAIN * max(up_room, 0.0)
+    elif -v[2] > BRAKE_GAIN * max(down_room, 0.0):
+        notes.append(f"descent {-v[2]:.2f} m/s braked at z = {z:.2f} m (z_min {env.z_min:g} m)")
+        v[2] = -BRAKE_GAIN * max(down_room, 0.0)
+    xy = position[:2]
+    h = v[:2].copy()
+    for _ in range(3):  # at a corner, removing one edge's outward part can leave some for the other
+        changed = False
+        for a, _d, nrm, _len in _edges(env.polygon):
+            room = -float((xy - a) @ nrm)  # distance inside this edge's line (negative beyond it)
+            out = float(h @ nrm)
+            allowed = BRAKE_GAIN * max(room, 0.0)
+            if out > allowed + 1e-12:
+                h = h - (out - allowed) * nrm
+                changed = True
+        if not changed:
+            break
+    else:
+        h = np.zeros(2)  # should not happen on a convex polygon; stop rather than push out
+    if not np.allclose(h, v[:2], atol=1e-9):
+        notes.append(f"horizontal ({v[0]:.2f}, {v[1]:.2f}) m/s braked to ({h[0]:.2f}, {h[1]:.2f}) at "
+                     f"({xy[0]:.2f}, {xy[1]:.2f}) (geofence)")
+        v[:2] = h
+    return v
+
+
+def clamp_command(u, focal: float, env: Envelope, position=None) -> Clamped | None:
+    """u = (vx, vy, vz, dlambda/dt) -> the command the vehicle may get; focal: the focal length last
+    commanded (where the zoom target starts); position: the vehicle's world (x, y, z) for the brake, or
+    None. None (refused) if u or focal are not finite."""
+    uu = np.asarray(u, dtype=float)
+    if uu.shape != (4,) or not np.all(np.isfinite(uu)) or not math.isfinite(focal):
+        return None
+    notes: list[str] = []
+    v = uu[:3].copy()
+    h = float(np.hypot(v[0], v[1]))
+    if h > env.speed:
+        if h > env.speed * (1 + _TOL):
+            notes.append(f"horizontal speed {h:.3g} m/s > speed {env.speed:g} m/s")
+        v[:2] *= env.speed / h
+    if abs(v[2]) > env.climb:
+        if abs(v[2]) > env.climb * (1 + _TOL):
+            notes.append(f"vertical speed {v[2]:.3g} m/s beyond climb {env.climb:g} m/s")
+        v[2] = math.copysign(env.climb, v[2])
+    rate = float(uu[3])
+    if abs(rate) > env.zoom_rate:
+        if abs(rate) > env.zoom_rate * (1 + _TOL):
+            notes.append(f"zoom rate {rate:.3g} beyond zoom_rate {env.zoom_rate:g}")
+        rate = math.copysign(env.zoom_rate, rate)
+    if position is not None:
+        p = np.asarray(position, dtype=float)
+        if p.shape == (3,) and np.all(np.isfinite(p)):
+            v = _brake(v, p, env, notes)
+    target = focal + rate * env.dt
+    lo, hi = env.focal_min, env.focal_max
+    if target < lo or target > hi:  # the lens range is a hard limit
+        if target < lo - _TOL * (hi - lo) or target > hi + _TOL * (hi - lo):
+            notes.append(f"focal length {target:.3g} outside the lens range [{lo:g}, {hi:g}]")
+        target = min(max(target, lo), hi)
+        rate = (target - focal) / env.dt if env.dt > 0 else 0.0
+    return Clamped(v, float(rate), float(target), tuple(notes))
