@@ -100,3 +100,62 @@ def test_loopback_config_on_real_zenoh():
         token.undeclare()
         s = live.recv()
         assert s.kind == zenoh.SampleKind.DELETE
+
+
+def test_config_dict_security_keys_never_hold_the_password():
+    from protocol.zenoh_config import TlsFiles, UserPassword, bus_access_control
+
+    acl = bus_access_control("m", [0, 1])
+    d = p.config_dict("router", listen=[7447], dictionary_file="/k/zenoh-users", access_control=acl)
+    assert d["transport/auth/usrpwd/dictionary_file"] == "/k/zenoh-users" and d["access_control"] is acl
+    c = p.config_dict("client", connect=[7447], user="agent-1")
+    assert c["transport/auth/usrpwd/user"] == "agent-1" and "transport/auth/usrpwd/password" not in c
+    login = UserPassword("agent-1", "s3cret-pw")
+    assert "s3cret-pw" not in repr(login)
+    cfg = p.loopback_config("client", connect=[7447], login=login)
+    assert json.loads(cfg.get_json("transport/auth/usrpwd/user")) == "agent-1"
+    with pytest.raises(ValueError, match="empty password"):
+        p.loopback_config("client", connect=[7447], login=UserPassword("agent-1", ""))
+    with pytest.raises(ValueError, match="user name"):
+        p.config_dict("client", connect=[7447], user="a:b")
+    # TLS: a tls/ endpoint needs its files; the router's certificate and key, the client's root CA.
+    with pytest.raises(ValueError, match="certificate"):
+        p.config_dict("router", listen=["tls/127.0.0.1:7447"])
+    t = p.config_dict("router", listen=["tls/127.0.0.1:7447"], tls=TlsFiles("r.pem", "r.key"))
+    assert t["transport/link/tls/listen_certificate"] == "r.pem"
+    assert t["transport/link/tls/listen_private_key"] == "r.key"
+    t = p.config_dict("client", connect=["tls/127.0.0.1:7447"], tls=TlsFiles(root_ca="ca.pem"))
+    assert t["transport/link/tls/root_ca_certificate"] == "ca.pem"
+    with pytest.raises(ValueError, match="root CA"):
+        p.config_dict("client", connect=["tls/127.0.0.1:7447"], tls=TlsFiles("r.pem", "r.key"))
+    assert p.endpoint(7447, scheme="tls") == "tls/127.0.0.1:7447"
+    with pytest.raises(ValueError):
+        p.config_dict("client", connect=["udp/127.0.0.1:7447"])
+
+
+def test_bus_access_control_gives_each_agent_its_own_keys():
+    import numpy as np
+
+    from protocol.zenoh_config import SUPERVISOR_USER, agent_user, bus_access_control
+
+    acl = bus_access_control("m", np.array([0, 7]))  # the mission's ids, numpy or not
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    rules = {r["id"]: r for r in acl["rules"]}
+    assert rules["agent-7-publish"]["key_exprs"] == ["coverage/m/agent/7/edges", "coverage/m/agent/7/command"]
+    assert rules["agent-7-publish"]["flows"] == ["ingress"] and rules["agent-7-publish"]["messages"] == ["put"]
+    assert rules["agent-7-token"]["key_exprs"] == ["coverage/m/alive/7"]
+    assert rules["supervisor-all"]["key_exprs"] == ["coverage/m/**"]
+    # Agents put nothing else: every other rule that allows a put is egress only (what they receive).
+    for r in acl["rules"]:
+        if "put" in r["messages"] and "ingress" in r["flows"]:
+            assert r["id"] in ("agent-0-publish", "agent-7-publish", "supervisor-all")
+        if "declare_subscriber" in r["messages"] and "ingress" in r["flows"]:
+            assert not any(k.endswith("/command") for k in r["key_exprs"]) or r["id"] == "supervisor-all"
+    subjects = {s["id"]: s["usernames"] for s in acl["subjects"]}
+    assert subjects == {"supervisor": [SUPERVISOR_USER], "agent-0": ["agent-0"], "agent-7": ["agent-7"]}
+    policies = {pol["id"]: pol for pol in acl["policies"]}
+    assert "agent-0-publish" not in policies["agent-7"]["rules"] and policies["agent-7"]["subjects"] == ["agent-7"]
+    assert agent_user(np.int64(3)) == "agent-3"
+    for bad in ("a/b", "*", True):
+        with pytest.raises(ValueError):
+            agent_user(bad)
