@@ -53,7 +53,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from gcs.mission import Mission, MissionError
+from gcs.mission import Mission, check_value, key_error
 from protocol.geodesy import GeoOrigin
 from protocol.mavlink import AUTOPILOT_COMPID, CAMERA_COMPID
 
@@ -68,47 +68,37 @@ _VEHICLES: dict[str, Any] = {"sysids": [], "autopilot_compid": AUTOPILOT_COMPID,
                              "signing_key": "", "signing_keys": []}
 
 
-# --- value checks -------------------------------------------------------------------------------------------
-# The same checks as the mission loader's, with its error wording, until these sections are checked by
-# gcs.mission's own checker; they stay together here so that the switch replaces this block only.
-def _fail(key: str, value: Any, why: str) -> MissionError:
-    return MissionError(f"{key} = {value!r}: {why}")
-
-
+# --- value checks: the mission loader's own (gcs.mission.check_value, key_error), plus ranges ------------
 def _pos(key: str, v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
-        raise _fail(key, v, "must be a positive number")
-    return float(v)
+    return float(check_value("pos", key, v))
 
 
 def _nonneg(key: str, v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
-        raise _fail(key, v, "must be a number >= 0")
-    return float(v)
+    return float(check_value("nonneg", key, v))
 
 
 def _within(key: str, v: Any, lo: float, hi: float, unit: str, positive: bool = True) -> float:
     """A number within (lo, hi] (positive) or [lo, hi]: the physical bounds of a key."""
-    if (isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v)
-            or not (lo < v <= hi if positive else lo <= v <= hi)):
+    f = float(check_value("num", key, v))
+    if not (lo < f <= hi if positive else lo <= f <= hi):
         span = f"{'>' if positive else '>='} {lo:g} and <= {hi:g} {unit}"
-        raise _fail(key, v, f"must be a number {span}")
-    return float(v)
+        raise key_error(key, v, f"must be a number {span}")
+    return f
 
 
 def _int(key: str, v: Any, lo: int, hi: int) -> int:
     if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-        raise _fail(key, v, f"must be an integer within {lo}..{hi}")
+        raise key_error(key, v, f"must be an integer within {lo}..{hi}")
     return v
 
 
 def _section(m: Mission, name: str, defaults: dict[str, Any]) -> dict[str, Any]:
     raw = m.extra.get(name, {})
     if not isinstance(raw, dict):
-        raise _fail(name, raw, "must be a table of keys")
+        raise key_error(name, raw, "must be a table of keys")
     unknown = sorted(set(raw) - set(defaults))
     if unknown:
-        raise _fail(f"{name}.{unknown[0]}", raw[unknown[0]], f"unknown key (known: {', '.join(sorted(defaults))})")
+        raise key_error(f"{name}.{unknown[0]}", raw[unknown[0]], f"unknown key (known: {', '.join(sorted(defaults))})")
     return {**defaults, **raw}
 
 
@@ -163,34 +153,35 @@ def run_settings(m: Mission) -> RunSettings:
     veh = _section(m, "vehicles", _VEHICLES)
     host = net["zenoh_host"]
     if not isinstance(host, str) or not host or any(ch in host for ch in "/ "):
-        raise _fail("network.zenoh_host", host, "must be a host name or address")
+        raise key_error("network.zenoh_host", host, "must be a host name or address")
     origin = net["origin"]
     if (not isinstance(origin, list) or len(origin) != 3
             or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in origin)
             or not (-89 <= origin[0] <= 89 and -180 <= origin[1] <= 180)):
-        raise _fail("network.origin", origin, "must be [lat (-89..89), lon (-180..180), alt m]")
+        raise key_error("network.origin", origin, "must be [lat (-89..89), lon (-180..180), alt m]")
     sysids = veh["sysids"]
     if not isinstance(sysids, list) or (sysids and len(sysids) != m.n):
-        raise _fail("vehicles.sysids", sysids, f"must be a list of {m.n} system ids (one per agent) or empty")
+        raise key_error("vehicles.sysids", sysids, f"must be a list of {m.n} system ids (one per agent) or empty")
     sysids = [_int(f"vehicles.sysids[{k}]", s, 1, 254) for k, s in enumerate(sysids)]
     key = veh["signing_key"]
     if not isinstance(key, str) or "\0" in key:
-        raise _fail("vehicles.signing_key", key, "must be the path of a key file (a string), or \"\"")
+        raise key_error("vehicles.signing_key", key, "must be the path of a key file (a string), or \"\"")
     keys = veh["signing_keys"]
     if (not isinstance(keys, list) or (keys and len(keys) != m.n)
             or not all(isinstance(x, str) and x and "\0" not in x for x in keys)):
-        raise _fail("vehicles.signing_keys", keys, f"must be a list of {m.n} key file paths (one per agent) or empty")
+        raise key_error("vehicles.signing_keys", keys,
+                        f"must be a list of {m.n} key file paths (one per agent) or empty")
     paths = {}
     for name in ("credentials", "tls_certificate", "tls_private_key", "tls_root_ca"):
         v = net[name]
         if not isinstance(v, str) or "\0" in v:
-            raise _fail(f"network.{name}", v, "must be the path of a file (a string), or \"\"")
+            raise key_error(f"network.{name}", v, "must be the path of a file (a string), or \"\"")
         paths[name] = v
     if bool(paths["tls_certificate"]) != bool(paths["tls_private_key"]):
-        raise _fail("network.tls_certificate", paths["tls_certificate"],
+        raise key_error("network.tls_certificate", paths["tls_certificate"],
                     "tls_certificate and tls_private_key go together (the router's certificate and its key)")
     if len(set(sysids)) != len(sysids):
-        raise _fail("vehicles.sysids", sysids, "system ids must be unique")
+        raise key_error("vehicles.sysids", sysids, "system ids must be unique")
     return RunSettings(
         zenoh_port=_int("network.zenoh_port", net["zenoh_port"], 0, 65535), zenoh_host=host,
         link_timeout=_pos("network.link_timeout", net["link_timeout"]),
