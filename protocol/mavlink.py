@@ -12,7 +12,6 @@ import hashlib
 import hmac
 import math
 import os
-import stat
 import string
 import time
 from dataclasses import dataclass, field
@@ -22,6 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .files import private_file_problem
 from .frames import enu_to_ned, yaw_enu_to_ned
 
 __all__ = [
@@ -251,17 +251,11 @@ def parse_signing_keys(data: bytes, where: str = "key") -> list[bytes]:
 def check_private_file(path: Path) -> os.stat_result:
     """The stat of `path` if it is a regular file of this user that nobody else may read or write; else
     SigningKeyError with the reason (and the chmod that fixes it)."""
-    try:
-        st = path.stat()
-    except OSError as exc:
-        raise SigningKeyError(f"{path}: cannot read the key file: {exc.strerror or exc}") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise SigningKeyError(f"{path}: not a regular file")
-    if hasattr(os, "getuid") and st.st_uid != os.getuid():
-        raise SigningKeyError(f"{path}: owned by user {st.st_uid}, not by this user ({os.getuid()})")
-    if st.st_mode & 0o077:
-        raise SigningKeyError(f"{path}: group or others may access it (mode {stat.S_IMODE(st.st_mode):04o}); a key "
-                              f"file must be private: chmod 600 {path}")
+    st, why = private_file_problem(path)
+    if st is None:
+        raise SigningKeyError(f"{path}: cannot read the key file: {why}")
+    if why is not None:
+        raise SigningKeyError(f"{path}: a key file must be private: {why}")
     if st.st_size > MAX_KEY_FILE_BYTES:
         raise SigningKeyError(f"{path}: {st.st_size} bytes, too large for a key file")
     return st

@@ -37,13 +37,7 @@ class Envelope:
     the fields of view's centres, i.e. the vehicles' x, y, stay in), the margin [m] beyond which a
     vehicle's own state is out, and the control period dt [s]."""
 
-    speed: float
-    climb: float
-    zoom_rate: float
-    z_min: float
-    z_max: float
-    focal_min: float
-    focal_max: float
+    limits: Limits
     polygon: np.ndarray
     margin: float
     dt: float
@@ -53,9 +47,7 @@ class Envelope:
         poly = np.asarray(polygon, dtype=float).reshape(-1, 2)
         if _signed_area(poly) < 0:
             poly = poly[::-1].copy()
-        return cls(float(limits.speed), float(limits.climb), float(limits.zoom_rate), float(limits.z_min),
-                   float(limits.z_max), float(limits.focal_min), float(limits.focal_max), poly, float(margin),
-                   float(dt))
+        return cls(limits, poly, float(margin), float(dt))
 
 
 @dataclass(frozen=True)
@@ -113,10 +105,10 @@ def check_state(position, env: Envelope) -> str | None:
     if p.shape != (3,) or not np.all(np.isfinite(p)):
         return f"position {p.tolist()} is not 3 finite numbers"
     z, m = float(p[2]), env.margin
-    if z < env.z_min - m:
-        return f"altitude {z:.2f} m below z_min {env.z_min:g} m - margin {m:g} m"
-    if z > env.z_max + m:
-        return f"altitude {z:.2f} m above z_max {env.z_max:g} m + margin {m:g} m"
+    if z < env.limits.z_min - m:
+        return f"altitude {z:.2f} m below z_min {env.limits.z_min:g} m - margin {m:g} m"
+    if z > env.limits.z_max + m:
+        return f"altitude {z:.2f} m above z_max {env.limits.z_max:g} m + margin {m:g} m"
     d = fence_distance(p[:2], env.polygon)
     if d < -m:
         return f"({p[0]:.2f}, {p[1]:.2f}) is {-d:.2f} m outside the geofence (margin {m:g} m)"
@@ -127,12 +119,12 @@ def _brake(v: np.ndarray, position: np.ndarray, env: Envelope, notes: list[str])
     """Outward velocity limited to BRAKE_GAIN x the distance left to the boundary (0 at or beyond it)."""
     v = v.copy()
     z = float(position[2])
-    up_room, down_room = env.z_max - z, z - env.z_min
+    up_room, down_room = env.limits.z_max - z, z - env.limits.z_min
     if v[2] > BRAKE_GAIN * max(up_room, 0.0):
-        notes.append(f"climb {v[2]:.2f} m/s braked at z = {z:.2f} m (z_max {env.z_max:g} m)")
+        notes.append(f"climb {v[2]:.2f} m/s braked at z = {z:.2f} m (z_max {env.limits.z_max:g} m)")
         v[2] = BRAKE_GAIN * max(up_room, 0.0)
     elif -v[2] > BRAKE_GAIN * max(down_room, 0.0):
-        notes.append(f"descent {-v[2]:.2f} m/s braked at z = {z:.2f} m (z_min {env.z_min:g} m)")
+        notes.append(f"descent {-v[2]:.2f} m/s braked at z = {z:.2f} m (z_min {env.limits.z_min:g} m)")
         v[2] = -BRAKE_GAIN * max(down_room, 0.0)
     xy = position[:2]
     h = v[:2].copy()
@@ -166,25 +158,25 @@ def clamp_command(u, focal: float, env: Envelope, position=None) -> Clamped | No
     notes: list[str] = []
     v = uu[:3].copy()
     h = float(np.hypot(v[0], v[1]))
-    if h > env.speed:
-        if h > env.speed * (1 + _TOL):
-            notes.append(f"horizontal speed {h:.3g} m/s > speed {env.speed:g} m/s")
-        v[:2] *= env.speed / h
-    if abs(v[2]) > env.climb:
-        if abs(v[2]) > env.climb * (1 + _TOL):
-            notes.append(f"vertical speed {v[2]:.3g} m/s beyond climb {env.climb:g} m/s")
-        v[2] = math.copysign(env.climb, v[2])
+    if h > env.limits.speed:
+        if h > env.limits.speed * (1 + _TOL):
+            notes.append(f"horizontal speed {h:.3g} m/s > speed {env.limits.speed:g} m/s")
+        v[:2] *= env.limits.speed / h
+    if abs(v[2]) > env.limits.climb:
+        if abs(v[2]) > env.limits.climb * (1 + _TOL):
+            notes.append(f"vertical speed {v[2]:.3g} m/s beyond climb {env.limits.climb:g} m/s")
+        v[2] = math.copysign(env.limits.climb, v[2])
     rate = float(uu[3])
-    if abs(rate) > env.zoom_rate:
-        if abs(rate) > env.zoom_rate * (1 + _TOL):
-            notes.append(f"zoom rate {rate:.3g} beyond zoom_rate {env.zoom_rate:g}")
-        rate = math.copysign(env.zoom_rate, rate)
+    if abs(rate) > env.limits.zoom_rate:
+        if abs(rate) > env.limits.zoom_rate * (1 + _TOL):
+            notes.append(f"zoom rate {rate:.3g} beyond zoom_rate {env.limits.zoom_rate:g}")
+        rate = math.copysign(env.limits.zoom_rate, rate)
     if position is not None:
         p = np.asarray(position, dtype=float)
         if p.shape == (3,) and np.all(np.isfinite(p)):
             v = _brake(v, p, env, notes)
     target = focal + rate * env.dt
-    lo, hi = env.focal_min, env.focal_max
+    lo, hi = env.limits.focal_min, env.limits.focal_max
     if target < lo or target > hi:  # the lens range is a hard limit
         if target < lo - _TOL * (hi - lo) or target > hi + _TOL * (hi - lo):
             notes.append(f"focal length {target:.3g} outside the lens range [{lo:g}, {hi:g}]")

@@ -22,12 +22,12 @@ import os
 import re
 import secrets
 import shutil
-import stat
 import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 
 from gcs.mission import MissionError
+from protocol.files import private_file_problem
 from protocol.zenoh_config import SUPERVISOR_USER, UserPassword, agent_user
 
 __all__ = ["AGENTS_FILE", "USERS_FILE", "CredentialsError", "RunCredentials", "agent_file", "check_private",
@@ -50,20 +50,10 @@ def agent_file(agent_id: int | str) -> str:
 
 def check_private(path: str | Path, what: str = "credentials file") -> os.stat_result:
     """The file's stat if it is a regular file of this user that neither group nor others may access."""
-    p = Path(path)
-    try:
-        st = p.stat()
-    except FileNotFoundError:
-        raise CredentialsError(f"{what} {str(p)!r}: no such file (make one with `gcs keys init DIR`)") from None
-    except OSError as exc:
-        raise CredentialsError(f"{what} {str(p)!r}: {exc.strerror}") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise CredentialsError(f"{what} {str(p)!r}: not a regular file")
-    if hasattr(os, "getuid") and st.st_uid != os.getuid():
-        raise CredentialsError(f"{what} {str(p)!r}: owned by uid {st.st_uid}, not by this user")
-    if st.st_mode & 0o077:
-        raise CredentialsError(f"{what} {str(p)!r}: group or others may access it (mode "
-                               f"{stat.S_IMODE(st.st_mode):04o}); run `chmod 600 {p}`")
+    st, why = private_file_problem(path)
+    if why is not None or st is None:
+        hint = " (make one with `gcs keys init DIR`)" if st is None and why == "no such file" else ""
+        raise CredentialsError(f"{what} {str(path)!r}: {why}{hint}")
     return st
 
 
