@@ -51,7 +51,7 @@ def simulate(mission: Mission, cbf: bool | None = None, duration: float | None =
         for k in range(steps):
             t = k * mission.dt
             ts = team.step(states, active)
-            cost, n_holes = step_metrics(states, grid, cfg)
+            cost, n_holes = step_metrics(states, grid, cfg, mission.polygon)
             out["states"][k], out["grad"][k], out["u_nom"][k], out["u"][k] = states, ts.grad, ts.u_nom, ts.u
             scal["H"][k], scal["H_C"][k], scal["H_O"][k] = cost
             scal["h_min"][k] = np.nan if ts.h_min is None else ts.h_min
@@ -62,7 +62,7 @@ def simulate(mission: Mission, cbf: bool | None = None, duration: float | None =
                     writer.event(t, "qp_fallback", status, agent=agent)
             if writer:
                 writer.step(t, ids, states, active, ts.grad, ts.u_nom, ts.u, cost.H, cost.H_C, cost.H_O,
-                            n_holes, ts.h_min)
+                            n_holes, ts.h_min, slack=ts.slack)
             states = states + ts.u * mission.dt
             if progress:
                 progress(k + 1, steps)

@@ -1,4 +1,4 @@
-"""One agent's controller on the paper mission: perceive + decide, hole constraints, limits, alpha."""
+"""One agent's controller on the paper mission: perceive + decide, hole guards, limits, the nominal law, alpha."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gcs.core.barrier import shared_barrier
 from gcs.core.controller import Gains, decide, perceive
 from gcs.mission import load_mission
 from tests.reference import h_ijk
@@ -70,10 +71,10 @@ def test_filtered_input_meets_every_constraint(mission, grid, case):
     states = _states(mission, case)
     per, out = _run_team(mission, grid, cfg, states)
     by_id = {int(i): states[k] for k, i in enumerate(mission.ids)}
-    n_barriers = 0
+    tris = set()
     for i, d in out.items():
         p = by_id[i]
-        assert d.status == "solved"
+        assert d.status == "solved" and d.slack <= 1e-9
         u = d.u
         # Limits: horizontal speed, climb, zoom rate.
         assert math.hypot(u[0], u[1]) <= cfg.limits.speed + 1e-9
@@ -81,15 +82,22 @@ def test_filtered_input_meets_every_constraint(mission, grid, case):
         assert abs(u[3]) <= cfg.limits.zoom_rate + 1e-9
         (lz, hz), (ll, hl) = _limits(cfg, p)
         assert lz - 1e-9 <= u[2] <= hz + 1e-9 and ll - 1e-9 <= u[3] <= hl + 1e-9
-        # Hole constraints: grad h . u >= -alpha(h) for every barrier, to 1e-8.
         for j, k, h in d.barriers:
-            b = h_ijk(p, by_id[j], by_id[k], cfg.model.r, cfg.cbf.M)
-            assert b.h == pytest.approx(h, rel=1e-12)
-            assert b.grad @ u >= -cfg.alpha(b.h) - 1e-8
-            n_barriers += 1
+            assert h_ijk(p, by_id[j], by_id[k], cfg.model.r, cfg.cbf.M).h == pytest.approx(h, rel=1e-12)
+            tris.add(tuple(sorted((i, j, k))))
         if d.barriers:
             assert d.h_min == min(h for _, _, h in d.barriers)
-    assert n_barriers >= 6  # two triangles, each seen by its three agents
+    # Hole guards: each triangle's members together keep the shared barrier's first-order decrease
+    # within its budget, each taking a third (no neighbour gradients passed here).
+    assert len(tris) == 2  # the two triangles of the square
+    for tri in tris:
+        B = shared_barrier(*(by_id[m] for m in tri), cfg.model.r, cfg.cbf.M).B
+        for m in tri:
+            others = [by_id[o] for o in tri if o != m]
+            sb = shared_barrier(by_id[m], *others, cfg.model.r, cfg.cbf.M)
+            assert sb.B == pytest.approx(B, abs=1e-9)
+            assert sb.B <= sb.h + 1e-12  # B_T never exceeds a member's own h
+            assert sb.grad @ out[m].u >= -cfg.alpha(B) / 3 - 1e-8
 
 
 def test_paper_square_has_two_triangles_seen_by_all_members(mission, grid):
@@ -110,19 +118,24 @@ def test_paper_square_has_two_triangles_seen_by_all_members(mission, grid):
             assert i in per[j].edges
 
 
-def test_a_barrier_is_active_somewhere(mission, grid):
-    # Not vacuous: in the paper's start the filter changes some agent's nominal input, and there the
-    # binding constraint is a hole barrier (grad h . u = -alpha(h)).
-    cfg = mission.controller_config()
+def test_a_barrier_binds_near_the_margin(mission, grid):
+    # Not vacuous: zoomed in until the shared barrier is nearly 0 (B_T = 0.004), the nominal inputs would
+    # drive it below 0 in one step; the filter changes them and the step keeps B_T >= 0 for both triangles.
     states = mission.initial_states()
-    _, out = _run_team(mission, grid, cfg, states)
-    by_id = {int(i): states[k] for k, i in enumerate(mission.ids)}
-    active = 0
-    for i, d in out.items():
-        for j, k, h in d.barriers:
-            g = h_ijk(by_id[i], by_id[j], by_id[k], cfg.model.r, cfg.cbf.M).grad
-            active += abs(g @ d.u + cfg.alpha(h)) <= 1e-7
-    assert active >= 1
+    states[:, 3] *= 1.05
+    by_id = {int(i): k for k, i in enumerate(mission.ids)}
+    after = {}
+    for cbf in (True, False):
+        cfg = mission.controller_config(cbf=cbf)
+        _, out = _run_team(mission, grid, cfg, states)
+        u = np.array([out[int(i)].u for i in mission.ids])
+        nxt = states + cfg.dt * u
+        tris = {tuple(sorted((i, j, k))) for i, d in out.items() for j, k, _ in d.barriers}
+        assert len(tris) == 2
+        after[cbf] = (u, [shared_barrier(*(nxt[by_id[m]] for m in t), cfg.model.r, cfg.cbf.M).B for t in tris])
+    assert np.abs(after[True][0] - after[False][0]).max() > 0.1
+    assert min(after[True][1]) >= -1e-4
+    assert min(after[False][1]) < -0.01
 
 
 @pytest.mark.parametrize("case", ["initial", "perturbed"])
@@ -144,14 +157,15 @@ def test_without_cbf_u_is_the_clipped_nominal(mission, grid, case):
         assert d.status == "solved"
 
 
-def test_nominal_is_gain_times_gradient(mission, grid):
+def test_nominal_is_the_gradient_in_the_qp_metric(mission, grid):
+    # u_nom = W^-1 K dH/dp: gain on the position, zoom_gain / w_lambda (in mm: 1e5 * 1e-6 = 0.1) on the zoom.
     cfg = mission.controller_config(cbf=False)
     states = mission.initial_states()
     per, out = _run_team(mission, grid, cfg, states)
     for i, d in out.items():
         g = per[i].grad
         k = cfg.gains
-        np.testing.assert_allclose(d.u_nom, [k.gain * g[0], k.gain * g[1], k.gain * g[2], k.zoom_gain * g[3]])
+        np.testing.assert_allclose(d.u_nom, [k.gain * g[0], k.gain * g[1], k.gain * g[2], k.zoom_gain / 0.1 * g[3]])
 
 
 def test_speed_limit_binds_with_a_large_gain(mission, grid):
@@ -177,12 +191,15 @@ def test_alpha_is_an_extended_class_k_function(mission):
     assert np.all(np.diff(a) > 0)  # strictly increasing
     assert np.all(np.sign(a) == np.sign(hs))
     pos = hs > 0
-    assert np.all(a[pos] <= hs[pos] / cfg.dt + 1e-12)
-    # alpha_gain = 1 in the paper mission: alpha(h) = h^3 while h^3 <= h / dt (h <= sqrt(20) = 4.47).
+    # Discrete time: one step spends at most half of a positive margin, and pulls a negative one back
+    # to 0 in one step.
+    assert np.all(a[pos] <= hs[pos] / (2 * cfg.dt) + 1e-12)
+    np.testing.assert_allclose(a[~pos], hs[~pos] / cfg.dt)
+    # alpha_gain = 1 in the paper mission: alpha(h) = h^3 while h^3 <= h / (2 dt) (h <= sqrt(10)).
     assert cfg.alpha(0.5) == pytest.approx(0.125)
-    # The cap: with a large gain alpha(h) = h / dt.
+    # The cap: with a large gain alpha(h) = h / (2 dt).
     big = dataclasses.replace(cfg, cbf=dataclasses.replace(cfg.cbf, alpha_gain=1e6))
-    assert big.alpha(0.5) == pytest.approx(0.5 / cfg.dt)
+    assert big.alpha(0.5) == pytest.approx(0.5 / (2 * cfg.dt))
 
 
 @pytest.mark.parametrize("z", [3.0, 9.0])

@@ -175,3 +175,113 @@ def test_equality_row_reports_exact_when_approached_from_above():
     res = qp.solve(np.array([2.0, 0.0, 0.0, 0.0]), np.array([[1.0, 0.0, 0.0, 0.0]]), np.array([1.0]),
                    np.array([1.0]), np.zeros(4))
     assert res.exact
+
+
+# ---- soft rows (slack with an exact L1 penalty) and the exact dual active-set completion ---------------
+
+
+def _soft_random(rng, k_hard, k_soft, feasible=True):
+    A = rng.normal(size=(k_hard + k_soft, 4))
+    u0 = rng.normal(size=4)
+    Au0 = A @ u0
+    lo = Au0 - rng.uniform(0.0, 1.0, k_hard + k_soft)
+    hi = Au0 + rng.uniform(0.0, 1.0, k_hard + k_soft)
+    hi[k_hard:] = INF  # soft rows are lower bounds
+    if not feasible:
+        lo[k_hard:] += rng.uniform(0.5, 3.0, k_soft)  # usually more than the hard rows allow
+    soft = np.r_[np.zeros(k_hard), np.ones(k_soft)]
+    return u0 + 3 * rng.normal(size=4), A, lo, hi, soft
+
+
+@pytest.mark.parametrize("w_lambda", [1.0, 1e-6, 1e5])
+def test_satisfiable_soft_rows_give_the_all_hard_answer(w_lambda):
+    # The exact penalty: when every soft row can hold, the answer is the all-hard one and no slack is used.
+    rng = np.random.default_rng(31)
+    qp = FilterQP(6, w_lambda, soft_rows=6)
+    w = np.array([1.0, 1.0, 1.0, w_lambda])
+    for trial in range(40):
+        u_nom, A, lo, hi, soft = _soft_random(rng, 1 + trial % 4, 1 + trial % 3)
+        res = qp.solve(u_nom, A, lo, hi, np.full(4, 99.0), soft=soft)
+        assert res.status == "solved"
+        assert res.max_slack <= 1e-7 * (1 + np.abs(lo).max())
+        Au = A @ res.u
+        assert np.all(Au >= lo - 1e-8 * (1 + np.abs(lo))) and np.all(Au <= hi + 1e-8 * (1 + np.abs(hi)))
+        ref = _brute_force(u_nom, A, lo, hi, w)
+        ours, theirs = ((x - u_nom) @ (w * (x - u_nom)) for x in (res.u, ref))
+        assert ours <= theirs + 1e-7 * (1 + theirs)  # the enumeration is not exact at w 1e-6
+        if w_lambda >= 1.0:
+            np.testing.assert_allclose(res.u, ref, rtol=1e-6, atol=1e-6)
+
+
+def test_unsatisfiable_soft_rows_give_way_and_hard_rows_never_do():
+    rng = np.random.default_rng(32)
+    qp = FilterQP(6, 1e5, soft_rows=6)
+    relaxed = 0
+    for trial in range(40):
+        u_nom, A, lo, hi, soft = _soft_random(rng, 2 + trial % 3, 1 + trial % 4, feasible=False)
+        res = qp.solve(u_nom, A, lo, hi, np.full(4, 99.0), soft=soft)
+        assert res.status == "solved"  # always an answer
+        Au = A @ res.u
+        hard = soft == 0
+        assert np.all(Au[hard] >= lo[hard] - 1e-9) and np.all(Au[hard] <= hi[hard] + 1e-9)
+        # Each soft row holds up to its reported slack (row units), which is never negative.
+        assert np.all(res.slack >= 0) and np.all(res.slack[hard] == 0)
+        assert np.all(Au[~hard] + res.slack[~hard] >= lo[~hard] - 1e-7 * (1 + np.abs(lo[~hard])))
+        relaxed += res.max_slack > 1e-6
+    assert relaxed > 10
+
+
+def test_least_violation_and_priorities_closed_form():
+    qp = FilterQP(2, 1.0, soft_rows=2)
+    # Hard u_x <= 1, soft u_x >= 3: the answer stops at the hard row, slack 2.
+    res = qp.solve(np.zeros(4), np.array([[1.0, 0, 0, 0], [1.0, 0, 0, 0]]), np.array([-INF, 3.0]),
+                   np.array([1.0, INF]), np.zeros(4), soft=np.array([0.0, 1.0]))
+    np.testing.assert_allclose(res.u, [1.0, 0, 0, 0], atol=1e-9)
+    assert res.slack[1] == pytest.approx(2.0, abs=1e-9)
+    # Two soft rows in conflict, u_x >= 1 (tier 10) and -u_x >= 1 (tier 1): the higher tier holds.
+    res = qp.solve(np.zeros(4), np.array([[1.0, 0, 0, 0], [-1.0, 0, 0, 0]]), np.array([1.0, 1.0]),
+                   np.full(2, INF), np.zeros(4), soft=np.array([10.0, 1.0]))
+    assert res.u[0] == pytest.approx(1.0, abs=1e-9)
+    assert res.slack[0] == pytest.approx(0.0, abs=1e-9) and res.slack[1] == pytest.approx(2.0, abs=1e-9)
+
+
+def test_a_soft_row_with_an_upper_bound_is_refused():
+    with pytest.raises(ValueError):
+        FilterQP(2, 1.0, soft_rows=2).solve(np.zeros(4), np.eye(4)[:1], np.zeros(1), np.ones(1), np.zeros(4),
+                                            soft=np.ones(1))
+
+
+def test_cheap_zoom_and_a_huge_nominal_zoom_rate_are_solved():
+    # From a random mission: w_lambda (in the lens unit) 2.5e-6, the nominal zoom rate 6.5e4 mm/s against
+    # a 2 mm/s limit; OSQP alone hit its iteration limit here (the exact completion answers).
+    qp = FilterQP(13, np.array([1.0, 1.0, 1.0, 2.4692e-06]), soft_rows=4)
+    oct_ = np.array([[np.cos(a), np.sin(a), 0, 0] for a in np.arange(4) * np.pi / 4])
+    A = np.vstack([oct_, np.eye(4)[2:], [[0.91606, -0.072698, 0.7493, -0.44228]]])
+    lo = np.r_[np.full(4, -0.92388), -0.5, -1.9652, -0.71761]
+    hi = np.r_[np.full(4, 0.92388), 0.5, 2.0, INF]
+    u_nom = np.array([-0.17355, -0.048988, 0.16468, 6.4668e4])
+    res = qp.solve(u_nom, A, lo, hi, np.zeros(4), soft=np.r_[np.zeros(6), 1.0])
+    assert res.status == "solved" and res.exact
+    assert res.u[3] <= 2.0 + 1e-9 and A[6] @ res.u >= lo[6] - 1e-9
+
+
+def test_dual_active_set_is_exact_on_random_projections():
+    from gcs.core.qp import _dual_active_set
+
+    rng = np.random.default_rng(33)
+    for trial in range(100):
+        n, k = 4 + trial % 4, 3 + trial % 8
+        A = rng.normal(size=(k, n))
+        A /= np.linalg.norm(A, axis=1)[:, None]
+        x1 = rng.normal(size=n)
+        lo, hi = A @ x1 - rng.uniform(0, 1, k), A @ x1 + rng.uniform(0, 1, k)
+        lo[rng.random(k) < 0.3] = -INF
+        hi[rng.random(k) < 0.5] = INF
+        if trial % 5 == 0:  # a repeated row and an equality row
+            A[1], lo[1], hi[1] = A[0], lo[0], hi[0]
+            lo[2] = hi[2] = A[2] @ x1
+        x0 = x1 + 3 * rng.normal(size=n)
+        ok, x, kkt = _dual_active_set(x0, A, lo, hi, 1e-12)
+        assert ok and kkt <= 1e-9
+        if n == 4:
+            np.testing.assert_allclose(x, _brute_force(x0, A, lo, hi, np.ones(4)), atol=1e-7)

@@ -104,3 +104,41 @@ def radical_center(p_i: np.ndarray, p_j: np.ndarray, p_k: np.ndarray, r: float) 
 
     Raises ValueError when two centres coincide or the three are collinear (Assumption 2 fails)."""
     return h_ijk(p_i, p_j, p_k, r, 0.0).v
+
+
+SMOOTH_MAX = 0.02  # [m] temperature of the smooth maximum of the three radii in the shared barrier
+
+
+def smooth_max(d: np.ndarray) -> tuple[float, np.ndarray]:
+    """tau log sum exp(d / tau) (between max d and max d + tau log len(d)) and its weights (softmax)."""
+    top = float(np.max(d))
+    e = np.exp((np.asarray(d, float) - top) / SMOOTH_MAX)
+    s = float(np.sum(e))
+    return top + SMOOTH_MAX * math.log(s), e / s
+
+
+class SharedBarrier(NamedTuple):
+    """B: the triangle's barrier [m^2]; grad: dB/dp_i (4,); h: agent i's own h_ijk; power: the power of the
+    radical centre (< 0: the three fields of view share it, the triangle is filled)."""
+
+    B: float
+    grad: np.ndarray
+    h: float
+    power: float
+
+
+def shared_barrier(p_i: np.ndarray, p_j: np.ndarray, p_k: np.ndarray, r: float, M: float) -> SharedBarrier:
+    """The triangle's shared barrier B_T = h_ijk + 2 M (Delta_i - smax(Delta_i, Delta_j, Delta_k)), seen
+    from agent i, and its gradient in p_i.
+
+    h_ijk = -pi - 2 M Delta_i + M^2 with pi the power of the radical centre (the same for the three
+    circles), so B_T = -pi - 2 M smax(Delta) + M^2 is the same function for the three members, and
+    B_T <= min(h_ijk, h_jki, h_kij): B_T >= 0 keeps every member's paper barrier >= 0.
+    Raises ValueError when the centres are collinear (Assumption 2 fails)."""
+    p_i = np.asarray(p_i, float).reshape(4)
+    b = h_ijk(p_i, p_j, p_k, r, M)
+    di = float(fov_radius(p_i[2], p_i[3], r))
+    dm, w = smooth_max(np.array([di, fov_radius(p_j[2], p_j[3], r), fov_radius(p_k[2], p_k[3], r)]))
+    d_delta = np.array([0.0, 0.0, r / p_i[3], -r * p_i[2] / p_i[3] ** 2])
+    power = float((b.v[0] - p_i[0]) ** 2 + (b.v[1] - p_i[1]) ** 2) - di * di
+    return SharedBarrier(b.h + 2.0 * M * (di - dm), b.grad + 2.0 * M * (1.0 - w[0]) * d_delta, b.h, power)

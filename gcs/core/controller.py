@@ -2,45 +2,88 @@
 
 Two steps per control period, as a distributed team runs them:
 1. `perceive`: from the neighbours' states, the coverage gradient dH/dp_i (eq. 13), agent i's edges in
-   G and the regular triangles around i. The edges are the neighbour data the agent publishes.
-2. `decide`: with the neighbours' published edges, the triangles of G around i, their barriers h_ijk,
-   and the filter QP (eq. 21) with the limits, giving u_i = (vx, vy, vz, dlambda/dt).
+   G (the neighbour data it publishes), the regular triangles around i and the "pockets": the power-
+   diagram neighbours whose field of view does not meet i's yet, but whose meeting would close a loop.
+2. `decide`: the hole guards around i (every filled regular triangle, every pocket about to be sealed),
+   their barriers, and the filter QP (eq. 21) with the limits, giving u_i = (vx, vy, vz, dlambda/dt).
 
-Nominal input: u_nom = K dH/dp_i with K = diag(gain, gain, gain, zoom_gain) (the paper leaves the gain
-implicit). Class-K function of the hole barriers: for h >= 0, alpha(h) = min(alpha_gain h^3, h / dt),
-the paper's h^3 capped so that one step of length dt cannot spend more than the whole margin h; for
-h < 0 (neighbours moved in the same step, Assumption 1), alpha(h) = limits_gain h, a linear pull back
-that h^3 (vanishingly weak near 0) would not give.
-Altitude, focal length, geofence and separation are linear barriers with gain min(limits_gain, 1/dt),
-which keeps them forward invariant in discrete time.
+Nominal input, in the QP's metric: u_nom = W^-1 K dH/dp_i with W = diag(1, 1, 1, w_lambda) (the paper's
+weight, converted to the lens unit) and K = diag(gain, gain, gain, zoom_gain); the QP minimises
+(u - u_nom)^T W K^-1 (u - u_nom). Then W K^-1 u_nom = dH/dp_i: the filter is a projection in the metric
+the nominal law is the gradient of, so the filtered input climbs H whenever u = 0 is allowed (see "The
+hole guarantee" in docs/design.md).
+
+The hole guards, each a soft row of the QP (a slack with an exact L1 penalty; the limits are hard):
+- a filled regular triangle T = {i, j, k} (its radical centre inside the three fields of view) carries
+  the barrier B_T = h_ijk + 2 M (Delta_i - smax(Delta_i, Delta_j, Delta_k)) <= min(h_ijk, h_jki, h_kij),
+  the same function for its three members. Each member holds a share b_i of the discrete-time decrease
+  budget: grad_i B_T . u_i >= b_i with sum b = -alpha(B_T - level_T), so that the three together keep
+  B_T(k+1) >= B_T(k) - dt alpha(B_T(k) - level_T) to first order although all three move in the same
+  step (Assumption 1 is not needed). Without the neighbours' gradients the shares are thirds; with them
+  (`nbr_grads`) they are the triangle's joint filter's (`_allocation`): a member may decrease B_T faster
+  while the others make up for it, by at most TRADE_CAP (B_T - level_T) per step, the third staying the
+  guarantee and the rest asked for at a lower priority. level_T is 0, or below 0 for a triangle that
+  entered the filled set inside the margin (it ratchets up to 0).
+- a pocket: a power-diagram edge {i, k} crossing the segment of centres, with the two fields of view
+  apart by less than a few steps' worth of closing: g = |c_i - c_k| - Delta_i - Delta_k >= POCKET_GAP,
+  each of the two taking half: grad_i g . u_i >= -alpha_g(g - POCKET_GAP) / 2.
+Over the step, each guard is then evaluated exactly where the answer takes this agent (the partners
+where they are): a row that overestimated the change is replaced by its secant and the QP solved once
+more, and if a guard would still fall by more than its share the input is backed off towards holding.
+Per-agent memory (`GuardMemory`, optional) keeps what was guarded at the last step, so that a guard
+persists while its barrier dips below 0 (the triangles a flip of the triangulation creates are filled
+as the old ones were, and are guarded from the step they appear).
+
+Class-K functions (discrete time): alpha(h) = min(alpha_gain h^3, h / (2 dt)) for h >= 0, the paper's
+h^3 capped so that one step spends at most half the margin; alpha(h) = h / dt for h < 0, a pull back to 0
+in one step. alpha_g(g) = g / (2 dt) for g >= 0, g / dt below.
+Altitude, focal length and geofence are hard linear barriers with gain min(limits_gain, 1/dt), forward
+invariant in discrete time; outside the geofence their demand is capped to what the speed limit allows
+(towards the nearest point of Q). Separation rows are soft, with a higher penalty than the holes.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
 
-from gcs.core.barrier import hole_barriers
+from gcs.core.barrier import hole_barriers, smooth_max
 from gcs.core.coverage import FieldCache, LocalCoverage, local_coverage
 from gcs.core.grid import Grid
-from gcs.core.neighbours import fov_overlap, power_edges, regular_triangles
+from gcs.core.neighbours import critical_power_edges, fov_overlap, power_edges, regular_triangles
 from gcs.core.qp import FilterQP
 from gcs.core.sensing import SensingModel, fov_radius
 
-MAX_HOLE_ROWS = 24
+# Metres per lens unit: mission files give focal lengths (and r) in millimetres. The paper's w_lambda is
+# per (m/s)^2 of focal-length rate; in the lens unit it is w_lambda * LENS_UNIT^2 per (mm/s)^2.
+LENS_UNIT = 1e-3
+MAX_SOFT_ROWS = 32  # hole guards (triangles, pockets) and separation rows per agent
+MAX_HOLE_ROWS = MAX_SOFT_ROWS  # (the former name)
 MAX_SEPARATION_ROWS = 8
+# Penalty tiers of the soft rows (see gcs.core.qp): separation gives way last, then the hole guards.
+TIER_HOLE = 1.0
+TIER_SEPARATION = 10.0
+TIER_TRADE = 0.1  # what a member is asked for beyond its third of a triangle's budget
+# A triangle's members may trade decrease budget (one decreasing B faster, the others making up for it)
+# by at most TRADE_CAP (B - level) per step, so that B stays above its level even if the trade fails.
+TRADE_CAP = 0.25
+ENTRY_BAND = 0.05  # [m^2] how far below its entry value a triangle that entered inside the margin may go
+STATELESS_BAND = 0.1  # [m^2] without memory: a filled triangle is guarded when B_T >= -STATELESS_BAND
+POCKET_STEPS = 3.0  # a pocket is guarded once its gap is within this many steps of closing at full rates
+POCKET_BASE = 0.05  # [m] ... plus this
+POCKET_GAP = 0.02  # [m] how far apart a guarded pocket's two fields of view stay
 _OCTAGON = np.array([[math.cos(a), math.sin(a)] for a in np.arange(4) * math.pi / 4])
 
 
 @dataclass(frozen=True)
 class Gains:
-    """Gradient-to-input gains of the nominal law u_nom = K dH/dp_i, K = diag(gain, gain, gain, zoom_gain)
-    (the mission file's [controller])."""
+    """Gradient-to-input gains K = diag(gain, gain, gain, zoom_gain) (the mission file's [controller]):
+    u_nom = W^-1 K dH/dp_i, W = diag(1, 1, 1, w_lambda in the lens unit)."""
 
     gain: float = 1e-3
     zoom_gain: float = 1e-3
@@ -49,13 +92,20 @@ class Gains:
 @dataclass(frozen=True)
 class BarrierSettings:
     """The hole barriers and the filter QP (the mission file's [cbf]): enabled; M: margin [m]; w_lambda:
-    QP weight of dlambda/dt; alpha_gain: gain of alpha(h); limits_gain: gain of the limit barriers."""
+    the weight of dlambda/dt in W, in the paper's unit (focal length in metres: per (m/s)^2; the QP uses
+    `w_lens` = w_lambda * LENS_UNIT^2 per (lens unit/s)^2); alpha_gain: gain of alpha(h) = h^3;
+    limits_gain: gain of the limit barriers."""
 
     enabled: bool
     M: float
     w_lambda: float
     alpha_gain: float = 1.0
     limits_gain: float = 1.0
+
+    @property
+    def w_lens(self) -> float:
+        """w_lambda per (lens unit/s)^2 (1e5 per (m/s)^2 is 0.1 per (mm/s)^2)."""
+        return self.w_lambda * LENS_UNIT**2
 
 
 @dataclass(frozen=True)
@@ -76,6 +126,18 @@ class Limits:
 
 
 @dataclass(frozen=True)
+class GuardMemory:
+    """One agent's hole guards at its last step (its own memory: a distributed agent knows only its own).
+
+    triangles: the guarded triangles, {own id, j, k} -> level (<= 0: the least B_T allowed); pairs: the
+    guarded pockets {own id, k}. A guard stays while its triangle (edge) is in the regular triangulation,
+    whatever its barrier's value; new ones are added as they qualify."""
+
+    triangles: Mapping[frozenset[int], float] = field(default_factory=dict)
+    pairs: frozenset[frozenset[int]] = frozenset()
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     """Everything an agent's controller needs. fence: (V, 2) ccw polygon the FOV centres stay in, or
     None; dt: control period [s]."""
@@ -89,9 +151,24 @@ class ControllerConfig:
 
     @property
     def rows(self) -> int:
+        """Hard rows of the QP: speed octagon (4), vz, dlambda/dt, geofence edges."""
         fence = 0 if self.fence is None else len(self.fence)
-        sep = MAX_SEPARATION_ROWS if self.limits.min_separation > 0 else 0
-        return MAX_HOLE_ROWS + len(_OCTAGON) + 2 + fence + sep
+        return len(_OCTAGON) + 2 + fence
+
+    @property
+    def soft_rows(self) -> int:
+        return MAX_SOFT_ROWS
+
+    @cached_property
+    def metric(self) -> np.ndarray:
+        """(4,) the QP's metric W K^-1, scaled so that its position entries are 1."""
+        g = self.gains
+        return np.array([1.0, 1.0, 1.0, self.cbf.w_lens * g.gain / g.zoom_gain])
+
+    def nominal(self, grad: np.ndarray) -> np.ndarray:
+        """u_nom = W^-1 K dH/dp_i: (gain g_xyz, zoom_gain / w_lens g_lambda)."""
+        g = np.asarray(grad, float)
+        return self.gains.gain * g / self.metric
 
     @cached_property
     def static_rows(self) -> np.ndarray:
@@ -105,47 +182,84 @@ class ControllerConfig:
 
     def make_qp(self) -> FilterQP:
         """A filter QP sized for this configuration (one per agent, reused every step)."""
-        return FilterQP(self.rows, self.cbf.w_lambda)
+        return FilterQP(self.rows, self.metric, soft_rows=self.soft_rows)
 
     def alpha(self, h: float) -> float:
-        """Extended class-K function of the hole barriers."""
+        """Extended class-K function of the hole barriers (discrete time, see the module docstring)."""
         if h >= 0:
-            return min(self.cbf.alpha_gain * h**3, h / self.dt)
-        return min(self.cbf.alpha_gain * h**3, min(self.cbf.limits_gain, 1.0 / self.dt) * h)
+            return min(self.cbf.alpha_gain * h**3, h / (2.0 * self.dt))
+        return h / self.dt
+
+    def alpha_gap(self, g: float) -> float:
+        """Extended class-K function of the pocket guards [m/s]."""
+        return g / (2.0 * self.dt) if g >= 0 else g / self.dt
+
+    def reach_rate(self, p: np.ndarray) -> np.ndarray:
+        """Fastest change of |c| + Delta of agents in states p (m, 4) [m/s]: how fast a field of view's
+        edge can move at the limits."""
+        p = np.asarray(p, float).reshape(-1, 4)
+        r, lim = self.model.r, self.limits
+        return lim.speed + r / p[:, 3] * lim.climb + r * p[:, 2] / p[:, 3] ** 2 * lim.zoom_rate
+
+    def pocket_band(self, p_i: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """(m,) gap [m] below which the pocket of agent i and agents p (m, 4) is guarded."""
+        return POCKET_STEPS * self.dt * (self.reach_rate(p_i)[0] + self.reach_rate(p)) + POCKET_BASE
 
 
 class Perception(NamedTuple):
     """grad: (4,) dH/dp_i; edges: ids j with (i, j) in G (agent i's neighbour data);
-    triangles: id pairs (j, k), j < k, with (i, j, k) a triangle of the regular triangulation."""
+    triangles: id pairs (j, k), j < k, with (i, j, k) a triangle of the regular triangulation;
+    pockets: ids k whose power-diagram edge with i crosses the segment of centres (the candidates for a
+    pocket guard: `decide` guards those whose fields of view are apart by less than the pocket band)."""
 
     grad: np.ndarray
     edges: frozenset[int]
     triangles: tuple[tuple[int, int], ...]
+    pockets: tuple[int, ...] = ()
 
 
 class Decision(NamedTuple):
-    """u_nom, u: (4,) nominal and filtered input; barriers: (j, k, h_ijk) per triangle of G around i;
-    status: "solved" or "fallback: ..."; h_min: least h_ijk (None without triangles)."""
+    """u_nom, u: (4,) nominal and filtered input; barriers: (j, k, h_ijk) per guarded triangle around i;
+    status: "solved" or "fallback: ..."; h_min: least h_ijk of the guarded triangles (None without);
+    slack: the largest relaxation of a guard [m^2/s for triangles, m/s for pockets] (0 when all hold);
+    memory: the guards to pass to the next step; pockets: (k, gap [m]) per guarded pocket;
+    entering: (j, k, h_ijk, level) per guarded triangle still below the margin (level < 0: it became
+    filled inside the margin and is held above its level; not counted in h_min);
+    hold_ok: u = 0 satisfies every row of the QP that gave u (then grad . u >= 0: the filtered input
+    climbs H to first order, see "The hole guarantee" in docs/design.md)."""
 
     u_nom: np.ndarray
     u: np.ndarray
     barriers: tuple[tuple[int, int, float], ...]
     status: str
     h_min: float | None
+    slack: float = 0.0
+    memory: GuardMemory | None = None
+    pockets: tuple[tuple[int, float], ...] = ()
+    entering: tuple[tuple[int, int, float, float], ...] = ()
+    hold_ok: bool = True
 
 
 def reaching(p_i: np.ndarray, nbr_states: np.ndarray, r: float) -> np.ndarray:
-    """(m,) bool: the neighbour's field of view overlaps agent i's (only those can change its controller)."""
+    """(m,) bool: the neighbour's field of view overlaps agent i's (only those can change its coverage)."""
     reach = fov_radius(nbr_states[:, 2], nbr_states[:, 3], r) + fov_radius(p_i[2], p_i[3], r)
     return np.linalg.norm(nbr_states[:, :2] - p_i[:2], axis=1) < reach
+
+
+def gaps(p_i: np.ndarray, nbr_states: np.ndarray, r: float) -> np.ndarray:
+    """(m,) |c_i - c_k| - Delta_i - Delta_k [m]: negative when the fields of view overlap."""
+    s = np.asarray(nbr_states, float).reshape(-1, 4)
+    return (np.linalg.norm(s[:, :2] - p_i[:2], axis=1) - fov_radius(s[:, 2], s[:, 3], r)
+            - fov_radius(p_i[2], p_i[3], r))
 
 
 def perceive(own_id: int, p_i: np.ndarray, nbr_ids: np.ndarray, nbr_states: np.ndarray, grid: Grid,
              cfg: ControllerConfig, cache: FieldCache | None = None,
              coverage: LocalCoverage | None = None) -> Perception:
-    """Agent i's gradient, G-edges and regular triangles from the states of the agents it hears of.
+    """Agent i's gradient, G-edges, regular triangles and pocket candidates from the agents it hears of.
 
-    nbr_ids: (m,) ids; nbr_states: (m, 4). Agents whose field of view does not overlap i's are ignored.
+    nbr_ids: (m,) ids; nbr_states: (m, 4). The coverage uses the agents whose field of view overlaps i's;
+    the triangulation also those within the pocket band of it (their power cells can border i's).
     cache: fields already computed this step (see FieldCache); results do not depend on it.
     coverage: `local_coverage` of i over the neighbours that reach it (in order), if already computed.
     """
@@ -154,30 +268,50 @@ def perceive(own_id: int, p_i: np.ndarray, nbr_ids: np.ndarray, nbr_states: np.n
     nbr_states = np.asarray(nbr_states, float).reshape(-1, 4)
     r = cfg.model.r
     reach = reaching(p_i, nbr_states, r)
-    ids, states = nbr_ids[reach], nbr_states[reach]
-    lc = coverage if coverage is not None else local_coverage(p_i, states, grid, cfg.model, cache)
+    lc = coverage if coverage is not None else local_coverage(p_i, nbr_states[reach], grid, cfg.model, cache)
+    gap = gaps(p_i, nbr_states, r)
+    band = cfg.pocket_band(p_i, nbr_states) if len(nbr_states) else np.zeros(0)
+    near = reach | (gap < 2.0 * band)
+    ids, states, gap = nbr_ids[near], nbr_states[near], gap[near]
     centres = np.vstack([p_i[:2], states[:, :2]])
     radii = np.concatenate([[fov_radius(p_i[2], p_i[3], r)], fov_radius(states[:, 2], states[:, 3], r)])
     all_ids = np.concatenate([[own_id], ids])
     pe = power_edges(centres, radii, all_ids)
     overlap = fov_overlap(centres, radii)
-    conic = set(lc.conic_neighbours)
-    edges = frozenset(int(ids[b - 1]) for a, b in pe if a == 0 and overlap[0, b] and (b - 1) in conic)
+    conic = {int(k) for k in nbr_ids[reach][list(lc.conic_neighbours)]}
+    edges = frozenset(int(all_ids[b]) for a, b in pe if a == 0 and overlap[0, b] and int(all_ids[b]) in conic)
     tris = tuple(sorted(tuple(sorted((int(all_ids[b]), int(all_ids[c])))) for a, b, c
                         in regular_triangles(centres, radii, all_ids, pe) if a == 0))
-    return Perception(lc.grad, edges, tris)  # type: ignore[arg-type]
+    cand = [(0, b) for a, b in sorted(pe) if a == 0]
+    pockets = tuple(sorted(int(all_ids[b]) for _, b in critical_power_edges(centres, radii, all_ids, cand)))
+    return Perception(lc.grad, edges, tris, pockets)  # type: ignore[arg-type]
 
 
 def _clip(x: float, bound: float) -> float:
     return min(max(x, -bound), bound)
 
 
-def _limit_rows(p_i: np.ndarray, nbr_states: np.ndarray, cfg: ControllerConfig
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rows A (k, 4) and bounds lo, hi (k,) of the speed, climb, zoom, altitude, focal-length, geofence
-    and separation limits. Row 4 is vz, row 5 dlambda/dt."""
+def _nearest_in_polygon(p: np.ndarray, ccw: np.ndarray) -> np.ndarray:
+    """The point of the convex ccw polygon (V, 2) nearest p (2,) (p itself when inside)."""
+    e = np.roll(ccw, -1, axis=0) - ccw
+    cross = e[:, 0] * (p[1] - ccw[:, 1]) - e[:, 1] * (p[0] - ccw[:, 0])
+    if np.all(cross >= 0):
+        return p.copy()
+    t = np.clip(np.einsum("ij,ij->i", p - ccw, e) / np.einsum("ij,ij->i", e, e), 0.0, 1.0)
+    foot = ccw + t[:, None] * e
+    return foot[int(np.argmin(np.linalg.norm(foot - p, axis=1)))]
+
+
+def _limit_rows(p_i: np.ndarray, cfg: ControllerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The hard rows A (k, 4) and bounds lo, hi (k,) of the speed, climb, zoom, altitude, focal-length and
+    geofence limits (row 4 is vz, row 5 dlambda/dt), and an input `safe` (4,) that satisfies all of them.
+
+    They are jointly feasible in every state: inside the envelope u = 0 satisfies them; outside the
+    altitude or focal range the vz / dlambda bounds become the climb / zoom rate towards it; outside the
+    geofence each edge's demand is capped by what u_f (towards the nearest point of Q, at most the speed
+    octagon's inscribed radius) gives along it, and `safe` holds u_f."""
     gamma = min(cfg.cbf.limits_gain, 1.0 / cfg.dt)
-    A = [cfg.static_rows]
+    A = cfg.static_rows
     a = cfg.limits.speed * math.cos(math.pi / 8)  # octagon inscribed in the speed circle
     z, lam = float(p_i[2]), float(p_i[3])
     low_z = _clip(-gamma * (z - cfg.limits.z_min), cfg.limits.climb)
@@ -186,60 +320,278 @@ def _limit_rows(p_i: np.ndarray, nbr_states: np.ndarray, cfg: ControllerConfig
     high_l = _clip(gamma * (cfg.limits.focal_max - lam), cfg.limits.zoom_rate)
     lo = [np.array([-a, -a, -a, -a, min(low_z, high_z), min(low_l, high_l)])]
     hi = [np.array([a, a, a, a, high_z, high_l])]
+    u_f = np.zeros(2)
     if cfg.fence is not None:
         n_in = cfg.static_rows[6:, :2]
-        lo.append(-gamma * np.einsum("ij,ij->i", n_in, p_i[:2] - cfg.fence))
+        demand = -gamma * np.einsum("ij,ij->i", n_in, p_i[:2] - cfg.fence)
+        if np.any(demand > 0):  # outside Q: head for its nearest point, no faster than the octagon allows
+            e = _nearest_in_polygon(p_i[:2], cfg.fence) - p_i[:2]
+            dist = float(np.hypot(e[0], e[1]))
+            if dist > 0:
+                u_f = e * min(gamma, a / dist)
+            demand = np.minimum(demand, n_in @ u_f)
+        lo.append(demand)
         hi.append(np.full(len(cfg.fence), math.inf))
-    if cfg.limits.min_separation > 0 and len(nbr_states):
-        diff = p_i[:3] - nbr_states[:, :3]
-        dist2 = np.sum(diff * diff, axis=1)
-        near = np.argsort(dist2)[:MAX_SEPARATION_ROWS]
-        A.append(np.hstack([2.0 * diff[near], np.zeros((len(near), 1))]))
-        lo.append(-gamma * (dist2[near] - cfg.limits.min_separation**2))
-        hi.append(np.full(len(near), math.inf))
-    return np.vstack(A), np.concatenate(lo), np.concatenate(hi)
+    lo_a, hi_a = np.concatenate(lo), np.concatenate(hi)
+    safe = np.array([u_f[0], u_f[1], min(max(0.0, lo_a[4]), hi_a[4]), min(max(0.0, lo_a[5]), hi_a[5])])
+    return A, lo_a, hi_a, safe
+
+
+def _separation_rows(p_i: np.ndarray, nbr_states: np.ndarray, cfg: ControllerConfig
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Soft rows 2 (p_i - p_j) . u >= -gamma (|p_i - p_j|^2 - min_separation^2) for the nearest agents."""
+    if not (cfg.limits.min_separation > 0 and len(nbr_states)):
+        return np.zeros((0, 4)), np.zeros(0)
+    gamma = min(cfg.cbf.limits_gain, 1.0 / cfg.dt)
+    diff = p_i[:3] - nbr_states[:, :3]
+    dist2 = np.sum(diff * diff, axis=1)
+    near = np.argsort(dist2)[:MAX_SEPARATION_ROWS]
+    return (np.hstack([2.0 * diff[near], np.zeros((len(near), 1))]),
+            -gamma * (dist2[near] - cfg.limits.min_separation**2))
+
+
+def _limited(u: np.ndarray, p: np.ndarray, cfg: ControllerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """u (4,) of an agent in state p (4,) clipped to its input limits (horizontal speed to the octagon's
+    inscribed circle, vz and dlambda/dt to their bounds), and those bounds (lo, hi) of (vz, dlambda/dt)."""
+    _, lo, hi, _ = _limit_rows(p, cfg)
+    a = cfg.limits.speed * math.cos(math.pi / 8)
+    out = np.array(u, float)
+    sp = math.hypot(out[0], out[1])
+    if sp > a:
+        out[:2] *= a / sp
+    out[2] = min(max(out[2], lo[4]), hi[4])
+    out[3] = min(max(out[3], lo[5]), hi[5])
+    return out, lo[4:6], hi[4:6]
+
+
+def _allocation(cfg: ControllerConfig, trio: np.ndarray, grads: np.ndarray, own_row: np.ndarray,
+                budget: float) -> np.ndarray:
+    """The shares b (3,) of a triangle's decrease budget, sum(b) = -budget: member m keeps
+    grad_m B_T . u_m >= b[m]. trio: (3, 4) states (this agent first), grads: (3, 4) their dH/dp.
+
+    The triangle's joint filter, min sum_m |u_m - u_nom_m|^2_W s.t. sum_m a_m . u_m >= -budget
+    (a_m = grad_m B_T), has u_m = u_nom_m + lam W^-1 a_m: member m contributes
+    d_m + lam q_m (d_m = a_m . u_nom_m, q_m = |a_m|^2 in W^-1), i.e. b_m = d_m - q_m / sum(q) (sum(d) + budget),
+    and each member's own filter with that row gives exactly the joint answer. u_nom_m is clipped to the
+    member's input limits first, and the extra a member is asked for is capped at 90 % of what its
+    limits allow (the rest goes to the others, as far as theirs allow). Every member computes the same
+    shares from the same states and gradients."""
+    r, M = cfg.model.r, cfg.cbf.M
+    a_rows = np.zeros((3, 4))
+    a_rows[0] = own_row
+    d_all = fov_radius(trio[:, 2], trio[:, 3], r)
+    for m, (o1, o2) in ((1, (0, 2)), (2, (0, 1))):
+        _, g, _, ok = hole_barriers(trio[m], trio[o1:o1 + 1], trio[o2:o2 + 1], r, M)
+        _, wts = smooth_max(np.array([d_all[m], d_all[o1], d_all[o2]]))
+        dd = np.array([0.0, 0.0, r / trio[m, 3], -r * trio[m, 2] / trio[m, 3] ** 2])
+        a_rows[m] = g[0] + 2.0 * M * (1.0 - wts[0]) * dd
+    inv = 1.0 / cfg.metric
+    d = np.zeros(3)
+    cap = np.zeros(3)
+    a_in = cfg.limits.speed * math.cos(math.pi / 8)
+    for m in range(3):
+        u, lo, hi = _limited(cfg.nominal(grads[m]), trio[m], cfg)
+        am = a_rows[m]
+        d[m] = float(am @ u)
+        cap[m] = (math.hypot(am[0], am[1]) * a_in + max(am[2] * lo[0], am[2] * hi[0])
+                  + max(am[3] * lo[1], am[3] * hi[1]))
+    q = np.einsum("ij,j,ij->i", a_rows, inv, a_rows)
+    if not (np.all(np.isfinite(d)) and q.sum() > 0):
+        return np.full(3, -budget / 3.0)
+    surplus = float(d.sum() + budget)
+    if surplus >= 0:
+        return d - surplus * q / q.sum()
+    need = -surplus  # what the members must add beyond their nominal contributions
+    extra = np.zeros(3)
+    room = np.maximum(0.9 * (cap - d), 0.0)
+    free = np.ones(3, dtype=bool)
+    for _ in range(3):
+        if need <= 0 or not free.any():
+            break
+        w = np.where(free, q, 0.0)
+        if w.sum() <= 0:
+            break
+        add = need * w / w.sum()
+        over = free & (extra + add > room)
+        if not over.any():
+            extra += add
+            need = 0.0
+            break
+        need -= float(np.sum(room[over] - extra[over]))
+        extra[over] = room[over]
+        free &= ~over
+    if need > 0:
+        extra += need * q / q.sum()  # beyond every member's room: shared anyway (the rows will give way)
+    return d + extra
+
+
+class _Guard(NamedTuple):
+    value: float  # barrier minus its level (the QP keeps it >= 0)
+    row: np.ndarray
+    lo: float
+    barrier: float  # the barrier's value now (B_T [m^2] or the gap g [m])
+    partners: np.ndarray  # (2, 4) the triangle's other two states, or (1, 4) the pocket's other state
+    tier: float = TIER_HOLE
+
+
+def _barrier_at(p_i: np.ndarray, gd: _Guard, cfg: ControllerConfig) -> float:
+    """The guard's barrier with agent i in state p_i and its partners where they are."""
+    r, M = cfg.model.r, cfg.cbf.M
+    if len(gd.partners) == 1:
+        return float(gaps(p_i, gd.partners, r)[0])
+    pj, pk = gd.partners[0:1], gd.partners[1:2]
+    h, _, _, ok = hole_barriers(p_i, pj, pk, r, M)
+    if not ok[0]:
+        return -math.inf
+    di = float(fov_radius(p_i[2], p_i[3], r))
+    dmax, _ = smooth_max(np.array([di, fov_radius(pj[0, 2], pj[0, 3], r), fov_radius(pk[0, 2], pk[0, 3], r)]))
+    return float(h[0]) + 2.0 * M * (di - dmax)
 
 
 def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.ndarray,
            nbr_states: np.ndarray, nbr_edges: Mapping[int, frozenset[int]], cfg: ControllerConfig,
-           qp: FilterQP) -> Decision:
-    """Agent i's filtered input from its perception, its neighbours' states and their published edges.
+           qp: FilterQP, memory: GuardMemory | None = None,
+           nbr_grads: Mapping[int, np.ndarray] | None = None) -> Decision:
+    """Agent i's filtered input from its perception and its neighbours' states.
 
-    A triangle (i, j, k) carries a barrier when all three of its edges are in G: (i, j) and (i, k) from
-    i's own edges, (j, k) from j's and k's published edges.
+    The guards come from the states alone (every member of a triangle computes the same), so
+    nbr_edges (the neighbours' published G-edges) is accepted for compatibility and not needed.
+    memory: the `Decision.memory` of this agent's previous step (None: no memory; a filled triangle is
+    then guarded when its barrier is at least -STATELESS_BAND).
+    nbr_grads: the neighbours' gradients dH/dp_j of this step (published with their edges), id -> (4,);
+    with them a triangle's decrease budget is shared as the triangle's joint filter would (`_allocation`),
+    without them (None, or a member missing) each member takes a third.
     """
+    del nbr_edges
     p_i = np.asarray(p_i, float)
     nbr_ids = np.asarray(nbr_ids, dtype=int).reshape(-1)
     nbr_states = np.asarray(nbr_states, float).reshape(-1, 4)
     where = {j: k for k, j in enumerate(nbr_ids.tolist())}
-    by_id = {j: nbr_states[where[j]] for jk in perception.triangles for j in jk if j in where}
-    g = perception.grad
-    u_nom = np.array([cfg.gains.gain * g[0], cfg.gains.gain * g[1], cfg.gains.gain * g[2], cfg.gains.zoom_gain * g[3]])
+    r, M = cfg.model.r, cfg.cbf.M
+    u_nom = cfg.nominal(perception.grad)
+    di = float(fov_radius(p_i[2], p_i[3], r))
+    d_delta = np.array([0.0, 0.0, r / p_i[3], -r * p_i[2] / p_i[3] ** 2])  # dDelta_i / dp_i
     barriers: list[tuple[int, int, float]] = []
-    rows: list[np.ndarray] = []
-    lo: list[float] = []
-    hi: list[float] = []
-    e = perception.edges
-    tris = [(j, k) for j, k in perception.triangles
-            if j in e and k in e and k in nbr_edges.get(j, ()) and j in nbr_edges.get(k, ())
-            and j in by_id and k in by_id]
+    guards: list[_Guard] = []
+    mem_tris: dict[frozenset[int], float] = {}
+    tris = [(j, k) for j, k in perception.triangles if j in where and k in where]
     if tris:
-        pj = np.array([by_id[j] for j, _ in tris])
-        pk = np.array([by_id[k] for _, k in tris])
-        hs, grads, _, ok = hole_barriers(p_i, pj, pk, cfg.model.r, cfg.cbf.M)
-        for (j, k), h, gh, good in zip(tris, hs, grads, ok, strict=True):
-            if not good:
-                continue  # collinear centres: no radical centre, no triangle (Assumption 2)
-            barriers.append((j, k, float(h)))
-            if cfg.cbf.enabled and len(barriers) <= MAX_HOLE_ROWS:
-                rows.append(gh)
-                lo.append(-cfg.alpha(float(h)))
-                hi.append(math.inf)
-    lim_A, lim_lo, lim_hi = _limit_rows(p_i, nbr_states, cfg)
-    A = np.vstack([lim_A, *rows]) if rows else lim_A
-    lo_a, hi_a = np.concatenate([lim_lo, lo]), np.concatenate([lim_hi, hi])
-    # Hold: no horizontal motion, altitude and zoom as close to still as their limit rows allow.
-    safe = np.array([0.0, 0.0, min(max(0.0, lo_a[4]), hi_a[4]), min(max(0.0, lo_a[5]), hi_a[5])])
-    result = qp.solve(u_nom, A, lo_a, hi_a, safe)
-    h_min = min((h for _, _, h in barriers), default=None)
-    return Decision(u_nom, result.u, tuple(barriers), result.status, h_min)
+        pj = np.array([nbr_states[where[j]] for j, _ in tris])
+        pk = np.array([nbr_states[where[k]] for _, k in tris])
+        hs, grads, vs, ok = hole_barriers(p_i, pj, pk, r, M)
+        for t, (j, k) in enumerate(tris):
+            if not ok[t]:
+                continue  # collinear centres: no radical centre (Assumption 2)
+            h = float(hs[t])
+            power = float((vs[t, 0] - p_i[0]) ** 2 + (vs[t, 1] - p_i[1]) ** 2) - di * di
+            key = frozenset((own_id, j, k))
+            dmax, wts = smooth_max(np.array([di, fov_radius(pj[t, 2], pj[t, 3], r),
+                                              fov_radius(pk[t, 2], pk[t, 3], r)]))
+            B = h + 2.0 * M * (di - dmax)
+            if memory is None:
+                level = 0.0 if power < 0 and B >= -STATELESS_BAND else None
+            elif key in memory.triangles:
+                old = memory.triangles[key]
+                level = 0.0 if B >= 0 else min(0.0, max(old, B - ENTRY_BAND))
+            else:
+                level = (0.0 if B >= 0 else B - ENTRY_BAND) if power < 0 else None
+            if level is None:
+                continue
+            mem_tris[key] = level
+            barriers.append((j, k, h))
+            row = grads[t] + 2.0 * M * (1.0 - wts[0]) * d_delta
+            budget = cfg.alpha(B - level)
+            share = -budget / 3.0
+            partners = np.array([pj[t], pk[t]])
+            if nbr_grads is not None and j in nbr_grads and k in nbr_grads:
+                trio = np.array([p_i, pj[t], pk[t]])
+                alloc = _allocation(cfg, trio, np.array([perception.grad, nbr_grads[j], nbr_grads[k]]), row, budget)
+                trade = alloc - share  # < 0: may decrease B beyond its third; > 0: asked to make up for it
+                sold = float(np.sum(np.maximum(-trade, 0.0)))
+                cap = TRADE_CAP * max(B - level, 0.0) / cfg.dt
+                if sold > cap:
+                    trade *= cap / sold
+                if trade[0] > 0:  # the third is the guarantee, the rest is asked for at a lower priority
+                    guards.append(_Guard(B - level, row, share + float(trade[0]), B, partners, TIER_TRADE))
+                else:
+                    share += float(trade[0])
+            guards.append(_Guard(B - level, row, share, B, partners))
+    pockets: list[tuple[int, float]] = []
+    mem_pairs: set[frozenset[int]] = set()
+    pk_ids = [k for k in perception.pockets if k in where]
+    if pk_ids:
+        ps = np.array([nbr_states[where[k]] for k in pk_ids])
+        g_all = gaps(p_i, ps, r)
+        band = cfg.pocket_band(p_i, ps)
+        for k, q, g, b in zip(pk_ids, ps, g_all, band, strict=True):
+            key = frozenset((own_id, k))
+            kept = memory is not None and key in memory.pairs and g < 2.0 * b
+            if not (kept or 0.0 <= g < b):
+                continue
+            mem_pairs.add(key)
+            pockets.append((k, float(g)))
+            dist = float(np.hypot(p_i[0] - q[0], p_i[1] - q[1]))
+            row = np.array([(p_i[0] - q[0]) / dist, (p_i[1] - q[1]) / dist, 0.0, 0.0]) - d_delta
+            gm = float(g) - POCKET_GAP  # the barrier: the two fields of view stay POCKET_GAP apart
+            guards.append(_Guard(gm, row, -cfg.alpha_gap(gm) / 2.0, float(g), q[None, :]))
+    lim_A, lim_lo, lim_hi, safe = _limit_rows(p_i, cfg)
+    sep_A, sep_lo = _separation_rows(p_i, nbr_states, cfg)
+    slack = 0.0
+    if cfg.cbf.enabled and guards:
+        room = MAX_SOFT_ROWS - len(sep_lo)
+        if len(guards) > room:  # keep the guards closest to their boundary
+            guards = sorted(guards, key=lambda gd: (gd.value, -gd.tier))[:room]
+        g_A = np.array([gd.row for gd in guards])
+        g_lo = np.array([gd.lo for gd in guards])
+    else:
+        g_A, g_lo = np.zeros((0, 4)), np.zeros(0)
+    A = np.vstack([lim_A, sep_A, g_A])
+    lo = np.concatenate([lim_lo, sep_lo, g_lo])
+    hi = np.concatenate([lim_hi, np.full(len(sep_lo) + len(g_lo), math.inf)])
+    tiers = np.concatenate([np.zeros(len(lim_lo)), np.full(len(sep_lo), TIER_SEPARATION),
+                            np.array([gd.tier for gd in guards]) if len(g_lo) else np.zeros(0)])
+    result = qp.solve(u_nom, A, lo, hi, safe, soft=tiers)
+    # Sampled data: a row is the first-order change of its barrier over the step. Evaluate the barrier
+    # exactly where this agent's answer u takes it (partners where they are). Where the first order
+    # overestimated it, replace the row by the secant through u = 0 and u (exact at both, so holding
+    # still stays allowed) and solve once more; then, if some guard would still fall by more than its
+    # share, back u off towards `safe` (u = 0 inside the envelope, where the change is exactly 0).
+    first = len(lim_lo) + len(sep_lo)
+    if len(g_lo) and result.status == "solved" and cfg.cbf.enabled:
+        owed = [gd.tier != TIER_TRADE for gd in guards]
+
+        def changes(u: np.ndarray) -> np.ndarray:
+            p_next = p_i + cfg.dt * u
+            return np.array([_barrier_at(p_next, gd, cfg) - gd.barrier for gd in guards]) / cfg.dt
+
+        u = result.u
+        uu = float(u @ u)
+        err = changes(u) - A[first:] @ u if uu > 1e-18 else np.zeros(len(g_lo))
+        bad = np.isfinite(err) & (err < -1e-9 * (1.0 + np.abs(g_lo)))
+        if bad.any():
+            A2 = A.copy()
+            A2[first:][bad] += (err[bad] / uu)[:, None] * u[None, :]
+            again = qp.solve(u_nom, A2, lo, hi, safe, soft=tiers)
+            if again.status == "solved":
+                result = again
+
+        def holds(u: np.ndarray) -> bool:
+            ch = changes(u)
+            return all(not ow or not np.isfinite(c) or c >= min(lt, 0.0) - 1e-9 * (1.0 + abs(lt))
+                       for ow, c, lt in zip(owed, ch, g_lo, strict=True))
+
+        if not holds(result.u):
+            for tau in (0.5, 0.25, 0.125, 0.0):
+                cand = safe + tau * (result.u - safe)
+                if tau == 0.0 or holds(cand):
+                    result = result._replace(u=cand)
+                    break
+    hold_ok = bool(np.all(lo <= 0.0) and np.all(hi >= 0.0))
+    if result.slack is not None and len(g_lo):
+        owed = np.array([gd.tier != TIER_TRADE for gd in guards])
+        slack = float(np.max(result.slack[first:][owed], initial=0.0))
+    levels = [mem_tris[frozenset((own_id, j, k))] for j, k, _ in barriers]
+    h_min = min((h for (_, _, h), lv in zip(barriers, levels, strict=True) if lv == 0.0), default=None)
+    entering = tuple((j, k, h, lv) for (j, k, h), lv in zip(barriers, levels, strict=True) if lv < 0.0)
+    return Decision(u_nom, result.u, tuple(barriers), result.status, h_min, slack,
+                    GuardMemory(mem_tris, frozenset(mem_pairs)), tuple(pockets), entering, hold_ok)

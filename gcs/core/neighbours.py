@@ -24,18 +24,22 @@ _TOL = 1e-12
 
 
 @njit(cache=True)
-def _power_edges(c: np.ndarray, w: np.ndarray, pairs: np.ndarray, tol: float) -> np.ndarray:
-    """(P,) bool: the power cells of pairs[p] = (a, b) share a segment longer than tol.
+def _power_spans(c: np.ndarray, w: np.ndarray, pairs: np.ndarray, tol: float) -> np.ndarray:
+    """(P, 4) rows (ok, lo, hi, foot) for pairs[p] = (a, b): whether the power cells of a and b share a
+    segment longer than tol, that segment as the interval [lo, hi] of t along the radical axis
+    P(t) = P0 + t d (P0 its point nearest the origin, d = the unit normal of c_b - c_a turned left), and
+    the t of the axis' foot on the line of centres (where a's power along the axis is least).
 
-    Along the radical axis P(t) = P0 + t d of a and b, every other circle k needs
-    pow_k - pow_a = alpha_k t + beta_k >= 0; the feasible t form an interval [lo, hi].
+    Along the axis every other circle k needs pow_k - pow_a = alpha_k t + beta_k >= 0; the feasible t form
+    the interval [lo, hi].
     """
     m = c.shape[0]
-    out = np.zeros(pairs.shape[0], dtype=np.bool_)
+    out = np.zeros((pairs.shape[0], 4))
     for p in range(pairs.shape[0]):
         a, b = pairs[p, 0], pairs[p, 1]
         nx, ny = c[b, 0] - c[a, 0], c[b, 1] - c[a, 1]
         nn = nx * nx + ny * ny
+        out[p, 1], out[p, 2], out[p, 3] = np.nan, np.nan, np.nan
         if nn == 0.0:
             continue
         sqa = c[a, 0] ** 2 + c[a, 1] ** 2
@@ -64,7 +68,10 @@ def _power_edges(c: np.ndarray, w: np.ndarray, pairs: np.ndarray, tol: float) ->
             if hi - lo <= tol:
                 ok = False
                 break
-        out[p] = ok and hi - lo > tol
+        ok = ok and hi - lo > tol
+        out[p, 0] = 1.0 if ok else 0.0
+        out[p, 1], out[p, 2] = lo, hi
+        out[p, 3] = dx * c[a, 0] + dy * c[a, 1]  # the foot: P0 + t d = c_a + s n for t = d . c_a
     return out
 
 
@@ -117,8 +124,24 @@ def power_edges(centres: np.ndarray, radii: np.ndarray, ids: np.ndarray,
     if m < 2 or (pairs is not None and not pairs):
         return set()
     ab = np.array(pairs, dtype=np.int64).reshape(-1, 2) if pairs is not None else _all_pairs(m)
-    keep = _power_edges(c, _weights(radii, ids), ab, _TOL)
+    keep = _power_spans(c, _weights(radii, ids), ab, _TOL)[:, 0] > 0
     return set(map(tuple, ab[keep].tolist()))
+
+
+def critical_power_edges(centres: np.ndarray, radii: np.ndarray, ids: np.ndarray,
+                         pairs: list[tuple[int, int]]) -> set[tuple[int, int]]:
+    """Of `pairs` (a, b) (indices into centres), the power edges that cross the segment of centres: the
+    power along their shared power-diagram edge is least inside the edge, at the foot of the radical axis.
+    Such an edge joins the union's topology on its own when the two fields of view first meet (it can
+    close a loop around an uncovered pocket); any other edge joins only together with a triangle next to
+    it (no change of topology)."""
+    c = np.ascontiguousarray(np.asarray(centres, float).reshape(-1, 2))
+    if not pairs:
+        return set()
+    ab = np.array(pairs, dtype=np.int64).reshape(-1, 2)
+    spans = _power_spans(c, _weights(radii, ids), ab, _TOL)
+    crit = (spans[:, 0] > 0) & (spans[:, 1] < spans[:, 3]) & (spans[:, 3] < spans[:, 2])
+    return set(map(tuple, ab[crit].tolist()))
 
 
 def regular_triangles(centres: np.ndarray, radii: np.ndarray, ids: np.ndarray,

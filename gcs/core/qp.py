@@ -1,17 +1,35 @@
-"""The per-agent safety filter, eq. (21): the input closest to the nominal one in the W metric that
-satisfies every barrier and limit row, solved with OSQP and checked before use.
+"""The per-agent safety filter, eq. (21) with soft barrier rows: the input closest to the nominal one in
+the metric W that satisfies every hard row, and every soft row as far as the hard rows allow.
 
-    min (u - u_nom)^T W (u - u_nom)   s.t.   lo <= A u <= hi,   W = diag(1, 1, 1, w_lambda)
+    min  (u - u_nom)^T W (u - u_nom) + sum_t rho_t s_t + |s|^2 / 2
+    s.t. lo_h <= A_h u <= hi_h                      (hard rows: the limits)
+         lo_s <= A_s u + n_s s,  s >= 0             (soft rows: the barriers, one slack each)
 
-u = (vx, vy, vz, dlambda/dt) [m/s, m/s, m/s, lens unit/s]. The solver works in v = sqrt(W) u, with
-unit-norm rows, so that w_lambda = 1e5 does not wreck its conditioning; one solver per agent is set up
-once with a fixed dense pattern and only updated afterwards.
+u = (vx, vy, vz, dlambda/dt) [m/s, m/s, m/s, lens unit/s]; W = diag(weights) (the controller passes its
+metric, see `ControllerConfig.metric`; a scalar w means diag(1, 1, 1, w)). The slack s_t is measured in
+the solver's scaled units (n_s: the row's norm there) and reported in the row's own units.
 
+Priorities: the hard rows are never relaxed (the caller keeps them jointly feasible: u = 0 or a braking
+input satisfies them). When every soft row can hold too, the answer is the all-hard one (slack 0):
+the L1 penalty is exact. Otherwise the soft rows give way, by (nearly) the least L1 relaxation weighted
+by rho_t = RHO (1 + |v_nom|) tier_t (a row of a higher tier gives way last); |s|^2 / 2 makes the
+problem strictly convex.
+
+The solver works in v = sqrt(W) u, with unit-norm rows, so that a heavy or a light zoom weight does not
+wreck the conditioning. In order, the first answer that passes its check is used:
+1. every row hard, on OSQP (one solver per agent and soft-row capacity, set up once with a fixed
+   sparsity pattern and only updated): the rows active at its answer are taken as the active set and
+   the projection onto them is solved exactly; used if it satisfies the KKT conditions (every row
+   feasible to 1e-10, every multiplier of the right sign);
+2. the same problem by the exact dual active-set method (Goldfarb-Idnani, `_dual_active_set`, finite,
+   with its own KKT certificate), which also proves it infeasible when it is;
+3. the soft problem, x = (v, s), by the dual active-set method: always feasible, so it always ends;
+4. the soft problem on OSQP at tight tolerances, refined; its own answer if within `ACCEPT`;
+5. else the fallback: the caller's `safe` input, with the reason in the status (the controller logs it
+   as a `qp_fallback` event).
 OSQP's own polishing is off: in osqp 1.1 it prints to stdout whenever no row is active, whatever
 `verbose` says (osqp issue #785), and it can accept a polished point far outside tolerance (#790).
-Instead the ADMM answer's near-active rows are taken as the active set and the projection onto them is
-solved exactly; that point is used when it satisfies the KKT conditions (every row feasible, every
-multiplier of the right sign), else the ADMM answer when it is within `ACCEPT`, else the fallback.
+OSQP runs at eps 1e-5 and at most 1000 iterations: it only has to find the active set.
 """
 
 from __future__ import annotations
@@ -24,22 +42,30 @@ import osqp
 import scipy.sparse as sp
 from numba import njit
 
-# A first pass at moderate tolerance usually finds the active set, which `refine` then solves exactly;
-# only when it does not is the problem solved again at tolerances far below any barrier's margin.
-SETTINGS = {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": False, "max_iter": 20000,
+# OSQP at moderate tolerance usually finds the active set, which `refine` then solves exactly; when it
+# does not, the dual active-set method does (see the module docstring).
+SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5, "polishing": False, "max_iter": 1000,
             "verbose": False, "warm_starting": True}
-TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-10}
-LOOSE = {"eps_abs": 1e-6, "eps_rel": 1e-6}
+TIGHT = {"eps_abs": 1e-9, "eps_rel": 1e-9}
+LOOSE = {"eps_abs": SETTINGS["eps_abs"], "eps_rel": SETTINGS["eps_rel"]}
+# The rows within these distances of a bound at OSQP's answer are tried in turn as the active set.
+ACTIVE_TOLS = (1e-6, 1e-5, 1e-4, 1e-3)
 # A returned u is accepted only if no row is violated by more than this (rows of unit norm in v).
 ACCEPT = 1e-7
+# The penalty of a soft row, per unit of its tier, in the scaled problem: RHO (1 + |v_nom|_inf). It only
+# matters when the soft rows cannot all hold (otherwise steps 1-2 give the all-hard answer): a
+# multiplier of the all-hard problem is about |v - v_nom| over the sine of the angle between active rows,
+# so a violation is traded for moving closer to u_nom only at rates beyond that.
+RHO = 1e4
 INF = math.inf
 
 
 @njit(cache=True)
-def _refine(v0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np.ndarray, tol: float
-           ) -> tuple[bool, np.ndarray]:
+def _refine(v0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np.ndarray, tol: float,
+            sign_tol: float) -> tuple[bool, np.ndarray]:
     """Exact minimiser of |v - v0|^2 over lo <= A v <= hi, guessed from an approximate one `v`: project v0
-    onto the rows active at v (within tol); (True, point) if that point satisfies the KKT conditions."""
+    onto the rows active at v (within tol); (True, point) if that point satisfies the KKT conditions
+    (every row feasible, every multiplier of the right sign to within sign_tol)."""
     k = A.shape[0]
     Av = A @ v
     at_lo = Av - lo <= tol
@@ -51,13 +77,12 @@ def _refine(v0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np
         bs = np.where(at_lo[act], lo[act], hi[act])
         mu = np.linalg.lstsq(As @ As.T, As @ v0 - bs)[0]
         cand = v0 - As.T @ mu
-        big = 1.0 + np.max(np.abs(mu))
         for q in range(act.size):
             r = act[q]
             if at_lo[r] and at_hi[r]:
                 continue  # an equality row's multiplier may have either sign
             # Lower-bound rows need mu <= 0, upper-bound rows mu >= 0 (v = v0 + A^T y, y >= 0 on lower).
-            if (-mu[q] if at_lo[r] else mu[q]) < -1e-9 * big:
+            if (-mu[q] if at_lo[r] else mu[q]) < -sign_tol:
                 return False, cand
     Ac = A @ cand
     limit = 1e-10 if act.size else 1e-12
@@ -67,15 +92,97 @@ def _refine(v0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np
     return True, cand
 
 
+@njit(cache=True)
+def _dual_active_set(x0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float
+                     ) -> tuple[bool, np.ndarray, float]:
+    """The exact minimiser of |x - x0|^2 / 2 over lo <= A x <= hi by the dual active-set method of
+    Goldfarb and Idnani (1983) with the identity Hessian: start at x0, add the most violated row, step
+    along its normal projected on the active rows' null space, dropping active rows whose multiplier
+    would turn negative, until no row is violated by more than tol. Finite; (False, x) if the rows are
+    infeasible (or it does not finish in 20 (k + n) steps). The third value is the KKT residual of the
+    answer: |x - x0 - sum_j u_j n_j| (stationarity with the method's own multipliers u >= 0, n_j the active
+    rows' inward normals), which `FilterQP` checks."""
+    k, n = A.shape
+    x = x0.copy()
+    act = np.zeros(n + 1, dtype=np.int64)  # active rows, signed: +(r + 1) lower bound, -(r + 1) upper
+    u = np.zeros(n + 1)  # their multipliers (>= 0)
+    q = 0
+    for _ in range(20 * (k + n)):
+        # The most violated row, oriented as n_p . x >= b_p.
+        worst, p, sgn = tol, -1, 0
+        Ax = A @ x
+        for r in range(k):
+            if lo[r] - Ax[r] > worst:
+                worst, p, sgn = lo[r] - Ax[r], r, 1
+            elif Ax[r] - hi[r] > worst:
+                worst, p, sgn = Ax[r] - hi[r], r, -1
+        if p < 0:
+            res = x - x0
+            for j in range(q):
+                rj = abs(act[j]) - 1
+                res -= u[j] * (A[rj] if act[j] > 0 else -A[rj])
+                if u[j] < -1e-12:
+                    return False, x, np.inf
+            return True, x, float(np.sqrt(res @ res))
+        npv = sgn * A[p]
+        bp = lo[p] if sgn > 0 else -hi[p]
+        up = 0.0
+        for _inner in range(2 * n + 2):
+            if q > 0:
+                N = np.empty((n, q))
+                for j in range(q):
+                    rj = abs(act[j]) - 1
+                    N[:, j] = A[rj] if act[j] > 0 else -A[rj]
+                G = N.T @ N
+                rr = np.linalg.lstsq(G, N.T @ npv)[0]
+                z = npv - N @ rr
+            else:
+                rr = np.zeros(0)
+                z = npv.copy()
+            t1, drop = np.inf, -1
+            for j in range(q):
+                if rr[j] > 1e-12 and u[j] / rr[j] < t1:
+                    t1, drop = u[j] / rr[j], j
+            zz = float(z @ z)
+            # n_p in the span of the active rows (to rounding): only the multipliers move.
+            t2 = max(bp - float(npv @ x), 0.0) / zz if zz > 1e-18 * float(npv @ npv) else np.inf
+            t = min(t1, t2)
+            if t == np.inf:
+                return False, x, np.inf
+            if t2 < np.inf:
+                x = x + t * z
+            for j in range(q):
+                u[j] -= t * rr[j]
+            up += t
+            if t2 <= t1:  # full step: p joins the active set
+                if q < n + 1:
+                    act[q] = (p + 1) * sgn
+                    u[q] = up
+                    q += 1
+                break
+            # partial step: the row whose multiplier reached 0 leaves
+            for j in range(drop, q - 1):
+                act[j] = act[j + 1]
+                u[j] = u[j + 1]
+            q -= 1
+    return False, x, np.inf
+
+
 class QPResult(NamedTuple):
     """u: (4,) the input to apply; status: "solved", or "fallback: <why>" when `safe` was used;
     violation: the largest row violation of the solver's answer (before any fallback);
-    exact: True when the answer was refined to satisfy the KKT conditions exactly."""
+    exact: True when the answer was refined to satisfy the KKT conditions exactly;
+    slack: (k,) how much each row was relaxed, in the row's own units (0 for hard rows)."""
 
     u: np.ndarray
     status: str
     violation: float
     exact: bool = False
+    slack: np.ndarray | None = None
+
+    @property
+    def max_slack(self) -> float:
+        return float(np.max(self.slack, initial=0.0)) if self.slack is not None else 0.0
 
 
 def _violation(Ax: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
@@ -83,79 +190,191 @@ def _violation(Ax: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
 
 
 def refine(v0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np.ndarray,
-           tol: float = 1e-6) -> np.ndarray | None:
+           tol: float | tuple[float, ...] = ACTIVE_TOLS, scale: float | None = None) -> np.ndarray | None:
     """Exact minimiser of |v - v0|^2 over lo <= A v <= hi guessed from an approximate one `v`: project
-    v0 onto the rows active at v; return it if it satisfies the KKT conditions, else None."""
-    ok, cand = _refine(np.ascontiguousarray(v0, dtype=float), np.ascontiguousarray(A, dtype=float),
-                              np.ascontiguousarray(lo, dtype=float), np.ascontiguousarray(hi, dtype=float),
-                              np.ascontiguousarray(v, dtype=float), tol)
-    return cand if ok else None
+    v0 onto the rows active at v (within each tol in turn); return the first projection that satisfies
+    the KKT conditions, else None. A multiplier of the wrong sign is tolerated up to 1e-9 scale (default
+    1 + |v0|_inf; multipliers are distances in v)."""
+    args = [np.ascontiguousarray(x, dtype=float) for x in (v0, A, lo, hi, v)]
+    sign_tol = 1e-9 * (1.0 + float(np.max(np.abs(v0))) if scale is None else scale)
+    for t in (tol,) if isinstance(tol, float) else tol:
+        ok, cand = _refine(*args, float(t), sign_tol)
+        if ok:
+            return cand
+    return None
+
+
+def _weights(weights: float | np.ndarray) -> np.ndarray:
+    w = np.asarray(weights, dtype=float)
+    if w.ndim == 0:
+        w = np.array([1.0, 1.0, 1.0, float(w)])
+    if w.shape != (4,) or not np.all(np.isfinite(w)) or np.any(w <= 0):
+        raise ValueError(f"QP weights {weights!r}: expected a positive number or 4 positive numbers")
+    return w
 
 
 class FilterQP:
-    """One agent's filter with room for `rows` constraint rows (unused rows are made free)."""
+    """One agent's filter with room for `rows` hard rows and `soft_rows` soft rows (unused ones are
+    made free). weights: the metric W, a scalar w_lambda (W = diag(1, 1, 1, w_lambda)) or (4,)."""
 
-    def __init__(self, rows: int, w_lambda: float):
-        self.rows = rows
-        self.scale = np.array([1.0, 1.0, 1.0, math.sqrt(w_lambda)])
-        m = rows
-        # Every entry of the dense (m, 4) matrix is kept in the pattern, so updates never change it.
-        self._pattern = sp.csc_matrix(
-            (np.ones(4 * m), np.tile(np.arange(m), 4), np.arange(0, 4 * m + 1, m)), shape=(m, 4))
-        self._full = np.zeros((m, 4))
-        self._lo = np.full(m, -INF)
-        self._hi = np.full(m, INF)
-        self._solver = osqp.OSQP()
-        self._solver.setup(sp.identity(4, format="csc"), np.zeros(4), self._pattern,
-                           np.full(m, -INF), np.full(m, INF), **SETTINGS)
+    def __init__(self, rows: int, weights: float | np.ndarray, soft_rows: int = 0):
+        self.rows = int(rows)
+        self.soft_rows = int(soft_rows)
+        self.weights = _weights(weights)
+        self.scale = np.sqrt(self.weights)
+        # One OSQP solver per soft-row capacity (0, 2, 4, 8, ... up to soft_rows), set up on first use,
+        # each updated in place afterwards: a few barrier rows do not pay for the largest problem.
+        self._solvers: dict[tuple[int, bool], _Solver] = {}
+        self._solver_for(0, hard=True)
+
+    def _solver_for(self, ns: int, hard: bool = False) -> _Solver:
+        """The OSQP problem for ns soft rows: with them as hard rows (hard=True), or relaxed by slacks."""
+        cap = 0 if ns == 0 else min(max(2, 1 << (ns - 1).bit_length()), self.soft_rows)
+        key = (cap, hard)
+        if key not in self._solvers:
+            self._solvers[key] = _Solver(self.rows + cap, 0) if hard else _Solver(self.rows, cap)
+        return self._solvers[key]
 
     def solve(self, u_nom: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-              safe: np.ndarray) -> QPResult:
-        """Filter u_nom (4,) through lo <= A u <= hi, A: (k, 4) with k <= rows. `safe` (4,) is the
-        defined input returned when the problem is infeasible, the solver fails or its answer is off."""
+              safe: np.ndarray, soft: np.ndarray | None = None) -> QPResult:
+        """Filter u_nom (4,) through lo <= A u <= hi, A: (k, 4). soft: (k,) penalty tier of each row, 0 for
+        a hard row (default: every row hard); a soft row must have hi = +inf. `safe` (4,) is the defined
+        input returned when the solver fails or its answer is off (then status says why)."""
         A = np.asarray(A, dtype=float).reshape(-1, 4)
+        lo = np.asarray(lo, dtype=float).reshape(-1)
+        hi = np.asarray(hi, dtype=float).reshape(-1)
+        u_nom = np.asarray(u_nom, dtype=float).reshape(4)
         k = A.shape[0]
-        if k > self.rows:
-            raise ValueError(f"{k} constraint rows, the filter was built for {self.rows}")
-        if not (math.isfinite(float(np.sum(u_nom))) and math.isfinite(float(np.sum(A)))):
-            return QPResult(np.asarray(safe, float), "fallback: non-finite input", INF)
+        tiers = np.zeros(k) if soft is None else np.asarray(soft, dtype=float).reshape(k)
+        is_soft = tiers > 0
+        hard_idx, soft_idx = np.flatnonzero(~is_soft), np.flatnonzero(is_soft)
+        nh, ns = hard_idx.size, soft_idx.size
+        if nh > self.rows:
+            raise ValueError(f"{nh} hard constraint rows, the filter was built for {self.rows}")
+        if ns > self.soft_rows:
+            raise ValueError(f"{ns} soft constraint rows, the filter was built for {self.soft_rows}")
+        safe = np.asarray(safe, float)
+        if not (math.isfinite(float(np.sum(u_nom))) and math.isfinite(float(np.sum(A)))
+                and not np.any(np.isnan(lo)) and not np.any(np.isnan(hi))):
+            return QPResult(safe, "fallback: non-finite input", INF, slack=np.zeros(k))
+        if ns and np.any(np.isfinite(hi[soft_idx])):
+            raise ValueError("a soft row must have no upper bound")
         Av = A / self.scale  # rows in v = sqrt(W) u
         norm = np.sqrt(np.einsum("ij,ij->i", Av, Av))
         norm[norm == 0] = 1.0
-        full, lo_n, hi_n = self._full, self._lo, self._hi  # rows past k stay free (0 <= +-inf)
-        full[:k] = Av / norm[:, None]
-        full[k:] = 0.0
-        lo_n[:k] = lo / norm
-        hi_n[:k] = hi / norm
-        lo_n[k:], hi_n[k:] = -INF, INF
-        if np.any(lo_n > hi_n):
-            return QPResult(np.asarray(safe, float), "fallback: contradictory bounds", INF)
-        self._solver.update(q=-(self.scale * u_nom), l=lo_n, u=hi_n, Ax=full.T.ravel())
+        An = Av / norm[:, None]
+        lo_n, hi_n = lo / norm, hi / norm
+        if np.any(lo_n[hard_idx] > hi_n[hard_idx]):
+            return QPResult(safe, "fallback: contradictory bounds", INF, slack=np.zeros(k))
         v0 = self.scale * u_nom
-        v, status_text = self._run()
-        if v is not None:
-            exact = refine(v0, full[:k], lo_n[:k], hi_n[:k], v)
-            if exact is not None:
-                return QPResult(exact / self.scale, "solved", _violation(full[:k] @ v, lo_n[:k], hi_n[:k]), True)
-        self._solver.update_settings(**TIGHT)
-        try:
-            v, status_text = self._run()
-        finally:
-            self._solver.update_settings(**LOOSE)
-        if v is None:
-            return QPResult(np.asarray(safe, float), f"fallback: OSQP {status_text}", INF)
-        violation = _violation(full[:k] @ v, lo_n[:k], hi_n[:k])
-        exact = refine(v0, full[:k], lo_n[:k], hi_n[:k], v)
-        if exact is not None:
-            return QPResult(exact / self.scale, "solved", violation, True)
-        if violation > ACCEPT:
-            return QPResult(np.asarray(safe, float), f"fallback: answer violates a row by {violation:.2e}",
-                            violation)
-        return QPResult(v / self.scale, "solved", violation)
+        scale = 1.0 + float(np.max(np.abs(v0)))  # multipliers of the meaningful rows are distances in v
+        An_h, lo_h, hi_h = An[hard_idx], lo_n[hard_idx], hi_n[hard_idx]
+        An_s, lo_s = An[soft_idx], lo_n[soft_idx]
 
-    def _run(self) -> tuple[np.ndarray | None, str]:
-        res = self._solver.solve(raise_error=False)
-        v = np.asarray(res.x, dtype=float)
-        if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED or not np.all(np.isfinite(v)):
+        def result(u_v: np.ndarray, s_v: np.ndarray, violation: float, exact: bool) -> QPResult:
+            slack = np.zeros(k)
+            slack[soft_idx] = np.maximum(s_v, 0.0) * norm[soft_idx]
+            return QPResult(u_v / self.scale, "solved", violation, exact, slack)
+
+        # 1. Every row hard: OSQP (well scaled, fast), its active set solved exactly and KKT-checked. When
+        #    the soft rows can all hold, this is the answer (the exact penalty's, for any large rho).
+        A1 = np.vstack([An_h, An_s])
+        l1, h1 = np.concatenate([lo_h, lo_s]), np.concatenate([hi_h, np.full(ns, INF)])
+        first = self._solver_for(ns, hard=True)
+        first.load(A1, l1, h1, np.zeros((0, 4)), np.zeros(0), v0, np.zeros(0))
+        x, status_text = first.run()
+        if x is not None:
+            exact = refine(v0, A1, l1, h1, x[:4], scale=scale)
+            if exact is not None:
+                return result(exact, np.zeros(ns), _violation(A1 @ x[:4], l1, h1), True)
+        #    OSQP did not settle it: the exact dual active-set method on the same rows (it also proves
+        #    them infeasible when they are).
+        ok, xd, kkt = _dual_active_set(v0, np.ascontiguousarray(A1), l1, h1, 1e-12)
+        if ok and kkt <= 1e-12 * scale:
+            return result(xd, np.zeros(ns), 0.0, True)
+        # 2. The soft rows relaxed, x = (v, s): min |v - v0|^2 / 2 + rho . s + |s|^2 / 2, a projection of
+        #    (v0, -rho); solved exactly by the dual active-set method and checked by its own certificate.
+        rho = RHO * scale * tiers[soft_idx]
+        Ak = np.zeros((nh + 2 * ns, 4 + ns))
+        Ak[:nh, :4] = An_h
+        Ak[nh:nh + ns, :4] = An_s
+        Ak[nh + np.arange(ns), 4 + np.arange(ns)] = 1.0
+        Ak[nh + ns + np.arange(ns), 4 + np.arange(ns)] = 1.0
+        lk = np.concatenate([lo_h, lo_s, np.zeros(ns)])
+        hk = np.concatenate([hi_h, np.full(2 * ns, INF)])
+        x0 = np.concatenate([v0, -rho])
+        ok, xd, kkt = _dual_active_set(x0, np.ascontiguousarray(Ak), lk, hk, 1e-12)
+        if ok:  # every row holds (to 1e-12); exact when its certificate or the refinement says so
+            if kkt <= 1e-11 * (1.0 + float(np.max(np.abs(x0)))):
+                return result(xd[:4], xd[4:], 0.0, True)
+            exact = refine(x0, Ak, lk, hk, xd, (1e-9, 1e-7, 1e-5), scale=scale)
+            if exact is not None:
+                return result(exact[:4], exact[4:], 0.0, True)
+            return result(xd[:4], xd[4:], 0.0, False)
+        # 3. The relaxed problem on OSQP at tight tolerances, refined; its answer if within ACCEPT.
+        second = self._solver_for(ns)
+        second.load(An_h, lo_h, hi_h, An_s, lo_s, v0, rho)
+        second.osqp.update_settings(**TIGHT)
+        try:
+            x, status_text = second.run()
+        finally:
+            second.osqp.update_settings(**LOOSE)
+        if x is None:
+            return QPResult(safe, f"fallback: OSQP {status_text}", INF, slack=np.zeros(k))
+        xs = x[np.r_[0:4, 4:4 + ns]]
+        violation = _violation(Ak @ xs, lk, hk)
+        exact = refine(x0, Ak, lk, hk, xs, scale=scale)
+        if exact is not None:
+            return result(exact[:4], exact[4:], violation, True)
+        if violation > ACCEPT:
+            return QPResult(safe, f"fallback: answer violates a row by {violation:.2e}", violation,
+                            slack=np.zeros(k))
+        return result(xs[:4], xs[4:], violation, False)
+
+
+class _Solver:
+    """One OSQP problem with room for H hard and S soft rows, variables x = (v (4), s (S)):
+    rows [0, H) hard, [H, H + S) soft (v part dense, slack t on soft row H + t), [H + S, H + 2 S) s >= 0.
+    The sparsity pattern is fixed; unused rows are free, unused slacks cost 1 and end at 0."""
+
+    def __init__(self, H: int, S: int):
+        self.H, self.S = H, S
+        m, nv = H + 2 * S, 4 + S
+        indices = [np.tile(np.arange(H + S), 4)]
+        indptr = [0]
+        for _ in range(4):
+            indptr.append(indptr[-1] + H + S)
+        for t in range(S):
+            indices.append(np.array([H + t, H + S + t]))
+            indptr.append(indptr[-1] + 2)
+        ind = np.concatenate(indices).astype(np.int64)
+        ptr = np.array(indptr, dtype=np.int64)
+        pattern = sp.csc_matrix((np.ones(int(ptr[-1])), ind, ptr), shape=(m, nv))
+        self.dense = np.zeros((H + S, 4))
+        self.lo = np.full(m, -INF)
+        self.hi = np.full(m, INF)
+        self.lo[H + S:] = 0.0
+        self.osqp = osqp.OSQP()
+        self.osqp.setup(sp.identity(nv, format="csc"), np.zeros(nv), pattern, self.lo.copy(), self.hi.copy(),
+                        **SETTINGS)
+
+    def load(self, Ah: np.ndarray, lh: np.ndarray, hh: np.ndarray, As: np.ndarray, ls: np.ndarray,
+             v0: np.ndarray, rho: np.ndarray) -> None:
+        H, S = self.H, self.S
+        nh, ns = len(lh), len(ls)
+        self.dense[:] = 0.0
+        self.dense[:nh] = Ah
+        self.dense[H:H + ns] = As
+        self.lo[:H + S], self.hi[:H + S] = -INF, INF
+        self.lo[:nh], self.hi[:nh] = lh, hh
+        self.lo[H:H + ns] = ls
+        q = np.concatenate([-v0, np.ones(S)])
+        q[4:4 + ns] = rho
+        self.osqp.update(q=q, l=self.lo, u=self.hi, Ax=np.concatenate([self.dense.T.ravel(), np.ones(2 * S)]))
+
+    def run(self) -> tuple[np.ndarray | None, str]:
+        res = self.osqp.solve(raise_error=False)
+        x = np.asarray(res.x, dtype=float)
+        if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED or not np.all(np.isfinite(x)):
             return None, str(res.info.status)
-        return v, "solved"
+        return x, "solved"

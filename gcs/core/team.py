@@ -1,17 +1,18 @@
 """A whole team's controllers stepped together in one process, from exact states: the offline simulator's
 and the in-process evaluation's fast path (every agent's coverage in one compiled pass).
 
-Each agent still uses only what it would hear of its neighbours: perceive from the agents that reach it,
-publish its edges, decide with its neighbours' edges, exactly the two calls a distributed team makes.
+Each agent still uses only what it would hear of its neighbours: perceive from the agents it hears of,
+publish its edges, decide from its own perception and memory, exactly the calls a distributed team
+makes. The team holds each agent's own guard memory (`GuardMemory`) from one step to the next.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from gcs.core.controller import ControllerConfig, Decision, Perception, decide, perceive, reaching
+from gcs.core.controller import ControllerConfig, Decision, GuardMemory, Perception, decide, perceive, reaching
 from gcs.core.coverage import team_local_coverage
 from gcs.core.grid import Grid
 from gcs.core.qp import FilterQP
@@ -22,7 +23,9 @@ class TeamStep:
     """The outputs of one control step of the whole team, agents in mission order.
 
     grad, u_nom, u: (n, 4); h_min: least barrier over the team (None without triangles);
-    fallbacks: (agent id, status) of every agent whose QP fell back; barriers: id -> ((j, k, h), ...).
+    fallbacks: (agent id, status) of every agent whose QP fell back; barriers: id -> ((j, k, h), ...);
+    edges: id -> its G-edges; slack: the largest relaxation of a hole guard over the team (0 when every
+    guard holds); slacks: (n,) per agent; pockets: id -> ((k, gap), ...) guarded pockets.
     """
 
     grad: np.ndarray
@@ -32,16 +35,21 @@ class TeamStep:
     fallbacks: list[tuple[int, str]]
     barriers: dict[int, tuple[tuple[int, int, float], ...]]
     edges: dict[int, frozenset[int]]
+    slack: float = 0.0
+    slacks: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    pockets: dict[int, tuple[tuple[int, float], ...]] = field(default_factory=dict)
 
 
 class Team:
-    """The controllers of a team, one filter QP per agent, stepped together from exact states."""
+    """The controllers of a team, one filter QP and one guard memory per agent, stepped together from
+    exact states."""
 
     def __init__(self, ids: np.ndarray, cfg: ControllerConfig, grid: Grid):
         self.ids = np.asarray(ids, dtype=int)
         self.cfg = cfg
         self.grid = grid
         self.qps: dict[int, FilterQP] = {int(i): cfg.make_qp() for i in self.ids}
+        self.memory: dict[int, GuardMemory] = {int(i): GuardMemory() for i in self.ids}
 
     def step(self, states: np.ndarray, active: np.ndarray) -> TeamStep:
         """Every active agent's controller from the other active agents' states. states: (n, 4)."""
@@ -54,21 +62,29 @@ class Team:
         local = team_local_coverage(states[idx], [np.searchsorted(idx, near[a]) for a in idx], self.grid,
                                     self.cfg.model)
         for a, lc in zip(idx, local, strict=True):
-            perceptions[a] = perceive(int(self.ids[a]), states[a], self.ids[near[a]], states[near[a]],
+            perceptions[a] = perceive(int(self.ids[a]), states[a], self.ids[heard[a]], states[heard[a]],
                                       self.grid, self.cfg, coverage=lc)
         edges = {int(self.ids[a]): perceptions[a].edges for a in idx}
         grad, u_nom, u = np.zeros((n, 4)), np.zeros((n, 4)), np.zeros((n, 4))
+        slacks = np.zeros(n)
         fallbacks: list[tuple[int, str]] = []
         barriers: dict[int, tuple[tuple[int, int, float], ...]] = {}
+        pockets: dict[int, tuple[tuple[int, float], ...]] = {}
         h_all: list[float] = []
+        grads = {int(self.ids[a]): perceptions[a].grad for a in idx}
         for a in idx:
-            others = idx[idx != a]
-            d: Decision = decide(int(self.ids[a]), states[a], perceptions[a], self.ids[others], states[others],
-                                 edges, self.cfg, self.qps[int(self.ids[a])])
+            i = int(self.ids[a])
+            d: Decision = decide(i, states[a], perceptions[a], self.ids[heard[a]], states[heard[a]], edges,
+                                 self.cfg, self.qps[i], self.memory[i], grads)
+            if d.memory is not None:
+                self.memory[i] = d.memory
             grad[a], u_nom[a], u[a] = perceptions[a].grad, d.u_nom, d.u
-            barriers[int(self.ids[a])] = d.barriers
+            barriers[i] = d.barriers
+            pockets[i] = d.pockets
+            slacks[a] = d.slack
             if d.h_min is not None:
                 h_all.append(d.h_min)
             if d.status != "solved":
-                fallbacks.append((int(self.ids[a]), d.status))
-        return TeamStep(grad, u_nom, u, min(h_all) if h_all else None, fallbacks, barriers, edges)
+                fallbacks.append((i, d.status))
+        return TeamStep(grad, u_nom, u, min(h_all) if h_all else None, fallbacks, barriers, edges,
+                        float(slacks.max(initial=0.0)), slacks, pockets)
