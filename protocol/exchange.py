@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from . import _checks as c
 from .payloads import MAX_PAYLOAD_BYTES, VERSION, PayloadError, _agent_id, _header
@@ -39,7 +40,7 @@ class AgentEdges:
     t: float
     edges: tuple[int, ...]
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return {"schema": AGENT_EDGES_SCHEMA, "v": VERSION, "id": self.id,
                 "t": c.check_finite_out(self.t, "t", PayloadError), "edges": sorted(int(j) for j in self.edges)}
 
@@ -56,7 +57,7 @@ class AgentCommand:
     h_min: float | None
     status: str
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         def vec(name: str) -> list[float]:
             v = getattr(self, name)
             if len(v) != 4:
@@ -76,7 +77,7 @@ def encode_exchange(obj: AgentEdges | AgentCommand) -> bytes:
     return data
 
 
-def _int_id(obj: dict, what: str) -> int:
+def _int_id(obj: dict[str, Any], what: str) -> int:
     v = _agent_id(obj, what)
     if not isinstance(v, int):
         raise PayloadError(f"{what}.id must be a non-negative integer, got {v!r}")

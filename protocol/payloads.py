@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from typing import Any
 
 from . import _checks as c
 from .zenoh_keys import chunk
@@ -38,7 +39,7 @@ class PayloadError(ValueError):
     """A zenoh payload that cannot be accepted; the message says why."""
 
 
-def _agent_id(obj: dict, what: str) -> int | str:
+def _agent_id(obj: dict[str, Any], what: str) -> int | str:
     v = obj["id"]
     try:
         chunk(v, "id")
@@ -46,7 +47,7 @@ def _agent_id(obj: dict, what: str) -> int | str:
         raise PayloadError(f"{what}.id: {e}") from None
     if v == "*":
         raise PayloadError(f"{what}.id must not be a wildcard")
-    return v
+    return v  # type: ignore[no-any-return]  # chunk() accepted it: an int or a key-chunk string
 
 
 @dataclass(frozen=True)
@@ -60,7 +61,7 @@ class AgentState:
     focal_length: float
     active: bool = True
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return {"schema": AGENT_STATE_SCHEMA, "v": VERSION, "id": self.id,
                 "t": c.check_finite_out(self.t, "t", PayloadError),
                 "position": [c.check_finite_out(x, "position", PayloadError) for x in self.position],
@@ -82,7 +83,7 @@ class ZoomState:
     zoom_rate: float
     hfov_deg: float
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         d = {"schema": CAMERA_ZOOM_SCHEMA, "v": VERSION, "id": self.id}
         for k in _ZOOM_NUMBERS:
             d[k] = c.check_finite_out(getattr(self, k), k, PayloadError)
@@ -98,7 +99,7 @@ def encode(state: AgentState | ZoomState) -> bytes:
     return data
 
 
-def _header(obj: dict, schema: str) -> None:
+def _header(obj: dict[str, Any], schema: str) -> None:
     if obj.get("schema") != schema:
         raise PayloadError(f"schema must be {schema!r}, got {obj.get('schema')!r}")
     v = obj.get("v")

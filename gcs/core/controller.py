@@ -168,7 +168,8 @@ class ControllerConfig:
     def nominal(self, grad: np.ndarray) -> np.ndarray:
         """u_nom = W^-1 K dH/dp_i: (gain g_xyz, zoom_gain / w_lens g_lambda)."""
         g = np.asarray(grad, float)
-        return self.gains.gain * g / self.metric
+        u: np.ndarray = self.gains.gain * g / self.metric
+        return u
 
     @cached_property
     def static_rows(self) -> np.ndarray:
@@ -199,11 +200,13 @@ class ControllerConfig:
         edge can move at the limits."""
         p = np.asarray(p, float).reshape(-1, 4)
         r, lim = self.model.r, self.limits
-        return lim.speed + r / p[:, 3] * lim.climb + r * p[:, 2] / p[:, 3] ** 2 * lim.zoom_rate
+        rate: np.ndarray = lim.speed + r / p[:, 3] * lim.climb + r * p[:, 2] / p[:, 3] ** 2 * lim.zoom_rate
+        return rate
 
     def pocket_band(self, p_i: np.ndarray, p: np.ndarray) -> np.ndarray:
         """(m,) gap [m] below which the pocket of agent i and agents p (m, 4) is guarded."""
-        return POCKET_STEPS * self.dt * (self.reach_rate(p_i)[0] + self.reach_rate(p)) + POCKET_BASE
+        reach: np.ndarray = POCKET_STEPS * self.dt * (self.reach_rate(p_i)[0] + self.reach_rate(p)) + POCKET_BASE
+        return reach
 
 
 class Perception(NamedTuple):
@@ -243,14 +246,16 @@ class Decision(NamedTuple):
 def reaching(p_i: np.ndarray, nbr_states: np.ndarray, r: float) -> np.ndarray:
     """(m,) bool: the neighbour's field of view overlaps agent i's (only those can change its coverage)."""
     reach = fov_radius(nbr_states[:, 2], nbr_states[:, 3], r) + fov_radius(p_i[2], p_i[3], r)
-    return np.linalg.norm(nbr_states[:, :2] - p_i[:2], axis=1) < reach
+    out: np.ndarray = np.linalg.norm(nbr_states[:, :2] - p_i[:2], axis=1) < reach
+    return out
 
 
 def gaps(p_i: np.ndarray, nbr_states: np.ndarray, r: float) -> np.ndarray:
     """(m,) |c_i - c_k| - Delta_i - Delta_k [m]: negative when the fields of view overlap."""
     s = np.asarray(nbr_states, float).reshape(-1, 4)
-    return (np.linalg.norm(s[:, :2] - p_i[:2], axis=1) - fov_radius(s[:, 2], s[:, 3], r)
-            - fov_radius(p_i[2], p_i[3], r))
+    gap: np.ndarray = (np.linalg.norm(s[:, :2] - p_i[:2], axis=1) - fov_radius(s[:, 2], s[:, 3], r)
+                       - fov_radius(p_i[2], p_i[3], r))
+    return gap
 
 
 def perceive(own_id: int, p_i: np.ndarray, nbr_ids: np.ndarray, nbr_states: np.ndarray, grid: Grid,
@@ -299,7 +304,8 @@ def _nearest_in_polygon(p: np.ndarray, ccw: np.ndarray) -> np.ndarray:
         return p.copy()
     t = np.clip(np.einsum("ij,ij->i", p - ccw, e) / np.einsum("ij,ij->i", e, e), 0.0, 1.0)
     foot = ccw + t[:, None] * e
-    return foot[int(np.argmin(np.linalg.norm(foot - p, axis=1)))]
+    nearest: np.ndarray = foot[int(np.argmin(np.linalg.norm(foot - p, axis=1)))]
+    return nearest
 
 
 def _limit_rows(p_i: np.ndarray, cfg: ControllerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -400,7 +406,8 @@ def _allocation(cfg: ControllerConfig, trio: np.ndarray, grads: np.ndarray, own_
         return np.full(3, -budget / 3.0)
     surplus = float(d.sum() + budget)
     if surplus >= 0:
-        return d - surplus * q / q.sum()
+        out: np.ndarray = d - surplus * q / q.sum()
+        return out
     need = -surplus  # what the members must add beyond their nominal contributions
     extra = np.zeros(3)
     room = np.maximum(0.9 * (cap - d), 0.0)
@@ -588,8 +595,8 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
                     break
     hold_ok = bool(np.all(lo <= 0.0) and np.all(hi >= 0.0))
     if result.slack is not None and len(g_lo):
-        owed = np.array([gd.tier != TIER_TRADE for gd in guards])
-        slack = float(np.max(result.slack[first:][owed], initial=0.0))
+        owed_rows = np.array([gd.tier != TIER_TRADE for gd in guards])
+        slack = float(np.max(result.slack[first:][owed_rows], initial=0.0))
     levels = [mem_tris[frozenset((own_id, j, k))] for j, k, _ in barriers]
     h_min = min((h for (_, _, h), lv in zip(barriers, levels, strict=True) if lv == 0.0), default=None)
     entering = tuple((j, k, h, lv) for (j, k, h), lv in zip(barriers, levels, strict=True) if lv < 0.0)

@@ -187,7 +187,8 @@ def coverage_cost(states: np.ndarray, grid: Grid, model: SensingModel) -> Cost:
         sy, sx = grid.window(p[0], p[1], float(fov_radius(p[2], p[3], model.r)))
         if sy.start == sy.stop or sx.start == sx.stop:
             continue
-        f = field(*(float(v) for v in p), model.r, model.kappa, model.R, model.sigma, grid.x[sx], grid.y[sy])
+        f = field(float(p[0]), float(p[1]), float(p[2]), float(p[3]), model.r, model.kappa, model.R, model.sigma,
+                  grid.x[sx], grid.y[sy])
         np.maximum(best[sy, sx], f, out=best[sy, sx])
         total[sy, sx] += f
     h_c = float(np.vdot(grid.weight, best))
@@ -270,8 +271,8 @@ def local_coverage(p_i: np.ndarray, others: np.ndarray, grid: Grid, model: Sensi
                            oy.start - wy.start, ox.start - wx.start, oy.stop - oy.start, ox.stop - ox.start, k)
     # eq. (13): + on V_i (i sees q best), - on V_bar_i (i sees q, another sees it better).
     mine = np.empty((ny, nx), dtype=np.bool_)
-    grad = gradient_pass(*(float(v) for v in p_i), model.r, model.kappa, model.R, model.sigma,
-                            grid.x[sx], grid.y[sy], grid.weight[sy, sx], f_own, best_other, mine)
+    grad = gradient_pass(float(p_i[0]), float(p_i[1]), float(p_i[2]), float(p_i[3]), model.r, model.kappa, model.R,
+                         model.sigma, grid.x[sx], grid.y[sy], grid.weight[sy, sx], f_own, best_other, mine)
     # Conic Voronoi neighbours: agents owning a cell of Q 8-adjacent to a cell of V_i.
     near = np.flatnonzero(_touching(mine, owner, grid.inside[sy, sx], len(others)))
     return LocalCoverage(grad, tuple(int(k) for k in near))

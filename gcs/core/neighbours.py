@@ -112,7 +112,8 @@ def _all_pairs(m: int) -> np.ndarray:
 
 
 def _weights(radii: np.ndarray, ids: np.ndarray) -> np.ndarray:
-    return np.asarray(radii, float) ** 2 + tie_break(ids)
+    w: np.ndarray = np.asarray(radii, float) ** 2 + tie_break(ids)
+    return w
 
 
 def power_edges(centres: np.ndarray, radii: np.ndarray, ids: np.ndarray,
@@ -169,6 +170,6 @@ def fov_overlap(centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
     c = np.asarray(centres, float).reshape(-1, 2)
     r = np.asarray(radii, float)
     dist = np.linalg.norm(c[:, None] - c[None], axis=2)
-    out = dist < r[:, None] + r[None, :]
+    out: np.ndarray = dist < r[:, None] + r[None, :]
     np.fill_diagonal(out, False)
     return out

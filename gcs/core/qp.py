@@ -195,10 +195,10 @@ def refine(v0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np.
     v0 onto the rows active at v (within each tol in turn); return the first projection that satisfies
     the KKT conditions, else None. A multiplier of the wrong sign is tolerated up to 1e-9 scale (default
     1 + |v0|_inf; multipliers are distances in v)."""
-    args = [np.ascontiguousarray(x, dtype=float) for x in (v0, A, lo, hi, v)]
+    v0c, Ac, loc, hic, vc = (np.ascontiguousarray(x, dtype=float) for x in (v0, A, lo, hi, v))
     sign_tol = 1e-9 * (1.0 + float(np.max(np.abs(v0))) if scale is None else scale)
     for t in (tol,) if isinstance(tol, float) else tol:
-        ok, cand = _refine(*args, float(t), sign_tol)
+        ok, cand = _refine(v0c, Ac, loc, hic, vc, float(t), sign_tol)
         if ok:
             return cand
     return None

@@ -57,22 +57,22 @@ class Team:
         idx = np.flatnonzero(active)
         perceptions: dict[int, Perception] = {}
         # Each agent's coverage from the agents that reach it, for the whole team in one compiled pass.
-        heard = {a: idx[idx != a] for a in idx}
-        near = {a: heard[a][reaching(states[a], states[heard[a]], self.cfg.model.r)] for a in idx}
-        local = team_local_coverage(states[idx], [np.searchsorted(idx, near[a]) for a in idx], self.grid,
+        heard: dict[int, np.ndarray] = {a: idx[idx != a] for a in idx.tolist()}
+        near = {a: heard[a][reaching(states[a], states[heard[a]], self.cfg.model.r)] for a in idx.tolist()}
+        local = team_local_coverage(states[idx], [np.searchsorted(idx, near[a]) for a in idx.tolist()], self.grid,
                                     self.cfg.model)
-        for a, lc in zip(idx, local, strict=True):
+        for a, lc in zip(idx.tolist(), local, strict=True):
             perceptions[a] = perceive(int(self.ids[a]), states[a], self.ids[heard[a]], states[heard[a]],
                                       self.grid, self.cfg, coverage=lc)
-        edges = {int(self.ids[a]): perceptions[a].edges for a in idx}
+        edges = {int(self.ids[a]): perceptions[a].edges for a in idx.tolist()}
         grad, u_nom, u = np.zeros((n, 4)), np.zeros((n, 4)), np.zeros((n, 4))
         slacks = np.zeros(n)
         fallbacks: list[tuple[int, str]] = []
         barriers: dict[int, tuple[tuple[int, int, float], ...]] = {}
         pockets: dict[int, tuple[tuple[int, float], ...]] = {}
         h_all: list[float] = []
-        grads = {int(self.ids[a]): perceptions[a].grad for a in idx}
-        for a in idx:
+        grads = {int(self.ids[a]): perceptions[a].grad for a in idx.tolist()}
+        for a in idx.tolist():
             i = int(self.ids[a])
             d: Decision = decide(i, states[a], perceptions[a], self.ids[heard[a]], states[heard[a]], edges,
                                  self.cfg, self.qps[i], self.memory[i], grads)
