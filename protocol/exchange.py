@@ -34,15 +34,22 @@ _MAX_STATUS = 200
 
 @dataclass(frozen=True)
 class AgentEdges:
-    """Agent `id`'s neighbours in G at step time `t` [s]: ids, ascending, without `id` itself."""
+    """Agent `id`'s neighbours in G at step time `t` [s]: ids, ascending, without `id` itself; and,
+    optionally, its gradient dH/dp_id of that step (4 numbers), with which the members of a guarded
+    triangle share its decrease budget as the team's joint filter would (gcs.core.controller.decide)."""
 
     id: int
     t: float
     edges: tuple[int, ...]
+    grad: tuple[float, ...] | None = None
 
     def to_json(self) -> dict[str, Any]:
-        return {"schema": AGENT_EDGES_SCHEMA, "v": VERSION, "id": self.id,
-                "t": c.check_finite_out(self.t, "t", PayloadError), "edges": sorted(int(j) for j in self.edges)}
+        out: dict[str, Any] = {"schema": AGENT_EDGES_SCHEMA, "v": VERSION, "id": self.id,
+                               "t": c.check_finite_out(self.t, "t", PayloadError),
+                               "edges": sorted(int(j) for j in self.edges)}
+        if self.grad is not None:
+            out["grad"] = [c.check_finite_out(float(g), "grad", PayloadError) for g in self.grad]
+        return out
 
 
 @dataclass(frozen=True)
@@ -89,8 +96,9 @@ def decode_agent_edges(data: bytes | bytearray | memoryview | str) -> AgentEdges
     obj = c.load_json_object(data, MAX_PAYLOAD_BYTES, PayloadError)
     _header(obj, AGENT_EDGES_SCHEMA)
     w = "agent_edges"
-    c.exact_keys(obj, {"schema", "v", "id", "t", "edges"}, set(), PayloadError, w)
+    c.exact_keys(obj, {"schema", "v", "id", "t", "edges"}, {"grad"}, PayloadError, w)
     own = _int_id(obj, w)
+    grad = c.vector(obj, "grad", 4, PayloadError, w) if "grad" in obj else None
     edges = obj["edges"]
     if not isinstance(edges, list) or len(edges) > _MAX_EDGES:
         raise PayloadError(f"{w}.edges must be a list of at most {_MAX_EDGES} agent ids, got {edges!r}"[:300])
@@ -101,7 +109,7 @@ def decode_agent_edges(data: bytes | bytearray | memoryview | str) -> AgentEdges
             raise PayloadError(f"{w}.edges[{k}] = {j}: an agent is not its own neighbour")
     if len(set(edges)) != len(edges):
         raise PayloadError(f"{w}.edges has repeated ids: {edges!r}")
-    return AgentEdges(own, c.finite(obj, "t", PayloadError, w), tuple(sorted(edges)))
+    return AgentEdges(own, c.finite(obj, "t", PayloadError, w), tuple(sorted(edges)), grad)
 
 
 def decode_agent_command(data: bytes | bytearray | memoryview | str) -> AgentCommand:

@@ -32,6 +32,11 @@ def test_keys_of_the_exchange():
 def test_round_trips():
     e = p.AgentEdges(2, 0.5, (4, 1))
     assert p.decode_agent_edges(p.encode_exchange(e)) == p.AgentEdges(2, 0.5, (1, 4))
+    g = p.AgentEdges(2, 0.5, (1,), (1.5, -2.0, 0.0, 3e4))  # with this step's gradient
+    assert p.decode_agent_edges(p.encode_exchange(g)) == g
+    assert "grad" not in json.loads(p.encode_exchange(e))
+    with pytest.raises(p.PayloadError, match="grad"):
+        p.encode_exchange(p.AgentEdges(2, 0.5, (1,), (float("nan"), 0.0, 0.0, 0.0)))
     c = _cmd()
     assert p.decode_agent_command(p.encode_exchange(c)) == c
     assert p.decode_agent_command(p.encode_exchange(_cmd(h_min=None))).h_min is None
@@ -46,6 +51,9 @@ def test_round_trips():
     (lambda d: d.update(id="a"), "integer"),
     (lambda d: d.pop("t"), "missing"),
     (lambda d: d.update(v=2), "version"),
+    (lambda d: d.update(grad=[0, 0, 0]), "grad"),
+    (lambda d: d.update(grad=[0, 0, 0, None]), "grad"),
+    (lambda d: d.update(grad=[0, 0, 0, 1e999]), "non-finite"),
 ])
 def test_edges_rejections(mutate, reason):
     d = json.loads(p.encode_exchange(p.AgentEdges(2, 0.5, (1,))))

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs.core.controller import ControllerConfig, Perception, decide, perceive
+from gcs.core.controller import ControllerConfig, GuardMemory, Perception, decide, perceive
 from gcs.core.coverage import FieldCache, LocalCoverage
 from gcs.core.grid import Grid
 from gcs.mission import Mission
@@ -150,6 +150,7 @@ class AgentController:
         self.mission, self.cfg, self.grid, self.bus = mission, cfg, grid, bus
         self.stale_age, self.wait = float(stale_age), float(wait)
         self._gathered = False
+        self.memory: GuardMemory | None = None  # this agent's guards, carried from step to step (decide)
         self.events = events
         self.qp = cfg.make_qp()
         self.inbox = inbox if inbox is not None else Inbox(bus, mission.name, mission.ids, events=events,
@@ -255,7 +256,8 @@ class AgentController:
         p, nbr_ids, nbr_states = got
         perception = perceive(self.id, p, nbr_ids, nbr_states, self.grid, self.cfg, cache, coverage)
         self._pending = _Pending(t, p, perception, nbr_ids, nbr_states)
-        self.bus.put(self._edges_key, encode_exchange(AgentEdges(self.id, t, tuple(perception.edges))))
+        grad = tuple(float(g) for g in perception.grad)
+        self.bus.put(self._edges_key, encode_exchange(AgentEdges(self.id, t, tuple(perception.edges), grad)))
         return True
 
     def decide_step(self, t: float) -> AgentCommand | None:
@@ -274,6 +276,9 @@ class AgentController:
             picked = {int(j): (edges.pick(int(j), t, self.stale_age), edges.newest_before(int(j), t))
                       for j in pend.nbr_ids}
         nbr_edges = {}
+        # The neighbours' gradients of this step (published with their edges) let the members of a guarded
+        # triangle share its budget as the in-process team does; a missing one falls back to equal shares.
+        grads: dict[int, np.ndarray] = {self.id: pend.perception.grad}
         for j, (e, newest) in picked.items():
             if e is None:
                 if newest is not None:
@@ -281,7 +286,12 @@ class AgentController:
                 continue
             if self._fresh("edges", j, e.t, t):
                 nbr_edges[j] = frozenset(e.edges)
-        d = decide(self.id, pend.p, pend.perception, pend.nbr_ids, pend.nbr_states, nbr_edges, self.cfg, self.qp)
+                if e.grad is not None and abs(e.t - t) <= 1e-9:
+                    grads[j] = np.array(e.grad)
+        d = decide(self.id, pend.p, pend.perception, pend.nbr_ids, pend.nbr_states, nbr_edges, self.cfg, self.qp,
+                   self.memory, grads)
+        if d.memory is not None:
+            self.memory = d.memory
         if d.status != "solved":
             self.events("qp_fallback", d.status, agent=self.id)
         cmd = AgentCommand(self.id, t, tuple(map(float, d.u)), tuple(map(float, d.u_nom)),  # type: ignore[arg-type]
