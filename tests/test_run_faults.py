@@ -117,3 +117,22 @@ def test_sigterm_mid_mission_lands_everyone(tmp_path):
     assert 2.0 <= run.t[-1] < 30.0
     scan = tlog_scan(log / "mission.tlog")
     assert scan["landed"] == {1: 1, 2: 1, 3: 1, 4: 1}
+
+
+def test_a_busy_zenoh_port_is_a_setup_failure_with_the_closing_table(tmp_path):
+    # Something else already listens on the port the supervisor's router must take: nothing can start.
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        proc = subprocess.run(_gcs("run", PAPER, "--sim", "--zenoh-port", str(port), "--log", str(tmp_path / "run"),
+                                   "--quiet"), capture_output=True, text=True, timeout=120, env=_env())
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 2, out
+    assert "setup failed" in out and "Address already in use" in out and "Traceback" not in out, out
+    assert "lost" in out and "never answered" in out, out  # every agent in the closing table, with why
+    log = tmp_path / "run" / "mission.jsonl"
+    kinds = [json.loads(line).get("kind") for line in log.read_text().splitlines()] if log.exists() else []
+    assert "error" in kinds and "arm" not in kinds, kinds

@@ -26,6 +26,7 @@ from typing import Any
 from gcs.log import MissionLogWriter
 
 EXIT_OK, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 130
+EXIT_SETUP = 2  # nothing could be started (a busy port, a simulator that would not start, unusable keys)
 QUIET_KINDS = frozenset({"stale_state", "stale_edges", "no_command", "bad_telemetry", "zoom_refused",
                          "setpoint_clamped", "command_refused", "late_command", "duplicate_command",
                          "future_state", "future_edges", "unknown_agent", "state_refused"})

@@ -46,7 +46,7 @@ from protocol.zenoh_keys import alive_key
 from .agent import SUPERVISOR_TOKEN, AgentController, Inbox, warm_up
 from .bus import Bus, router_config
 from .clock import LockstepClock, RealClock
-from .events import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, Interrupted, RunEvents, RunSummary, StopRequest
+from .events import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_SETUP, Interrupted, RunEvents, RunSummary, StopRequest
 from .flight import Flight, Landing
 from .keys import AGENTS_FILE, RunCredentials, run_credentials
 from .link import LANDED_ON_GROUND, LinkError, Links, signing_keys_for
@@ -55,7 +55,7 @@ from .simchild import SimChild, SimulatorDied
 from .step import CommandInbox, ControlStep
 from .tlog import TlogWriter
 
-__all__ = ["EXIT_FAILED", "EXIT_INTERRUPTED", "EXIT_OK", "Interrupted", "MissionRunner", "PreflightError",
+__all__ = ["EXIT_FAILED", "EXIT_INTERRUPTED", "EXIT_OK", "EXIT_SETUP", "Interrupted", "MissionRunner", "PreflightError",
            "RunOptions", "RunSummary", "preflight"]
 
 TLOG_FILE = "mission.tlog"
@@ -146,7 +146,13 @@ class MissionRunner:
         sm = self.summary
         with self.stop.installed():
             try:
-                self._open()
+                try:
+                    self._open()
+                except Exception as exc:  # a busy port, a simulator that would not start, unusable keys
+                    sm.exit_code, sm.reason = EXIT_SETUP, f"setup failed: {type(exc).__name__}: {exc}"
+                    self.events("error", sm.reason)
+                    self._outcome(None)
+                    return sm
                 try:
                     self._phases()
                     sm.exit_code, sm.reason = EXIT_OK, "mission complete"
