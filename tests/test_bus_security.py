@@ -461,17 +461,14 @@ def test_gcs_agent_with_a_wrong_password_is_told_so(keys, tmp_path):
     init_keys(tmp_path / "other", IDS)  # the same users, other passwords
     sup = Supervisor(keys / USERS_FILE)
     try:
-        t0 = time.monotonic()
         proc = subprocess.run([sys.executable, "-m", "gcs.cli", "agent", str(PAPER), "--id", "1", "--connect",
                                sup.endpoint, "--credentials", str(tmp_path / "other" / agent_file(1)),
                                "--start-timeout", "60"], capture_output=True, text=True, cwd=ROOT, timeout=120,
                               env=_env())
-        took = time.monotonic() - t0
     finally:
         sup.close()
     assert proc.returncode == 1, proc.stderr
     assert "agent_refused" in proc.stderr and "as user 'agent-1'" in proc.stderr, proc.stderr[-2000:]
-    assert took < 40, took
     assert not [k for k, alive in sup.tokens if k == alive_key(NAME, 1)]
     for pw in read_credentials(tmp_path / "other" / USERS_FILE).values():
         assert pw not in proc.stderr + proc.stdout

@@ -167,3 +167,36 @@ def test_compiled_barriers_match_the_reference():
         assert ok[t]
         assert h[t] == pytest.approx(ref.h, rel=1e-10, abs=1e-10)
         np.testing.assert_allclose(grad[t], ref.grad, rtol=1e-9, atol=1e-9 * np.abs(ref.grad).max())
+
+
+def test_shared_barrier_is_the_same_for_the_three_members_and_below_every_h():
+    from gcs.core.barrier import shared_barrier
+
+    rng = np.random.default_rng(14)
+    for _ in range(40):
+        ps = _random_triple(rng)
+        bs = [shared_barrier(ps[a], ps[b], ps[c], R_IMG, 0.2) for a, b, c in ((0, 1, 2), (1, 0, 2), (2, 0, 1))]
+        hs = [h_ijk(ps[a], ps[b], ps[c], R_IMG, 0.2).h for a, b, c in ((0, 1, 2), (1, 0, 2), (2, 0, 1))]
+        for b in bs:
+            assert b.B == pytest.approx(bs[0].B, abs=1e-9 * (1 + abs(bs[0].B)))
+        assert bs[0].B <= min(hs) + 1e-12
+        assert bs[0].B >= min(hs) - 2 * 0.2 * 0.02 * np.log(3) - 1e-12  # the smooth maximum's price
+        # The power of the radical centre is the same from every member, and decides whether it is filled.
+        assert bs[1].power == pytest.approx(bs[0].power, abs=1e-9 * (1 + abs(bs[0].power)))
+
+
+def test_shared_barrier_gradient_matches_central_differences():
+    from gcs.core.barrier import shared_barrier
+
+    rng = np.random.default_rng(15)
+    eps = 1e-6
+    for _ in range(30):
+        pi, pj, pk = _random_triple(rng)
+        g = shared_barrier(pi, pj, pk, R_IMG, 0.2).grad
+        fd = np.empty(4)
+        for c in range(4):
+            e = np.zeros(4)
+            e[c] = eps
+            up, down = shared_barrier(pi + e, pj, pk, R_IMG, 0.2), shared_barrier(pi - e, pj, pk, R_IMG, 0.2)
+            fd[c] = (up.B - down.B) / (2 * eps)
+        np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6 * (1 + np.abs(fd).max()))

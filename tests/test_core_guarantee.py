@@ -100,8 +100,9 @@ def _shared_terms(cfg, states, tri, level=0.0):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_a_triangles_budget_holds_jointly(mission, grid, seed):
-    # The members' rows together keep sum_m grad_m B_T . u_m >= -alpha(B_T) (first order over the step),
-    # with or without the shared allocation, whenever no guard had to give way.
+    # The members' rows together keep sum_m grad_m B_T . u_m >= -alpha(B_T - level) (first order over the
+    # step) whenever no guard had to give way; with the shared allocation a member asked for more than
+    # its third may decline at the request's price, which costs at most TRADE_CAP (B_T - level) per step.
     rng = np.random.default_rng(seed)
     states = mission.initial_states()
     states[:, :2] += rng.uniform(-0.2, 0.2, (4, 2))
@@ -117,7 +118,19 @@ def test_a_triangles_budget_holds_jointly(mission, grid, seed):
         level = team.memory[tri[0]].triangles[t]
         B, grads, budget = _shared_terms(cfg, states, tri, level)
         total = sum(grads[m] @ ts.u[m] for m in tri)
-        assert total >= -budget - 1e-8 * (1 + budget)
+        assert total >= -budget - C.TRADE_CAP * max(B - level, 0.0) / cfg.dt - 1e-8 * (1 + budget)
+    # Without the neighbours' gradients (thirds), exactly the budget.
+    per = _perceive_all(mission.ids, states, grid, cfg)
+    out = {}
+    for a, i in enumerate(mission.ids):
+        o = mission.ids != i
+        out[int(i)] = decide(int(i), states[a], per[int(i)], mission.ids[o], states[o], {}, cfg, cfg.make_qp(),
+                             GuardMemory())
+    for t in tris:
+        tri = tuple(sorted(t))
+        level = out[tri[0]].memory.triangles[t]
+        B, grads, budget = _shared_terms(cfg, states, tri, level)
+        assert sum(grads[m] @ out[m].u for m in tri) >= -budget - 1e-8 * (1 + budget)
 
 
 def test_allocation_shares_sum_to_the_budget(mission):
@@ -129,7 +142,8 @@ def test_allocation_shares_sum_to_the_budget(mission):
         grads = rng.normal(0, 3000, (3, 4))
         row = shared_barrier(trio[0], trio[1], trio[2], R, cfg.cbf.M).grad
         budget = float(rng.uniform(0, 2))
-        b = C._allocation(cfg, trio, grads, row, budget)
+        b, lam = C._allocation(cfg, trio, grads, row, budget)
+        assert np.all(lam >= 0)
         assert b.sum() == pytest.approx(-budget, abs=1e-9 * (1 + np.abs(b).max()))
 
 
@@ -257,3 +271,44 @@ def test_calls_without_memory_or_neighbour_gradients_still_work(mission, grid):
 
 def test_gains_dataclass_is_unchanged():
     assert Gains() == Gains(1e-3, 1e-3)
+
+
+def test_the_simulator_logs_the_slack(tmp_path):
+    import json
+
+    from gcs import simulate
+
+    m = load_mission(PAPER).with_section("mission", duration=0.2).with_section("domain", resolution=0.1)
+    simulate(m, log_dir=tmp_path)
+    steps = [json.loads(line) for line in (tmp_path / "mission.jsonl").read_text().splitlines()[1:]]
+    steps = [s for s in steps if s.get("type") == "step"]
+    assert steps and all("slack" in s and s["slack"] >= 0.0 for s in steps)
+
+
+@pytest.mark.parametrize("where", ["outside the fence", "at a corner, too high and zoomed out", "too close"])
+def test_outside_the_envelope_the_limits_stay_jointly_feasible(mission, grid, where):
+    # The hard rows always admit an input (u = 0 inside the envelope; outside it a defined recovery), so
+    # the QP answers; the soft rows (separation, hole guards) give way if they must.
+    m = mission.with_section("limits", min_separation=1.0) if where == "too close" else mission
+    cfg = m.controller_config()
+    states = m.initial_states()
+    if where == "outside the fence":
+        states[0, :2] = [-8.0, -1.0]  # 2 m outside Q: more than the speed limit can fix in one second
+    elif where == "at a corner, too high and zoomed out":
+        states[0] = [-7.5, -7.0, cfg.limits.z_max + 1.0, cfg.limits.focal_min - 0.5]
+    else:
+        states[1, :2] = states[0, :2] + [0.3, 0.0]
+    ids = m.ids
+    per = _perceive_all(ids, states, grid, cfg)
+    o = ids != 0
+    d = decide(0, states[0], per[0], ids[o], states[o], {}, cfg, cfg.make_qp(), GuardMemory())
+    assert d.status == "solved"
+    u = d.u
+    assert np.hypot(u[0], u[1]) <= cfg.limits.speed + 1e-9
+    assert abs(u[2]) <= cfg.limits.climb + 1e-9 and abs(u[3]) <= cfg.limits.zoom_rate + 1e-9
+    if where != "too close":
+        assert u[0] > 0.5  # heading back into Q
+    if where == "at a corner, too high and zoomed out":
+        assert u[2] == pytest.approx(-cfg.limits.climb) and u[3] > 0
+    else:
+        assert np.hypot(u[0], u[1]) > 0

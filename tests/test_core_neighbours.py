@@ -149,3 +149,22 @@ def test_fov_overlap_closed_form():
     r = np.array([1.0, 2.5, 3.0])
     want = np.array([[False, True, False], [True, False, True], [False, True, False]])
     np.testing.assert_array_equal(fov_overlap(c, r), want)
+
+
+def test_critical_power_edges():
+    from gcs.core.neighbours import critical_power_edges
+
+    # Two disks apart with a third far above: their power edge runs through the gap between them (the
+    # foot of the radical axis, on the segment of centres, is inside it): critical.
+    c = np.array([[-2.15, -0.6], [2.15, -0.6], [0.0, 3.0]])
+    r = np.array([2.0, 2.0, 3.0])
+    assert critical_power_edges(c, r, np.arange(3), [(0, 1)]) == {(0, 1)}
+    # The third disk covers the gap: the power edge of 0 and 1 starts below it, the foot is in 2's cell.
+    c2 = c.copy()
+    c2[2] = [0.0, 2.0]
+    assert critical_power_edges(c2, r, np.arange(3), [(0, 1)]) == set()
+    # A pair that is not a power edge at all is never critical.
+    c3 = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, 0.0]])
+    r3 = np.array([0.5, 0.5, 1.5])
+    assert (0, 1) not in power_edges(c3, r3, np.arange(3))
+    assert critical_power_edges(c3, r3, np.arange(3), [(0, 1)]) == set()

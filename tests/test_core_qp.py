@@ -281,7 +281,19 @@ def test_dual_active_set_is_exact_on_random_projections():
             A[1], lo[1], hi[1] = A[0], lo[0], hi[0]
             lo[2] = hi[2] = A[2] @ x1
         x0 = x1 + 3 * rng.normal(size=n)
-        ok, x, kkt = _dual_active_set(x0, A, lo, hi, 1e-12)
+        ok, x, kkt, _ = _dual_active_set(x0, A, lo, hi, 1e-12)
         assert ok and kkt <= 1e-9
         if n == 4:
             np.testing.assert_allclose(x, _brute_force(x0, A, lo, hi, np.ones(4)), atol=1e-7)
+
+
+@pytest.mark.parametrize("price", [0.3, 0.7, 2.0])
+def test_a_priced_request_is_met_as_far_as_its_price(price):
+    # min (u_x - 0)^2 / 2 + price * max(0, 1 - u_x) under |u_x| <= 1.5: u_x = min(price, 1).
+    qp = FilterQP(2, 1.0, soft_rows=2)
+    A = np.array([[1.0, 0, 0, 0], [1.0, 0, 0, 0]])
+    res = qp.solve(np.zeros(4), A, np.array([-1.5, 1.0]), np.array([1.5, INF]), np.zeros(4),
+                   soft=np.array([0.0, 0.1]), price=np.array([0.0, price]))
+    assert res.status == "solved"
+    assert res.u[0] == pytest.approx(min(price, 1.0), abs=1e-6)
+    assert res.slack[1] == pytest.approx(max(0.0, 1.0 - price), abs=1e-6)

@@ -5,7 +5,6 @@ id checks on a real zenoh session."""
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -217,14 +216,16 @@ def test_events_are_rate_limited_per_kind_and_counted():
 
 
 def test_events_do_not_block_the_caller():
-    """The caller only queues: a slow console (here 50 ms a line) does not slow the thread that raises."""
-    ev = RunEvents(say=lambda s: time.sleep(0.05), burst=50)
-    t0 = time.monotonic()
+    """The caller only queues: a console that cannot print at all (held shut here) does not block the
+    thread that raises; were it to, the 50 calls below would never return (the test's timeout)."""
+    gate, printed = threading.Event(), []
+    ev = RunEvents(say=lambda s: (gate.wait(), printed.append(s)), burst=50)
     for k in range(50):
-        ev("stale_state", f"x {k}")
-    assert time.monotonic() - t0 < 0.5
+        ev("bad_payload", f"x {k}")  # a kind the console prints
+    assert len(printed) == 0  # all 50 raised while the console printed nothing
+    gate.set()
     ev.close()
-    assert len(ev.seen) == 50
+    assert len(ev.seen) == 50 and len(printed) == 50
 
 
 # --- the bus on a real zenoh session ---------------------------------------------------------------------

@@ -39,6 +39,7 @@ import numpy as np
 from gcs.core.controller import ControllerConfig, GuardMemory, Perception, decide, perceive
 from gcs.core.coverage import FieldCache, LocalCoverage
 from gcs.core.grid import Grid
+from gcs.core.team import Team
 from gcs.mission import Mission
 from protocol.exchange import AgentCommand, AgentEdges, decode_agent_edges, encode_exchange
 from protocol.payloads import AgentState, decode_agent_state
@@ -318,12 +319,14 @@ def _stderr_record(rec: dict) -> None:
 
 
 def warm_up(mission: Mission, cfg: ControllerConfig, grid: Grid) -> None:
-    """One perceive + decide on the mission's start, so that the compiled kernels are loaded before the
-    first control step (a cold first call costs hundreds of milliseconds)."""
-    states, ids = mission.initial_states(), mission.ids
-    others = np.arange(1, len(ids))
-    per = perceive(int(ids[0]), states[0], ids[others], states[others], grid, cfg)
-    decide(int(ids[0]), states[0], per, ids[others], states[others], {}, cfg, cfg.make_qp())
+    """Two steps of the whole team from the mission's start, so that every compiled kernel of a step
+    (the first one, and the later ones that carry guard memory and the neighbours' gradients) is loaded
+    before the first control step: a cold first call costs hundreds of milliseconds, more on a clean
+    checkout where numba's cache is still empty."""
+    team = Team(mission.ids, cfg, grid)
+    states, active = mission.initial_states(), np.ones(mission.n, dtype=bool)
+    for _ in range(2):
+        states = states + cfg.dt * team.step(states, active).u
 
 
 REFUSED_AFTER = 5.0  # [s] a router that accepts TCP but refuses the session this long refuses the login
