@@ -111,10 +111,19 @@ SMOOTH_MAX = 0.02  # [m] temperature of the smooth maximum of the three radii in
 
 def smooth_max(d: np.ndarray) -> tuple[float, np.ndarray]:
     """tau log sum exp(d / tau) (between max d and max d + tau log len(d)) and its weights (softmax)."""
-    top = float(np.max(d))
-    e = np.exp((np.asarray(d, float) - top) / SMOOTH_MAX)
-    s = float(np.sum(e))
-    return top + SMOOTH_MAX * math.log(s), e / s
+    vals = [float(x) for x in d]
+    top = max(vals)
+    e = [math.exp((x - top) / SMOOTH_MAX) for x in vals]
+    s = sum(e)
+    return top + SMOOTH_MAX * math.log(s), np.array(e) / s
+
+
+def smooth_max3(a: float, b: float, c: float) -> tuple[float, float]:
+    """`smooth_max` of three numbers and the first one's weight (the controller's hot path)."""
+    top = max(a, b, c)
+    ea, eb, ec = (math.exp((x - top) / SMOOTH_MAX) for x in (a, b, c))
+    s = ea + eb + ec
+    return top + SMOOTH_MAX * math.log(s), ea / s
 
 
 class SharedBarrier(NamedTuple):

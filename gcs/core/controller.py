@@ -22,8 +22,9 @@ The hole guards, each a soft row of the QP (a slack with an exact L1 penalty; th
   step (Assumption 1 is not needed). Without the neighbours' gradients the shares are thirds; with them
   (`nbr_grads`) they are the triangle's joint filter's (`_allocation`): a member may decrease B_T faster
   while the others make up for it, by at most TRADE_CAP (B_T - level_T) per step, the third staying the
-  guarantee and the rest asked for at a lower priority. level_T is 0, or below 0 for a triangle that
-  entered the filled set inside the margin (it ratchets up to 0).
+  guarantee and the rest a request priced at the joint filter's multiplier (met as far as it is
+  worth). level_T is 0, or below 0 for a triangle that entered the filled set inside the margin (it
+  ratchets up to 0).
 - a pocket: a power-diagram edge {i, k} crossing the segment of centres, with the two fields of view
   apart by less than a few steps' worth of closing: g = |c_i - c_k| - Delta_i - Delta_k >= POCKET_GAP,
   each of the two taking half: grad_i g . u_i >= -alpha_g(g - POCKET_GAP) / 2.
@@ -52,7 +53,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from gcs.core.barrier import hole_barriers, smooth_max
+from gcs.core.barrier import hole_barriers, smooth_max3
 from gcs.core.coverage import FieldCache, LocalCoverage, local_coverage
 from gcs.core.grid import Grid
 from gcs.core.neighbours import critical_power_edges, fov_overlap, power_edges, regular_triangles
@@ -68,7 +69,7 @@ MAX_SEPARATION_ROWS = 8
 # Penalty tiers of the soft rows (see gcs.core.qp): separation gives way last, then the hole guards.
 TIER_HOLE = 1.0
 TIER_SEPARATION = 10.0
-TIER_TRADE = 0.1  # what a member is asked for beyond its third of a triangle's budget
+TIER_TRADE = 0.1  # what a member is asked for beyond its third of a triangle's budget (a priced request)
 # A triangle's members may trade decrease budget (one decreasing B faster, the others making up for it)
 # by at most TRADE_CAP (B - level) per step, so that B stays above its level even if the trade fails.
 TRADE_CAP = 0.25
@@ -356,24 +357,38 @@ def _separation_rows(p_i: np.ndarray, nbr_states: np.ndarray, cfg: ControllerCon
             -gamma * (dist2[near] - cfg.limits.min_separation**2))
 
 
+def _rate_bounds(p: np.ndarray, cfg: ControllerConfig) -> tuple[float, float, float, float]:
+    """The (lo, hi) bounds of vz and of dlambda/dt in state p (4,): rows 4 and 5 of `_limit_rows`."""
+    gamma = min(cfg.cbf.limits_gain, 1.0 / cfg.dt)
+    lim = cfg.limits
+    z, lam = float(p[2]), float(p[3])
+    low_z = _clip(-gamma * (z - lim.z_min), lim.climb)
+    high_z = _clip(gamma * (lim.z_max - z), lim.climb)
+    low_l = _clip(-gamma * (lam - lim.focal_min), lim.zoom_rate)
+    high_l = _clip(gamma * (lim.focal_max - lam), lim.zoom_rate)
+    return min(low_z, high_z), high_z, min(low_l, high_l), high_l
+
+
 def _limited(u: np.ndarray, p: np.ndarray, cfg: ControllerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """u (4,) of an agent in state p (4,) clipped to its input limits (horizontal speed to the octagon's
     inscribed circle, vz and dlambda/dt to their bounds), and those bounds (lo, hi) of (vz, dlambda/dt)."""
-    _, lo, hi, _ = _limit_rows(p, cfg)
+    lz, hz, ll, hl = _rate_bounds(p, cfg)
     a = cfg.limits.speed * math.cos(math.pi / 8)
     out = np.array(u, float)
     sp = math.hypot(out[0], out[1])
     if sp > a:
         out[:2] *= a / sp
-    out[2] = min(max(out[2], lo[4]), hi[4])
-    out[3] = min(max(out[3], lo[5]), hi[5])
-    return out, lo[4:6], hi[4:6]
+    out[2] = min(max(out[2], lz), hz)
+    out[3] = min(max(out[3], ll), hl)
+    return out, np.array([lz, ll]), np.array([hz, hl])
 
 
 def _allocation(cfg: ControllerConfig, trio: np.ndarray, grads: np.ndarray, own_row: np.ndarray,
-                budget: float) -> np.ndarray:
+                budget: float) -> tuple[np.ndarray, np.ndarray]:
     """The shares b (3,) of a triangle's decrease budget, sum(b) = -budget: member m keeps
-    grad_m B_T . u_m >= b[m]. trio: (3, 4) states (this agent first), grads: (3, 4) their dH/dp.
+    grad_m B_T . u_m >= b[m]; and the price lam (3,) of each member's extra (the joint filter's multiplier
+    of the triangle's row, per member: what the extra is worth, 0 when nobody is asked for one).
+    trio: (3, 4) states (this agent first), grads: (3, 4) their dH/dp.
 
     The triangle's joint filter, min sum_m |u_m - u_nom_m|^2_W s.t. sum_m a_m . u_m >= -budget
     (a_m = grad_m B_T), has u_m = u_nom_m + lam W^-1 a_m: member m contributes
@@ -388,9 +403,9 @@ def _allocation(cfg: ControllerConfig, trio: np.ndarray, grads: np.ndarray, own_
     d_all = fov_radius(trio[:, 2], trio[:, 3], r)
     for m, (o1, o2) in ((1, (0, 2)), (2, (0, 1))):
         _, g, _, ok = hole_barriers(trio[m], trio[o1:o1 + 1], trio[o2:o2 + 1], r, M)
-        _, wts = smooth_max(np.array([d_all[m], d_all[o1], d_all[o2]]))
+        _, w_m = smooth_max3(float(d_all[m]), float(d_all[o1]), float(d_all[o2]))
         dd = np.array([0.0, 0.0, r / trio[m, 3], -r * trio[m, 2] / trio[m, 3] ** 2])
-        a_rows[m] = g[0] + 2.0 * M * (1.0 - wts[0]) * dd
+        a_rows[m] = g[0] + 2.0 * M * (1.0 - w_m) * dd
     inv = 1.0 / cfg.metric
     d = np.zeros(3)
     cap = np.zeros(3)
@@ -403,11 +418,11 @@ def _allocation(cfg: ControllerConfig, trio: np.ndarray, grads: np.ndarray, own_
                   + max(am[3] * lo[1], am[3] * hi[1]))
     q = np.einsum("ij,j,ij->i", a_rows, inv, a_rows)
     if not (np.all(np.isfinite(d)) and q.sum() > 0):
-        return np.full(3, -budget / 3.0)
+        return np.full(3, -budget / 3.0), np.zeros(3)
     surplus = float(d.sum() + budget)
     if surplus >= 0:
         out: np.ndarray = d - surplus * q / q.sum()
-        return out
+        return out, np.zeros(3)
     need = -surplus  # what the members must add beyond their nominal contributions
     extra = np.zeros(3)
     room = np.maximum(0.9 * (cap - d), 0.0)
@@ -429,7 +444,8 @@ def _allocation(cfg: ControllerConfig, trio: np.ndarray, grads: np.ndarray, own_
         free &= ~over
     if need > 0:
         extra += need * q / q.sum()  # beyond every member's room: shared anyway (the rows will give way)
-    return d + extra
+    lam = np.where(q > 0, extra / np.where(q > 0, q, 1.0), 0.0)
+    return d + extra, lam
 
 
 class _Guard(NamedTuple):
@@ -439,6 +455,7 @@ class _Guard(NamedTuple):
     barrier: float  # the barrier's value now (B_T [m^2] or the gap g [m])
     partners: np.ndarray  # (2, 4) the triangle's other two states, or (1, 4) the pocket's other state
     tier: float = TIER_HOLE
+    price: float = 0.0  # > 0: a request (see FilterQP.solve)
 
 
 def _barrier_at(p_i: np.ndarray, gd: _Guard, cfg: ControllerConfig) -> float:
@@ -451,7 +468,7 @@ def _barrier_at(p_i: np.ndarray, gd: _Guard, cfg: ControllerConfig) -> float:
     if not ok[0]:
         return -math.inf
     di = float(fov_radius(p_i[2], p_i[3], r))
-    dmax, _ = smooth_max(np.array([di, fov_radius(pj[0, 2], pj[0, 3], r), fov_radius(pk[0, 2], pk[0, 3], r)]))
+    dmax, _ = smooth_max3(di, float(fov_radius(pj[0, 2], pj[0, 3], r)), float(fov_radius(pk[0, 2], pk[0, 3], r)))
     return float(h[0]) + 2.0 * M * (di - dmax)
 
 
@@ -492,8 +509,8 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
             h = float(hs[t])
             power = float((vs[t, 0] - p_i[0]) ** 2 + (vs[t, 1] - p_i[1]) ** 2) - di * di
             key = frozenset((own_id, j, k))
-            dmax, wts = smooth_max(np.array([di, fov_radius(pj[t, 2], pj[t, 3], r),
-                                              fov_radius(pk[t, 2], pk[t, 3], r)]))
+            dmax, w_i = smooth_max3(di, float(fov_radius(pj[t, 2], pj[t, 3], r)),
+                                    float(fov_radius(pk[t, 2], pk[t, 3], r)))
             B = h + 2.0 * M * (di - dmax)
             if memory is None:
                 level = 0.0 if power < 0 and B >= -STATELESS_BAND else None
@@ -506,21 +523,24 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
                 continue
             mem_tris[key] = level
             barriers.append((j, k, h))
-            row = grads[t] + 2.0 * M * (1.0 - wts[0]) * d_delta
+            row = grads[t] + 2.0 * M * (1.0 - w_i) * d_delta
             budget = cfg.alpha(B - level)
             share = -budget / 3.0
             partners = np.array([pj[t], pk[t]])
             if nbr_grads is not None and j in nbr_grads and k in nbr_grads:
                 trio = np.array([p_i, pj[t], pk[t]])
-                alloc = _allocation(cfg, trio, np.array([perception.grad, nbr_grads[j], nbr_grads[k]]), row, budget)
+                alloc, lam = _allocation(cfg, trio, np.array([perception.grad, nbr_grads[j], nbr_grads[k]]),
+                                         row, budget)
                 trade = alloc - share  # < 0: may decrease B beyond its third; > 0: asked to make up for it
                 sold = float(np.sum(np.maximum(-trade, 0.0)))
                 cap = TRADE_CAP * max(B - level, 0.0) / cfg.dt
                 if sold > cap:
                     trade *= cap / sold
-                if trade[0] > 0:  # the third is the guarantee, the rest is asked for at a lower priority
-                    guards.append(_Guard(B - level, row, share + float(trade[0]), B, partners, TIER_TRADE))
-                else:
+                if trade[0] > 0 and lam[0] > 0:  # the third is the guarantee; the rest is a request, met
+                    # as far as it is worth the joint filter's price
+                    guards.append(_Guard(B - level, row, share + float(trade[0]), B, partners, TIER_TRADE,
+                                         float(lam[0])))
+                elif trade[0] < 0:
                     share += float(trade[0])
             guards.append(_Guard(B - level, row, share, B, partners))
     pockets: list[tuple[int, float]] = []
@@ -557,7 +577,9 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
     hi = np.concatenate([lim_hi, np.full(len(sep_lo) + len(g_lo), math.inf)])
     tiers = np.concatenate([np.zeros(len(lim_lo)), np.full(len(sep_lo), TIER_SEPARATION),
                             np.array([gd.tier for gd in guards]) if len(g_lo) else np.zeros(0)])
-    result = qp.solve(u_nom, A, lo, hi, safe, soft=tiers)
+    prices = np.concatenate([np.zeros(len(lim_lo) + len(sep_lo)),
+                             np.array([gd.price for gd in guards]) if len(g_lo) else np.zeros(0)])
+    result = qp.solve(u_nom, A, lo, hi, safe, soft=tiers, price=prices)
     # Sampled data: a row is the first-order change of its barrier over the step. Evaluate the barrier
     # exactly where this agent's answer u takes it (partners where they are). Where the first order
     # overestimated it, replace the row by the secant through u = 0 and u (exact at both, so holding
@@ -573,12 +595,14 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
 
         u = result.u
         uu = float(u @ u)
-        err = changes(u) - A[first:] @ u if uu > 1e-18 else np.zeros(len(g_lo))
-        bad = np.isfinite(err) & (err < -1e-9 * (1.0 + np.abs(g_lo)))
+        pred = A[first:] @ u
+        err = changes(u) - pred if uu > 1e-18 else np.zeros(len(g_lo))
+        # Only rows the exact change would take below their bound need the secant.
+        bad = np.isfinite(err) & (err < -1e-9 * (1.0 + np.abs(g_lo))) & (pred + err < g_lo + 1e-9)
         if bad.any():
             A2 = A.copy()
             A2[first:][bad] += (err[bad] / uu)[:, None] * u[None, :]
-            again = qp.solve(u_nom, A2, lo, hi, safe, soft=tiers)
+            again = qp.solve(u_nom, A2, lo, hi, safe, soft=tiers, price=prices)
             if again.status == "solved":
                 result = again
 

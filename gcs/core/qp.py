@@ -13,7 +13,8 @@ Priorities: the hard rows are never relaxed (the caller keeps them jointly feasi
 input satisfies them). When every soft row can hold too, the answer is the all-hard one (slack 0):
 the L1 penalty is exact. Otherwise the soft rows give way, by (nearly) the least L1 relaxation weighted
 by rho_t = RHO (1 + |v_nom|) tier_t (a row of a higher tier gives way last); |s|^2 / 2 makes the
-problem strictly convex.
+problem strictly convex. A soft row given a finite `price` is a request instead: relaxed at that price,
+met only as far as that is worth it (not part of the all-hard problem).
 
 The solver works in v = sqrt(W) u, with unit-norm rows, so that a heavy or a light zoom weight does not
 wreck the conditioning. In order, the first answer that passes its check is used:
@@ -57,6 +58,7 @@ ACCEPT = 1e-7
 # multiplier of the all-hard problem is about |v - v_nom| over the sine of the angle between active rows,
 # so a violation is traded for moving closer to u_nom only at rates beyond that.
 RHO = 1e4
+PRICED_SLACK = 1e3
 INF = math.inf
 
 
@@ -94,14 +96,15 @@ def _refine(v0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np
 
 @njit(cache=True)
 def _dual_active_set(x0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float
-                     ) -> tuple[bool, np.ndarray, float]:
+                     ) -> tuple[bool, np.ndarray, float, np.ndarray]:
     """The exact minimiser of |x - x0|^2 / 2 over lo <= A x <= hi by the dual active-set method of
     Goldfarb and Idnani (1983) with the identity Hessian: start at x0, add the most violated row, step
     along its normal projected on the active rows' null space, dropping active rows whose multiplier
     would turn negative, until no row is violated by more than tol. Finite; (False, x) if the rows are
     infeasible (or it does not finish in 20 (k + n) steps). The third value is the KKT residual of the
     answer: |x - x0 - sum_j u_j n_j| (stationarity with the method's own multipliers u >= 0, n_j the active
-    rows' inward normals), which `FilterQP` checks."""
+    rows' inward normals), which `FilterQP` checks; the fourth the final active set (signed: +(r + 1)
+    for a lower bound of row r, -(r + 1) for an upper one)."""
     k, n = A.shape
     x = x0.copy()
     act = np.zeros(n + 1, dtype=np.int64)  # active rows, signed: +(r + 1) lower bound, -(r + 1) upper
@@ -122,8 +125,8 @@ def _dual_active_set(x0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarr
                 rj = abs(act[j]) - 1
                 res -= u[j] * (A[rj] if act[j] > 0 else -A[rj])
                 if u[j] < -1e-12:
-                    return False, x, np.inf
-            return True, x, float(np.sqrt(res @ res))
+                    return False, x, np.inf, act[:q].copy()
+            return True, x, float(np.sqrt(res @ res)), act[:q].copy()
         npv = sgn * A[p]
         bp = lo[p] if sgn > 0 else -hi[p]
         up = 0.0
@@ -148,7 +151,7 @@ def _dual_active_set(x0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarr
             t2 = max(bp - float(npv @ x), 0.0) / zz if zz > 1e-18 * float(npv @ npv) else np.inf
             t = min(t1, t2)
             if t == np.inf:
-                return False, x, np.inf
+                return False, x, np.inf, act[:q].copy()
             if t2 < np.inf:
                 x = x + t * z
             for j in range(q):
@@ -165,7 +168,33 @@ def _dual_active_set(x0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarr
                 act[j] = act[j + 1]
                 u[j] = u[j + 1]
             q -= 1
-    return False, x, np.inf
+    return False, x, np.inf, act[:q].copy()
+
+
+@njit(cache=True)
+def _project_on(x0: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, act: np.ndarray,
+                sign_tol: float) -> tuple[bool, np.ndarray]:
+    """The projection of x0 on the rows of the signed active set `act` (see `_dual_active_set`) held as
+    equalities; (True, point) when it satisfies the KKT conditions of min |x - x0|^2 over lo <= A x <= hi."""
+    q = act.size
+    cand = x0.copy()
+    if q:
+        N = np.empty((q, A.shape[1]))
+        b = np.empty(q)
+        for j in range(q):
+            r = abs(act[j]) - 1
+            N[j] = A[r] if act[j] > 0 else -A[r]
+            b[j] = lo[r] if act[j] > 0 else -hi[r]
+        mu = np.linalg.lstsq(N @ N.T, b - N @ x0)[0]  # x = x0 + N^T mu, mu >= 0
+        cand = x0 + N.T @ mu
+        for j in range(q):
+            if mu[j] < -sign_tol:
+                return False, cand
+    Ac = A @ cand
+    for r in range(A.shape[0]):
+        if lo[r] - Ac[r] > 1e-10 or Ac[r] - hi[r] > 1e-10:
+            return False, cand
+    return True, cand
 
 
 class QPResult(NamedTuple):
@@ -236,17 +265,22 @@ class FilterQP:
         return self._solvers[key]
 
     def solve(self, u_nom: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-              safe: np.ndarray, soft: np.ndarray | None = None) -> QPResult:
+              safe: np.ndarray, soft: np.ndarray | None = None, price: np.ndarray | None = None) -> QPResult:
         """Filter u_nom (4,) through lo <= A u <= hi, A: (k, 4). soft: (k,) penalty tier of each row, 0 for
-        a hard row (default: every row hard); a soft row must have hi = +inf. `safe` (4,) is the defined
-        input returned when the solver fails or its answer is off (then status says why)."""
+        a hard row (default: every row hard); a soft row must have hi = +inf. price: (k,) optional; a soft
+        row with price > 0 is a *request*, relaxed at that price (per unit of the row's violation, in the
+        units of the objective (u - u_nom)^T W (u - u_nom) / 2) instead of the exact penalty: the answer
+        meets it only as far as that is worth it. `safe` (4,) is the defined input returned when the
+        solver fails or its answer is off (then status says why)."""
         A = np.asarray(A, dtype=float).reshape(-1, 4)
         lo = np.asarray(lo, dtype=float).reshape(-1)
         hi = np.asarray(hi, dtype=float).reshape(-1)
         u_nom = np.asarray(u_nom, dtype=float).reshape(4)
         k = A.shape[0]
         tiers = np.zeros(k) if soft is None else np.asarray(soft, dtype=float).reshape(k)
+        prices = np.zeros(k) if price is None else np.asarray(price, dtype=float).reshape(k)
         is_soft = tiers > 0
+        asked = is_soft & (prices > 0)  # requests: not part of the all-hard problem of step 1
         hard_idx, soft_idx = np.flatnonzero(~is_soft), np.flatnonzero(is_soft)
         nh, ns = hard_idx.size, soft_idx.size
         if nh > self.rows:
@@ -272,64 +306,87 @@ class FilterQP:
         An_s, lo_s = An[soft_idx], lo_n[soft_idx]
 
         def result(u_v: np.ndarray, s_v: np.ndarray, violation: float, exact: bool) -> QPResult:
+            # The slack reported is how far the answer leaves each soft row, in the row's units.
+            del s_v
+            u = u_v / self.scale
             slack = np.zeros(k)
-            slack[soft_idx] = np.maximum(s_v, 0.0) * norm[soft_idx]
-            return QPResult(u_v / self.scale, "solved", violation, exact, slack)
+            slack[soft_idx] = np.maximum(lo[soft_idx] - A[soft_idx] @ u, 0.0)
+            return QPResult(u, "solved", violation, exact, slack)
 
-        # 1. Every row hard: OSQP (well scaled, fast), its active set solved exactly and KKT-checked. When
-        #    the soft rows can all hold, this is the answer (the exact penalty's, for any large rho).
-        A1 = np.vstack([An_h, An_s])
-        l1, h1 = np.concatenate([lo_h, lo_s]), np.concatenate([hi_h, np.full(ns, INF)])
-        first = self._solver_for(ns, hard=True)
+        # 1. Every row hard but the requests: OSQP (well scaled, fast), its active set solved exactly and
+        #    KKT-checked. When the soft rows can all hold this is the answer (the exact penalty's, for any
+        #    large rho), provided the requests hold there too (then they cost nothing).
+        keep = ~asked[soft_idx]
+        A1 = np.vstack([An_h, An_s[keep]])
+        l1, h1 = np.concatenate([lo_h, lo_s[keep]]), np.concatenate([hi_h, np.full(int(keep.sum()), INF)])
+        req_A, req_lo = An_s[~keep], lo_s[~keep]
+
+        def requests_hold(v: np.ndarray) -> bool:
+            return bool(np.all(req_A @ v >= req_lo - 1e-12))
+
+        first = self._solver_for(int(keep.sum()), hard=True)
         first.load(A1, l1, h1, np.zeros((0, 4)), np.zeros(0), v0, np.zeros(0))
         x, status_text = first.run()
         if x is not None:
             exact = refine(v0, A1, l1, h1, x[:4], scale=scale)
-            if exact is not None:
+            if exact is not None and requests_hold(exact):
                 return result(exact, np.zeros(ns), _violation(A1 @ x[:4], l1, h1), True)
         #    OSQP did not settle it: the exact dual active-set method on the same rows (it also proves
         #    them infeasible when they are).
-        ok, xd, kkt = _dual_active_set(v0, np.ascontiguousarray(A1), l1, h1, 1e-12)
-        if ok and kkt <= 1e-12 * scale:
+        ok, xd, kkt, act = _dual_active_set(v0, np.ascontiguousarray(A1), l1, h1, 1e-12)
+        if ok and kkt > 1e-12 * scale:
+            ok, xd = _project_on(v0, np.ascontiguousarray(A1), l1, h1, act, 1e-9 * scale)
+        if ok and requests_hold(xd):
             return result(xd, np.zeros(ns), 0.0, True)
         # 2. The soft rows relaxed, x = (v, s): min |v - v0|^2 / 2 + rho . s + |s|^2 / 2, a projection of
         #    (v0, -rho); solved exactly by the dual active-set method and checked by its own certificate.
-        rho = RHO * scale * tiers[soft_idx]
+        #    A request's slack enters as PRICED_SLACK sigma, so that its |sigma|^2 / 2 is negligible
+        #    beside the price (the request is met exactly as far as the price says).
+        coef = np.where(asked[soft_idx], PRICED_SLACK, 1.0)
+        rho = np.where(asked[soft_idx], prices[soft_idx] * norm[soft_idx] * coef, RHO * scale * tiers[soft_idx])
         Ak = np.zeros((nh + 2 * ns, 4 + ns))
         Ak[:nh, :4] = An_h
         Ak[nh:nh + ns, :4] = An_s
-        Ak[nh + np.arange(ns), 4 + np.arange(ns)] = 1.0
+        Ak[nh + np.arange(ns), 4 + np.arange(ns)] = coef
         Ak[nh + ns + np.arange(ns), 4 + np.arange(ns)] = 1.0
         lk = np.concatenate([lo_h, lo_s, np.zeros(ns)])
         hk = np.concatenate([hi_h, np.full(2 * ns, INF)])
         x0 = np.concatenate([v0, -rho])
-        ok, xd, kkt = _dual_active_set(x0, np.ascontiguousarray(Ak), lk, hk, 1e-12)
-        if ok:  # every row holds (to 1e-12); exact when its certificate or the refinement says so
+        rn = np.sqrt(np.einsum("ij,ij->i", Ak, Ak))  # unit rows: a request's row [a, PRICED_SLACK]
+        Akc, lkc, hkc = np.ascontiguousarray(Ak / rn[:, None]), lk / rn, hk / rn  # would dominate the Gram
+        ok, xd, kkt, act = _dual_active_set(x0, Akc, lkc, hkc, 1e-12)
+        if ok:  # every row holds (to 1e-12); exact when its certificate or the projection on its active
+            #     set says so
             if kkt <= 1e-11 * (1.0 + float(np.max(np.abs(x0)))):
                 return result(xd[:4], xd[4:], 0.0, True)
+            good, xp = _project_on(x0, Akc, lkc, hkc, act, 1e-9 * scale)
+            if good:
+                return result(xp[:4], xp[4:], 0.0, True)
             exact = refine(x0, Ak, lk, hk, xd, (1e-9, 1e-7, 1e-5), scale=scale)
             if exact is not None:
                 return result(exact[:4], exact[4:], 0.0, True)
-            return result(xd[:4], xd[4:], 0.0, False)
+        feasible = xd if ok else None  # feasible but not certified optimal: kept in case OSQP fails too
         # 3. The relaxed problem on OSQP at tight tolerances, refined; its answer if within ACCEPT.
         second = self._solver_for(ns)
-        second.load(An_h, lo_h, hi_h, An_s, lo_s, v0, rho)
+        second.load(An_h, lo_h, hi_h, An_s, lo_s, v0, rho, coef)
         second.osqp.update_settings(**TIGHT)
         try:
             x, status_text = second.run()
         finally:
             second.osqp.update_settings(**LOOSE)
+        if x is not None:
+            xs = x[np.r_[0:4, 4:4 + ns]]
+            violation = _violation(Ak @ xs, lk, hk)
+            exact = refine(x0, Ak, lk, hk, xs, scale=scale)
+            if exact is not None:
+                return result(exact[:4], exact[4:], violation, True)
+            if violation <= ACCEPT:
+                return result(xs[:4], xs[4:], violation, False)
+        if feasible is not None:  # every row held by the dual active-set method's answer
+            return result(feasible[:4], feasible[4:], 0.0, False)
         if x is None:
             return QPResult(safe, f"fallback: OSQP {status_text}", INF, slack=np.zeros(k))
-        xs = x[np.r_[0:4, 4:4 + ns]]
-        violation = _violation(Ak @ xs, lk, hk)
-        exact = refine(x0, Ak, lk, hk, xs, scale=scale)
-        if exact is not None:
-            return result(exact[:4], exact[4:], violation, True)
-        if violation > ACCEPT:
-            return QPResult(safe, f"fallback: answer violates a row by {violation:.2e}", violation,
-                            slack=np.zeros(k))
-        return result(xs[:4], xs[4:], violation, False)
+        return QPResult(safe, f"fallback: answer violates a row by {violation:.2e}", violation, slack=np.zeros(k))
 
 
 class _Solver:
@@ -359,7 +416,8 @@ class _Solver:
                         **SETTINGS)
 
     def load(self, Ah: np.ndarray, lh: np.ndarray, hh: np.ndarray, As: np.ndarray, ls: np.ndarray,
-             v0: np.ndarray, rho: np.ndarray) -> None:
+             v0: np.ndarray, rho: np.ndarray, coef: np.ndarray | None = None) -> None:
+        """The rows and costs; coef (ns,): each used slack's coefficient in its soft row (default 1)."""
         H, S = self.H, self.S
         nh, ns = len(lh), len(ls)
         self.dense[:] = 0.0
@@ -370,7 +428,10 @@ class _Solver:
         self.lo[H:H + ns] = ls
         q = np.concatenate([-v0, np.ones(S)])
         q[4:4 + ns] = rho
-        self.osqp.update(q=q, l=self.lo, u=self.hi, Ax=np.concatenate([self.dense.T.ravel(), np.ones(2 * S)]))
+        slack_ax = np.ones(2 * S)
+        if coef is not None:
+            slack_ax[0:2 * ns:2] = coef
+        self.osqp.update(q=q, l=self.lo, u=self.hi, Ax=np.concatenate([self.dense.T.ravel(), slack_ax]))
 
     def run(self) -> tuple[np.ndarray | None, str]:
         res = self.osqp.solve(raise_error=False)
