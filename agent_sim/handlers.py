@@ -3,7 +3,10 @@
 Every message with a target_system other than this vehicle's (and not 0, broadcast) is ignored, as
 is anything addressed to a component the vehicle does not have. Commands are answered with a
 COMMAND_ACK from the component that handles them (autopilot 1 or camera 100), UNSUPPORTED for what is
-not implemented. Bad values are refused with a warning, never with an exception.
+not implemented. Bad values are refused with a warning, never with an exception. Every refusal (an ACK
+other than ACCEPTED, a refused mission upload) is followed by a STATUSTEXT from the same component saying
+why, in PX4's words where PX4 has them ("Arming denied: ...", "Switching to Offboard is currently not
+available: ..."); these are replies, within the link's reply budget like the ACK before them.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from protocol.mavlink import (
     AUTOPILOT_COMPID,
     CAMERA_COMPID,
     MAV_SEVERITY_CRITICAL,
+    MAV_SEVERITY_INFO,
     MAV_SEVERITY_WARNING,
     MAV_TYPE_GCS,
     MavCmd,
@@ -32,7 +36,7 @@ from .params import INT32
 if TYPE_CHECKING:
     from .sim import Simulator
 
-__all__ = ["handle", "param_value"]
+__all__ = ["MODE_NAMES", "command_name", "handle", "param_value", "send_statustext"]
 
 log = logging.getLogger("agent_sim")
 
@@ -59,6 +63,66 @@ def handle(sim: Simulator, i: int, msg) -> None:
 
 # ----- commands -----------------------------------------------------------------------------------
 
+# PX4's names of its modes in STATUSTEXT (commander's mode_util::nav_state_names, v1.15).
+MODE_NAMES = {Px4Mode.MANUAL: "Manual", Px4Mode.ALTCTL: "Altitude", Px4Mode.POSCTL: "Position",
+              Px4Mode.AUTO_TAKEOFF: "Takeoff", Px4Mode.AUTO_LOITER: "Hold", Px4Mode.AUTO_RTL: "Return",
+              Px4Mode.AUTO_LAND: "Land", Px4Mode.OFFBOARD: "Offboard"}
+# PX4 modes the simulator does not fly (px4_custom_mode.h main modes; AUTO sub modes), for the refusal text.
+OTHER_MAIN = {5: "Acro", 7: "Stabilized", 8: "Rattitude", 10: "Termination"}
+OTHER_AUTO = {0: "Mission", 1: "Ready", 4: "Mission", 8: "Follow Target", 9: "Precision Landing",
+              10: "VTOL Takeoff", **{k: f"External {k - 10}" for k in range(11, 19)}}
+MAX_TAKEOFF_ALT = 500.0  # [m above home] higher takeoff targets are refused as absurd
+TAKEOFF_QUIET = 0.1  # [m] PX4 raises a takeoff target this close below the minimum without a message
+
+
+class _Reply:
+    """The command being answered: its refusal reason or notices, sent as STATUSTEXT after the COMMAND_ACK
+    by the component that answers (as PX4's mavlink_log texts), within the link's reply budget."""
+
+    __slots__ = ("camera", "cmd", "i", "sim", "texts")
+
+    def __init__(self, sim: Simulator, i: int, cmd: int, camera: bool):
+        self.sim, self.i, self.cmd, self.camera = sim, i, cmd, camera
+        self.texts: list[tuple[int, str]] = []
+
+    def note(self, severity: int, text: str) -> None:
+        self.texts.append((severity, text))
+
+    def refuse(self, result: MavResult, text: str, severity: int = MAV_SEVERITY_CRITICAL,
+               log_text: str | None = None) -> MavResult:
+        """Refuse the command: a (rate-limited) warning on stderr and a STATUSTEXT saying why."""
+        self.sim.warn.warning((self.i, "cmd", self.cmd, int(result)), "vehicle %d: command %d (%s) refused, %s: %s",
+                              self.i + 1, self.cmd, command_name(self.cmd), result.name, log_text or text)
+        self.note(severity, text)
+        return result
+
+    def unsupported(self, what: str = "") -> MavResult:
+        return self.refuse(MavResult.UNSUPPORTED, f"Unsupported command: {command_name(self.cmd)} ({self.cmd})"
+                           + (f", {what}" if what else ""), MAV_SEVERITY_WARNING)
+
+
+def command_name(cmd: int) -> str:
+    """MAV_CMD_* name of a command number ('MAV_CMD_DO_SET_SERVO'), or 'command N'."""
+    entry = m.enums["MAV_CMD"].get(cmd)
+    return entry.name if entry is not None and not entry.name.endswith("ENUM_END") else f"command {cmd}"
+
+
+def _message_name(mid: int) -> str:
+    cls = m.mavlink_map.get(mid)
+    return f"{cls.msgname} ({mid})" if cls is not None else f"message {mid}"
+
+
+def send_statustext(sim: Simulator, i: int, severity: int, text: str, camera: bool = False) -> None:
+    """A STATUSTEXT from vehicle i's autopilot or camera (chunked beyond 50 characters; one text id counter
+    for both components, so chunks of the two never share an id)."""
+    if not camera:
+        sim.send_statustext(i, severity, text)
+        return
+    sim._text_id = sim._text_id % 65535 + 1
+    for msg in messages.statustext(severity, text, sim._text_id):
+        sim.links[i].send(msg, camera=True)
+
+
 def _command_long(sim: Simulator, i: int, msg) -> None:
     params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
     _command(sim, i, msg.command, params, msg.target_component, msg)
@@ -79,10 +143,13 @@ def _command(sim: Simulator, i: int, cmd: int, p: list[float], target_comp: int,
         camera = cmd in CAMERA_COMMANDS or (cmd == MavCmd.REQUEST_MESSAGE and _num(p[0]) in CAMERA_MESSAGES)
     else:
         return  # no such component on this vehicle: no answer, as on a real system
-    result = _camera_command(sim, i, cmd, p) if camera else _autopilot_command(sim, i, cmd, p)
+    r = _Reply(sim, i, cmd, camera)
+    result = _camera_command(sim, i, cmd, p, r) if camera else _autopilot_command(sim, i, cmd, p, r)
     ack = m.MAVLink_command_ack_message(cmd, int(result), 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
     link = sim.links[i]
     link.send(ack, camera=camera)
+    for severity, text in r.texts:  # after the ACK: when the reply budget runs short, the ACK goes first
+        send_statustext(sim, i, severity, text, camera)
     if result == MavResult.ACCEPTED:
         for after in sim.pending_after_ack:
             after()
@@ -93,95 +160,132 @@ def _num(x: float) -> int:
     return int(x) if math.isfinite(x) and abs(x) < 2**31 else -1
 
 
-def _bad(sim: Simulator, i: int, cmd: int, why: str) -> MavResult:
-    sim.warn.warning((i, "cmd", cmd), "vehicle %d: command %d refused: %s", i + 1, cmd, why)
-    return MavResult.DENIED
+def _not_available(r: _Reply, mode: Px4Mode | str, why: str) -> MavResult:
+    """PX4's refusal of a mode switch (commander's printRejectMode), with the reason appended."""
+    name = MODE_NAMES[mode] if isinstance(mode, Px4Mode) else mode
+    return r.refuse(MavResult.TEMPORARILY_REJECTED, f"Switching to {name} is currently not available: {why}")
 
 
-def _autopilot_command(sim: Simulator, i: int, cmd: int, p: list[float]) -> MavResult:
+def _takeoff_altitude(sim: Simulator, i: int, param7: float | None, r: _Reply) -> float | MavResult:
+    """The altitude above home [m] a takeoff climbs to, or the refusal.
+
+    PX4 up to v1.14 (navigator's Takeoff::set_takeoff_position): no altitude (NaN) means the minimum,
+    home + MIS_TAKEOFF_ALT, with an INFO "Using minimum takeoff altitude: 2.50 m"; a target below the
+    minimum is raised to it, with that text as CRITICAL unless it was within 10 cm; a target below the
+    vehicle is raised to its altitude ("Already higher than takeoff altitude", CRITICAL). PX4 v1.15 dropped
+    the minimum (it flies a commanded altitude as given); agent-sim keeps it, the stricter case for a ground
+    station (the vehicle may climb higher than asked). The minimum is taken above home (PX4 v1.14: above the
+    current altitude, the same on the ground)."""
+    f = sim.fleet
+    floor = float(sim.params["MIS_TAKEOFF_ALT"][i])
+    minimum = f"Using minimum takeoff altitude: {floor:.2f} m"
+    if param7 is None or math.isnan(param7):
+        alt = floor
+        r.note(MAV_SEVERITY_INFO, minimum)
+    elif math.isfinite(param7):
+        alt = param7 - (sim.origin.alt_m + f.spawn[i, 2])
+        if alt > MAX_TAKEOFF_ALT:
+            return r.refuse(MavResult.DENIED, f"Takeoff denied: {param7:g} m AMSL is {alt:.1f} m above home "
+                            f"(at most {MAX_TAKEOFF_ALT:g})")
+        if alt < floor:
+            if alt < floor - TAKEOFF_QUIET:
+                r.note(MAV_SEVERITY_CRITICAL, minimum)
+                sim.warn.warning((i, "tko_min"), "vehicle %d: takeoff to %.2f m above home raised to "
+                                 "MIS_TAKEOFF_ALT %.2f m", i + 1, alt, floor)
+            alt = floor
+    else:
+        return r.refuse(MavResult.DENIED, f"Takeoff denied: param7 {param7!r} is not an altitude")
+    above = float(f.pos[i, 2] - f.spawn[i, 2])
+    if alt < above:
+        r.note(MAV_SEVERITY_CRITICAL, "Already higher than takeoff altitude")
+        alt = above
+    return alt
+
+
+def _autopilot_command(sim: Simulator, i: int, cmd: int, p: list[float], r: _Reply) -> MavResult:
     f = sim.fleet
     t = sim.t
     if cmd == MavCmd.COMPONENT_ARM_DISARM:
         if p[0] not in (0.0, 1.0):
-            return _bad(sim, i, cmd, f"param1 must be 0 or 1, got {p[0]!r}")
+            return r.refuse(MavResult.DENIED, f"Unsupported ARM_DISARM param: {p[0]:.3f}")
         force = math.isfinite(p[1]) and int(p[1]) == FORCE_MAGIC
         if p[0] == 1.0:
             if not f.armed[i]:
                 if not f.landed()[i] and not force:
-                    return _bad(sim, i, cmd, "cannot arm in the air")
+                    return r.refuse(MavResult.DENIED, "Arming denied: not landed (param2 = 21196 forces)")
                 why = None if force else f.arming_refusal(i, t)
                 if why is not None:
                     # PX4's words: the failed preflight check, then the refusal; the ACK says 'not now'.
-                    sim.send_statustext(i, MAV_SEVERITY_WARNING, f"Preflight Fail: {why}")
-                    sim.send_statustext(i, MAV_SEVERITY_CRITICAL,
-                                        "Arming denied: Resolve system health failures first")
-                    sim.warn.warning((i, "arm"), "vehicle %d: arming denied: %s (no GCS HEARTBEAT within "
-                                     "COM_DL_LOSS_T)", i + 1, why)
-                    return MavResult.TEMPORARILY_REJECTED
+                    r.note(MAV_SEVERITY_WARNING, f"Preflight Fail: {why}")
+                    return r.refuse(MavResult.TEMPORARILY_REJECTED,
+                                    "Arming denied: Resolve system health failures first",
+                                    log_text=f"arming denied: {why} (no GCS HEARTBEAT within COM_DL_LOSS_T)")
                 f.arm(i, t)
                 sim.after_ack(lambda: sim.send_heartbeat(i))
             return MavResult.ACCEPTED
         if f.armed[i]:
             if not f.landed()[i] and not force:
-                return _bad(sim, i, cmd, "cannot disarm in the air (param2 = 21196 forces)")
+                return r.refuse(MavResult.DENIED, "Disarming denied: not landed (param2 = 21196 forces)")
             f.disarm(i)
             sim.after_ack(lambda: sim.send_heartbeat(i))
         return MavResult.ACCEPTED
     if cmd == MavCmd.NAV_TAKEOFF:
         if not f.armed[i]:
-            sim.warn.warning((i, "tko"), "vehicle %d: takeoff refused: not armed", i + 1)
-            return MavResult.TEMPORARILY_REJECTED
+            return _not_available(r, Px4Mode.AUTO_TAKEOFF, "not armed")
         if not f.landed()[i] and f.mode_of(i) is not Px4Mode.AUTO_TAKEOFF:
-            return _bad(sim, i, cmd, "already in the air")
+            return r.refuse(MavResult.DENIED, "Takeoff denied: already in the air")
         # PX4 reads param7 as an altitude above mean sea level; NaN means MIS_TAKEOFF_ALT above home.
-        if math.isnan(p[6]):
-            alt = float(sim.params["MIS_TAKEOFF_ALT"][i])
-        elif math.isfinite(p[6]):
-            alt = p[6] - (sim.origin.alt_m + f.spawn[i, 2])
-            if not 0.5 <= alt <= 500.0:
-                return _bad(sim, i, cmd, f"takeoff altitude {p[6]} m AMSL is {alt:.1f} m above home")
-        else:
-            return _bad(sim, i, cmd, f"param7 {p[6]!r} is not an altitude")
+        alt = _takeoff_altitude(sim, i, p[6], r)
+        if isinstance(alt, MavResult):
+            return alt
         f.start_takeoff(i, alt, t)
         sim.after_ack(lambda: sim.send_heartbeat(i))
         return MavResult.ACCEPTED
     if cmd == MavCmd.NAV_LAND:
         if not f.armed[i]:
-            return MavResult.TEMPORARILY_REJECTED
+            return _not_available(r, Px4Mode.AUTO_LAND, "not armed")
         return _switch(sim, i, Px4Mode.AUTO_LAND)
     if cmd == MavCmd.NAV_RETURN_TO_LAUNCH:
         if not f.armed[i]:
-            return MavResult.TEMPORARILY_REJECTED
+            return _not_available(r, Px4Mode.AUTO_RTL, "not armed")
         return _switch(sim, i, Px4Mode.AUTO_RTL)
     if cmd == MavCmd.DO_SET_MODE:
         if not all(math.isfinite(x) for x in p[:3]):
-            return _bad(sim, i, cmd, f"non-finite mode parameters {p[:3]}")
+            return r.refuse(MavResult.DENIED, f"Mode change denied: non-finite parameters {p[:3]}")
         if not int(p[0]) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return _bad(sim, i, cmd, "only custom (PX4) modes are supported")
+            return r.refuse(MavResult.DENIED, "Mode change denied: only custom (PX4) modes are supported")
+        main, sub = int(p[1]), int(p[2])
         try:
-            mode = Px4Mode.from_main_sub(int(p[1]), int(p[2]))
+            mode = Px4Mode.from_main_sub(main, sub)
         except ValueError:
-            sim.warn.warning((i, "mode"), "vehicle %d: unsupported mode main=%s sub=%s", i + 1, p[1], p[2])
-            return MavResult.UNSUPPORTED
+            if main == 4 and sub not in OTHER_AUTO:
+                return r.refuse(MavResult.UNSUPPORTED, "Unsupported auto mode",
+                                log_text=f"unsupported auto mode main={main} sub={sub}")
+            name = OTHER_AUTO.get(sub) if main == 4 else OTHER_MAIN.get(main)
+            if name is None:
+                return r.refuse(MavResult.UNSUPPORTED, f"Unsupported mode: main {main}, sub {sub}")
+            return r.refuse(MavResult.UNSUPPORTED, f"Switching to {name} is currently not available: "
+                            "not simulated")
         if mode is Px4Mode.AUTO_TAKEOFF:
             if not f.armed[i]:
-                return MavResult.TEMPORARILY_REJECTED
-            f.start_takeoff(i, float(sim.params["MIS_TAKEOFF_ALT"][i]), t)
+                return _not_available(r, mode, "not armed")
+            alt = _takeoff_altitude(sim, i, None, r)
+            assert not isinstance(alt, MavResult)
+            f.start_takeoff(i, alt, t)
             sim.after_ack(lambda: sim.send_heartbeat(i))
             return MavResult.ACCEPTED
         if mode is Px4Mode.OFFBOARD and not f.offboard_fresh(i, t):
             # PX4 refuses OFFBOARD until setpoints stream (the offboard signal is 'lost').
-            sim.warn.warning((i, "offb"), "vehicle %d: OFFBOARD refused: no setpoint within COM_OF_LOSS_T",
-                             i + 1)
-            return MavResult.TEMPORARILY_REJECTED
+            return r.refuse(MavResult.TEMPORARILY_REJECTED, "Switching to Offboard is currently not available: "
+                            "no setpoints", log_text="OFFBOARD refused: no setpoint within COM_OF_LOSS_T")
         if mode in (Px4Mode.AUTO_LAND, Px4Mode.AUTO_RTL) and not f.armed[i]:
-            return MavResult.TEMPORARILY_REJECTED
+            return _not_available(r, mode, "not armed")
         return _switch(sim, i, mode)
     if cmd == MavCmd.REQUEST_MESSAGE:
         mid = _num(p[0])
         builder = sim.on_request(i, mid)
         if builder is None:
-            return MavResult.UNSUPPORTED
+            return r.unsupported(f"no {_message_name(mid)}")
         sim.after_ack(lambda: sim.links[i].send(builder()))
         return MavResult.ACCEPTED
     if cmd == MavCmd.REQUEST_AUTOPILOT_CAPABILITIES:
@@ -190,18 +294,18 @@ def _autopilot_command(sim: Simulator, i: int, cmd: int, p: list[float]) -> MavR
     if cmd == MavCmd.SET_MESSAGE_INTERVAL:
         mid = _num(p[0])
         if not math.isfinite(p[1]):
-            return _bad(sim, i, cmd, f"interval {p[1]!r} is not a number")
+            return r.refuse(MavResult.DENIED, f"Message interval denied: {p[1]!r} is not a number")
         if not sim.streams.set_interval_us(i, mid, p[1], t):
-            return MavResult.UNSUPPORTED
+            return r.unsupported(f"no stream of {_message_name(mid)}")
         return MavResult.ACCEPTED
     if cmd == MavCmd.GET_MESSAGE_INTERVAL:
         mid = _num(p[0])
         iv = sim.streams.interval_us(i, mid)
         if iv is None:
-            return MavResult.UNSUPPORTED
+            return r.unsupported(f"no stream of {_message_name(mid)}")
         sim.after_ack(lambda: sim.links[i].send(m.MAVLink_message_interval_message(mid, iv)))
         return MavResult.ACCEPTED
-    return MavResult.UNSUPPORTED
+    return r.unsupported()
 
 
 def _switch(sim: Simulator, i: int, mode: Px4Mode) -> MavResult:
@@ -211,16 +315,17 @@ def _switch(sim: Simulator, i: int, mode: Px4Mode) -> MavResult:
     return MavResult.ACCEPTED
 
 
-def _camera_command(sim: Simulator, i: int, cmd: int, p: list[float]) -> MavResult:
+def _camera_command(sim: Simulator, i: int, cmd: int, p: list[float], r: _Reply) -> MavResult:
     cams = sim.cams
     if cmd == MavCmd.SET_CAMERA_ZOOM:
         try:
             kind, value = decode_zoom(p[0], p[1])
             if kind is ZoomType.STEP:
-                return MavResult.UNSUPPORTED
+                return r.refuse(MavResult.UNSUPPORTED, "Zoom type 0 (step) unsupported: use 1 (continuous), "
+                                "2 (range), 3 (focal length) or 4 (horizontal FOV)", MAV_SEVERITY_WARNING)
             cams.command(i, kind, value)
         except ValueError as e:
-            return _bad(sim, i, cmd, str(e))
+            return r.refuse(MavResult.DENIED, f"Zoom denied: {e}")
         sim.after_ack(lambda: sim.send_camera_state(i))
         return MavResult.ACCEPTED
     mid: int | None = {int(MavCmd.REQUEST_CAMERA_INFORMATION): m.MAVLINK_MSG_ID_CAMERA_INFORMATION,
@@ -229,10 +334,12 @@ def _camera_command(sim: Simulator, i: int, cmd: int, p: list[float]) -> MavResu
     if cmd == MavCmd.REQUEST_MESSAGE:
         mid = _num(p[0])
     elif mid is None:
-        return MavResult.UNSUPPORTED
+        # Image and video capture, camera modes, focus, tracking...: the camera only zooms (its
+        # CAMERA_INFORMATION advertises no capture flag).
+        return r.unsupported("the camera only zooms")
     builder = sim.on_camera_request(i, mid)
     if builder is None:
-        return MavResult.UNSUPPORTED
+        return r.unsupported(f"no {_message_name(mid)} from the camera")
     sim.after_ack(lambda: sim.links[i].send(builder(), camera=True))
     return MavResult.ACCEPTED
 
@@ -332,6 +439,10 @@ def _mission_count(sim: Simulator, i: int, msg) -> None:
     result = m.MAV_MISSION_ACCEPTED if msg.count == 0 else m.MAV_MISSION_UNSUPPORTED
     sim.links[i].send(m.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(), result,
                                                     msg.mission_type))
+    if result != m.MAV_MISSION_ACCEPTED:
+        sim.warn.warning((i, "mission"), "vehicle %d: mission upload of %d items refused", i + 1, msg.count)
+        send_statustext(sim, i, MAV_SEVERITY_WARNING, f"Mission upload refused: {msg.count} items, the simulator "
+                        "flies no missions")
 
 
 def _timesync(sim: Simulator, i: int, msg) -> None:

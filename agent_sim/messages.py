@@ -18,7 +18,7 @@ from .camera import CameraBank
 from .fleet import MODES, Fleet
 from .telemetry import PREARM, SENSORS, heartbeat
 
-__all__ = ["Snapshot", "build_stream", "autopilot_version", "camera_information", "camera_settings",
+__all__ = ["CAMERA_FLAGS", "Snapshot", "build_stream", "autopilot_version", "camera_information", "camera_settings",
            "camera_fov_status", "camera_capture_status", "statustext"]
 
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0 release
@@ -171,8 +171,13 @@ def _name(text: str) -> list[int]:
     return list(b) + [0] * (32 - len(b))
 
 
+# What the camera accepts, and nothing more: zoom (MAV_CMD_SET_CAMERA_ZOOM, every type but step). It takes
+# no image or video capture command, has no modes, focus, stream or tracking: none of those flags.
+CAMERA_FLAGS = m.CAMERA_CAP_FLAGS_HAS_BASIC_ZOOM
+
+
 def camera_information(cams: CameraBank, i: int, ms: int):
-    flags = m.CAMERA_CAP_FLAGS_HAS_BASIC_ZOOM | m.CAMERA_CAP_FLAGS_CAPTURE_IMAGE
+    flags = CAMERA_FLAGS
     return m.MAVLink_camera_information_message(ms, _name("coverage"), _name("agent_sim zoom"), 1,
                                                 float(cams.focal[i]), cams.sensor_w, cams.sensor_h, 1280, 960,
                                                 0, flags, 0, b"", 0, 0)

@@ -59,6 +59,16 @@ PARAMS: tuple[ParamSpec, ...] = (
                   "(4 with NAV_DLL_ACT 0: arming needs no data link)"),
     ParamSpec("COM_DISARM_LAND", REAL32, 2.0, -1.0, 20.0, doc="auto-disarm after landing [s], <= 0 off"),
     ParamSpec("COM_DISARM_PRFLT", REAL32, 10.0, -1.0, 60.0, doc="auto-disarm if no takeoff [s], <= 0 off"),
+    # PX4's geofence (navigator's geofence_params): the action on a breach and the distances from home that
+    # are one (0: off). Readable and settable for a ground station's pre-flight check (gcs check); the
+    # simulator has no geofence and acts on none of them.
+    ParamSpec("GF_ACTION", INT32, 2, 0, 5,
+              doc="geofence violation action: 0 None, 1 Warning, 2 Hold, 3 Return, 4 Terminate, 5 Land "
+                  "(not simulated)"),
+    ParamSpec("GF_MAX_HOR_DIST", REAL32, 0.0, 0.0, 10000.0,
+              doc="max horizontal distance from home [m], 0 off (not simulated)"),
+    ParamSpec("GF_MAX_VER_DIST", REAL32, 0.0, 0.0, 10000.0,
+              doc="max vertical distance from home [m], 0 off (not simulated)"),
     ParamSpec("MPC_XY_VEL_MAX", REAL32, 12.0, 0.0, 20.0, doc="horizontal speed limit [m/s]"),
     ParamSpec("MPC_Z_VEL_MAX_UP", REAL32, 3.0, 0.5, 8.0, doc="climb rate limit [m/s]"),
     ParamSpec("MPC_Z_VEL_MAX_DN", REAL32, 1.5, 0.5, 4.0, doc="descent rate limit [m/s]"),

@@ -130,7 +130,7 @@ def _f32_bits(v: int) -> float:
     return struct.unpack("<f", struct.pack("<i", int(v)))[0]
 
 
-INT32 = {"COM_OBL_RC_ACT", "NAV_DLL_ACT", "COM_DL_LOSS_T", "COM_RC_IN_MODE"}
+INT32 = {"COM_OBL_RC_ACT", "NAV_DLL_ACT", "COM_DL_LOSS_T", "COM_RC_IN_MODE", "GF_ACTION"}
 
 
 def set_params(sim: SimProcess, values: dict[str, float]) -> None:
@@ -183,19 +183,19 @@ def _by_status(report):
 
 def test_agent_sim_defaults(team):
     sim, path = team
-    set_params(sim, {k: v for k, v in PX4_DEFAULTS.items() if not k.startswith("GF_")})  # agent-sim's own defaults
+    set_params(sim, PX4_DEFAULTS)  # agent-sim's own defaults, which are PX4's
     m = load_mission(path)
     report = run_check(m, run_settings(m), CheckOptions())
     s = _by_status(report)
     agents = [f"agent {a}" for a in range(4)]
     # PX4's defaults: the offboard-loss action is position mode (no RC here) and the data-link loss is off.
     assert s[FAIL] == {(a, item) for a in agents for item in ("COM_OBL_RC_ACT", "NAV_DLL_ACT")}, report.failed
-    # agent-sim has no geofence parameters: reported as such, not a failure.
-    assert s[WARN] == {(a, item) for a in agents for item in ("GF_ACTION", "GF_MAX_HOR_DIST", "GF_MAX_VER_DIST")}
-    assert all(r.value == NOT_REPORTED for r in report.warned)
+    # PX4's geofence is off by default (both distances 0): reported, not a failure.
+    assert s[WARN] == {(a, item) for a in agents for item in ("GF_MAX_HOR_DIST", "GF_MAX_VER_DIST")}
+    assert all(r.value == "0: off" for r in report.warned)
     for item in ("HEARTBEAT", "SYS_STATUS", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "stream rates",
-                 "COM_OF_LOSS_T", "COM_DL_LOSS_T", "MIS_TAKEOFF_ALT", "CAMERA_INFORMATION", "sensor", "zoom",
-                 "focal range", "TIMESYNC"):
+                 "COM_OF_LOSS_T", "COM_DL_LOSS_T", "MIS_TAKEOFF_ALT", "GF_ACTION", "CAMERA_INFORMATION", "sensor",
+                 "zoom", "focal range", "TIMESYNC"):
         assert {(a, item) for a in agents} <= s[PASS], item
     assert {(a, "link budget (udpin)") for a in agents} <= s[PASS]
     assert report.exit_code == 1
@@ -210,15 +210,17 @@ def _cli(path, *extra):
 
 def test_agent_sim_with_the_values_the_check_asks_for_passes(team):
     sim, path = team
-    set_params(sim, {"COM_OBL_RC_ACT": 5, "NAV_DLL_ACT": 3, "COM_OF_LOSS_T": 1.0, "MIS_TAKEOFF_ALT": 2.5,
-                     "COM_DL_LOSS_T": 10})
+    set_params(sim, GOOD)
     code, out, err = _cli(path)
     print(out)
     assert code == 0, out + err
-    assert "gcs check paper: ready (12 warning(s))" in out  # 3 geofence rows x 4 agents
+    assert "gcs check paper: ready (0 warning(s))" in out
     assert "fail" not in out.replace("failsafe", "")
-    code, out, _ = _cli(path, "--strict", "--no-zoom-probe")  # the unreported geofence fails a strict check
+    code, out, _ = _cli(path, "--strict", "--no-zoom-probe")  # the unprobed lens fails a strict check
     assert code == 1 and "not probed" in out
+    set_params(sim, {"GF_MAX_HOR_DIST": 0, "GF_MAX_VER_DIST": 0})  # the fence off again: warnings, still ready
+    code, out, _ = _cli(path, "--no-zoom-probe")
+    assert code == 0 and "gcs check paper: ready (12 warning(s))" in out  # 2 fence rows + the lens x 4 agents
 
 
 def test_agent_sim_with_wrong_parameters_fails_those_rows(team):
@@ -251,3 +253,35 @@ def test_a_silent_vehicle_fails_its_heartbeat_row(team, tmp_path):
     assert row.item == "HEARTBEAT" and "none within 2 s" in row.value
     assert not [r for r in report.failed if r.who != "agent 3"]
     assert report.exit_code == 1
+
+
+def test_agent_sim_with_a_fence_tighter_than_the_mission_fails_the_fence_rows(team):
+    """PX4's own geofence set on agent-sim (PARAM_SET) tighter than the mission's domain and altitude range,
+    and a breach action that stops the motors: those rows fail, each with the value that clears the mission."""
+    sim, path = team
+    set_params(sim, {**GOOD, "GF_ACTION": 4, "GF_MAX_HOR_DIST": 8.0, "GF_MAX_VER_DIST": 6.0})
+    try:
+        m = load_mission(path)
+        report = run_check(m, run_settings(m), CheckOptions(zoom_probe=False))
+        failed = {(r.who, r.item): r for r in report.failed}
+        assert {item for _, item in failed} == {"GF_ACTION", "GF_MAX_HOR_DIST", "GF_MAX_VER_DIST"}
+        assert len(failed) == 12
+        assert failed[("agent 1", "GF_ACTION")].value == "4 Terminate: a breach stops the motors"
+        assert failed[("agent 1", "GF_ACTION")].fix == "param set GF_ACTION 2"
+        row = failed[("agent 0", "GF_MAX_HOR_DIST")]
+        # agent 0's home (-1.8, -1.6): the farthest domain vertex (6, 6) at 10.9 m, + envelope_margin 0.5 m
+        assert row.value == "8 m: the fence cuts the mission" and row.fix == "param set GF_MAX_HOR_DIST 13"
+        assert "farthest polygon vertex 10.9 m" in row.need
+        row = failed[("agent 3", "GF_MAX_VER_DIST")]
+        assert row.value == "6 m: the fence cuts the mission" and row.fix == "param set GF_MAX_VER_DIST 10"
+        assert row.need.startswith("> 8.5 m (z_max 8.0 m from home")
+        code, out, _ = _cli(path, "--no-zoom-probe")
+        print(out)
+        assert code == 1 and "gcs check paper: 12 failed" in out
+        assert "param set GF_MAX_VER_DIST 10" in out and "param set GF_ACTION 2" in out
+        # A fence just beyond the mission passes.
+        set_params(sim, {"GF_ACTION": 2, "GF_MAX_HOR_DIST": 14.0, "GF_MAX_VER_DIST": 9.0})
+        report = run_check(m, run_settings(m), CheckOptions(zoom_probe=False))
+        assert not [r for r in report.rows if r.item.startswith("GF_") and r.status != PASS], report.rows
+    finally:
+        set_params(sim, GOOD)
