@@ -52,9 +52,11 @@ from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
-from gcs.core.barrier import hole_barriers, smooth_max3
+from gcs.core.barrier import SMOOTH_MAX, hole_barriers, smooth_max3
 from gcs.core.coverage import FieldCache, LocalCoverage, local_coverage
+from gcs.core.exact import py_hypot, smooth_max3_nb
 from gcs.core.grid import Grid
 from gcs.core.neighbours import critical_power_edges, fov_overlap, power_edges, regular_triangles
 from gcs.core.qp import FilterQP
@@ -78,6 +80,13 @@ STATELESS_BAND = 0.1  # [m^2] without memory: a filled triangle is guarded when 
 POCKET_STEPS = 3.0  # a pocket is guarded once its gap is within this many steps of closing at full rates
 POCKET_BASE = 0.05  # [m] ... plus this
 POCKET_GAP = 0.02  # [m] how far apart a guarded pocket's two fields of view stay
+# The compiled kernels' parameters, one float64 array (`ControllerConfig.kernel_params`), by index.
+# P_TWO holds 2.0: `x ** 2` of a Python or numpy scalar is C's pow(x, 2.0), which is not always x * x; a
+# pow whose exponent is read at run time cannot be folded into x * x by the compiler.
+P_R, P_M, P_GAIN, P_METRIC, P_GAMMA, P_CLIMB, P_ZOOM, P_ZMIN, P_ZMAX, P_FMIN, P_FMAX, P_AIN, P_SMOOTH, P_DT = (
+    0, 1, 2, 3, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16)
+P_TWO, P_THREE, P_ALPHA = 17, 18, 19
+N_PARAMS = 20
 _OCTAGON = np.array([[math.cos(a), math.sin(a)] for a in np.arange(4) * math.pi / 4])
 
 
@@ -181,6 +190,22 @@ class ControllerConfig:
             n_in = np.stack([-e[:, 1], e[:, 0]], axis=1) / np.hypot(e[:, 0], e[:, 1])[:, None]
             rows.append(np.hstack([n_in, np.zeros((len(e), 2))]))
         return np.vstack(rows)
+
+    @cached_property
+    def kernel_params(self) -> np.ndarray:
+        """(N_PARAMS,) what the compiled kernels need, indexed by the P_* constants."""
+        par = np.zeros(N_PARAMS)
+        lim = self.limits
+        par[P_R], par[P_M], par[P_GAIN] = self.model.r, self.cbf.M, self.gains.gain
+        par[P_METRIC:P_METRIC + 4] = self.metric
+        par[P_GAMMA] = min(self.cbf.limits_gain, 1.0 / self.dt)
+        par[P_CLIMB], par[P_ZOOM] = lim.climb, lim.zoom_rate
+        par[P_ZMIN], par[P_ZMAX], par[P_FMIN], par[P_FMAX] = lim.z_min, lim.z_max, lim.focal_min, lim.focal_max
+        par[P_AIN] = lim.speed * math.cos(math.pi / 8)
+        par[P_SMOOTH], par[P_DT] = SMOOTH_MAX, self.dt
+        par[P_TWO], par[P_THREE], par[P_ALPHA] = 2.0, 3.0, self.cbf.alpha_gain
+        par.flags.writeable = False
+        return par
 
     def make_qp(self) -> FilterQP:
         """A filter QP sized for this configuration (one per agent, reused every step)."""
@@ -397,55 +422,153 @@ def _allocation(cfg: ControllerConfig, trio: np.ndarray, grads: np.ndarray, own_
     member's input limits first, and the extra a member is asked for is capped at 90 % of what its
     limits allow (the rest goes to the others, as far as theirs allow). Every member computes the same
     shares from the same states and gradients."""
-    r, M = cfg.model.r, cfg.cbf.M
+    return _allocation_nb(np.ascontiguousarray(trio, dtype=float), np.ascontiguousarray(grads, dtype=float),
+                          np.ascontiguousarray(own_row, dtype=float), float(budget), cfg.kernel_params)
+
+
+@njit(cache=True)
+def _pmax(a: float, b: float) -> float:
+    """Python's max(a, b) (the first unless the second is larger)."""
+    return b if b > a else a
+
+
+@njit(cache=True)
+def _pmin(a: float, b: float) -> float:
+    """Python's min(a, b)."""
+    return b if b < a else a
+
+
+@njit(cache=True)
+def _seq_sum(x: np.ndarray) -> float:
+    """numpy's sum of a few float64 values (the first, then the others in order)."""
+    s: float = x[0]
+    for t in range(1, x.size):
+        s += x[t]
+    return s
+
+
+@njit(cache=True)
+def _limited_nb(g: np.ndarray, p: np.ndarray, par: np.ndarray) -> tuple[np.ndarray, float, float, float, float]:
+    """`_limited(cfg.nominal(g), p, cfg)` compiled: the clipped nominal input and (lo_z, lo_l, hi_z, hi_l)."""
+    gamma = par[P_GAMMA]
+    climb, zoom = par[P_CLIMB], par[P_ZOOM]
+    z, lam = p[2], p[3]
+    low_z = _pmin(_pmax(-gamma * (z - par[P_ZMIN]), -climb), climb)
+    high_z = _pmin(_pmax(gamma * (par[P_ZMAX] - z), -climb), climb)
+    low_l = _pmin(_pmax(-gamma * (lam - par[P_FMIN]), -zoom), zoom)
+    high_l = _pmin(_pmax(gamma * (par[P_FMAX] - lam), -zoom), zoom)
+    lz, hz, ll, hl = _pmin(low_z, high_z), high_z, _pmin(low_l, high_l), high_l
+    out = np.empty(4)
+    for c in range(4):
+        out[c] = par[P_GAIN] * g[c] / par[P_METRIC + c]
+    a = par[P_AIN]
+    sp = py_hypot(out[0], out[1])
+    if sp > a:
+        f = a / sp
+        out[0] = out[0] * f
+        out[1] = out[1] * f
+    out[2] = _pmin(_pmax(out[2], lz), hz)
+    out[3] = _pmin(_pmax(out[3], ll), hl)
+    return out, lz, ll, hz, hl
+
+
+@njit(cache=True)
+def _allocation_nb(trio: np.ndarray, grads: np.ndarray, own_row: np.ndarray, budget: float,
+                   par: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`_allocation` compiled, the same arithmetic in the same order (bit for bit; see gcs.core.exact)."""
+    r, M = par[P_R], par[P_M]
     a_rows = np.zeros((3, 4))
     a_rows[0] = own_row
-    d_all = fov_radius(trio[:, 2], trio[:, 3], r)
-    for m, (o1, o2) in ((1, (0, 2)), (2, (0, 1))):
-        _, g, _, ok = hole_barriers(trio[m], trio[o1:o1 + 1], trio[o2:o2 + 1], r, M)
-        _, w_m = smooth_max3(float(d_all[m]), float(d_all[o1]), float(d_all[o2]))
-        dd = np.array([0.0, 0.0, r / trio[m, 3], -r * trio[m, 2] / trio[m, 3] ** 2])
-        a_rows[m] = g[0] + 2.0 * M * (1.0 - w_m) * dd
-    inv = 1.0 / cfg.metric
+    d_all = np.empty(3)
+    for m in range(3):
+        d_all[m] = r * trio[m, 2] / trio[m, 3]
+    for m in (1, 2):
+        o1, o2 = (0, 2) if m == 1 else (0, 1)
+        _, g, _, _ = hole_barriers(trio[m], trio[o1:o1 + 1], trio[o2:o2 + 1], r, M)
+        _, w_m = smooth_max3_nb(d_all[m], d_all[o1], d_all[o2], par[P_SMOOTH])
+        lam = trio[m, 3]
+        dd2 = r / lam
+        dd3 = -r * trio[m, 2] / math.pow(lam, par[P_TWO])
+        coef = 2.0 * M * (1.0 - w_m)
+        a_rows[m, 0] = g[0, 0] + coef * 0.0
+        a_rows[m, 1] = g[0, 1] + coef * 0.0
+        a_rows[m, 2] = g[0, 2] + coef * dd2
+        a_rows[m, 3] = g[0, 3] + coef * dd3
     d = np.zeros(3)
     cap = np.zeros(3)
-    a_in = cfg.limits.speed * math.cos(math.pi / 8)
+    a_in = par[P_AIN]
+    q = np.empty(3)
+    finite = True
     for m in range(3):
-        u, lo, hi = _limited(cfg.nominal(grads[m]), trio[m], cfg)
+        u, lo0, lo1, hi0, hi1 = _limited_nb(grads[m], trio[m], par)
         am = a_rows[m]
-        d[m] = float(am @ u)
-        cap[m] = (math.hypot(am[0], am[1]) * a_in + max(am[2] * lo[0], am[2] * hi[0])
-                  + max(am[3] * lo[1], am[3] * hi[1]))
-    q = np.einsum("ij,j,ij->i", a_rows, inv, a_rows)
-    if not (np.all(np.isfinite(d)) and q.sum() > 0):
+        d[m] = am @ u
+        finite = finite and math.isfinite(d[m])
+        cap[m] = (py_hypot(am[0], am[1]) * a_in + _pmax(am[2] * lo0, am[2] * hi0)
+                  + _pmax(am[3] * lo1, am[3] * hi1))
+        s = 0.0
+        for c in range(4):
+            s += am[c] * (1.0 / par[P_METRIC + c]) * am[c]
+        q[m] = s
+    qs = _seq_sum(q)
+    if not (finite and qs > 0):
         return np.full(3, -budget / 3.0), np.zeros(3)
-    surplus = float(d.sum() + budget)
+    surplus = _seq_sum(d) + budget
     if surplus >= 0:
-        out: np.ndarray = d - surplus * q / q.sum()
+        out = np.empty(3)
+        for m in range(3):
+            out[m] = d[m] - surplus * q[m] / qs
         return out, np.zeros(3)
-    need = -surplus  # what the members must add beyond their nominal contributions
+    need = -surplus
     extra = np.zeros(3)
-    room = np.maximum(0.9 * (cap - d), 0.0)
-    free = np.ones(3, dtype=bool)
+    room = np.empty(3)
+    for m in range(3):
+        x = 0.9 * (cap[m] - d[m])
+        room[m] = x if (x >= 0.0 or math.isnan(x)) else 0.0
+    free = np.ones(3, dtype=np.bool_)
     for _ in range(3):
         if need <= 0 or not free.any():
             break
-        w = np.where(free, q, 0.0)
-        if w.sum() <= 0:
+        w = np.zeros(3)
+        for m in range(3):
+            if free[m]:
+                w[m] = q[m]
+        ws = _seq_sum(w)
+        if ws <= 0:
             break
-        add = need * w / w.sum()
-        over = free & (extra + add > room)
+        add = np.empty(3)
+        over = np.zeros(3, dtype=np.bool_)
+        for m in range(3):
+            add[m] = need * w[m] / ws
+            over[m] = free[m] and extra[m] + add[m] > room[m]
         if not over.any():
-            extra += add
+            for m in range(3):
+                extra[m] += add[m]
             need = 0.0
             break
-        need -= float(np.sum(room[over] - extra[over]))
-        extra[over] = room[over]
-        free &= ~over
+        first, s = True, 0.0
+        for m in range(3):
+            if over[m]:
+                if first:
+                    s, first = room[m] - extra[m], False
+                else:
+                    s += room[m] - extra[m]
+        need -= s
+        for m in range(3):
+            if over[m]:
+                extra[m] = room[m]
+                free[m] = False
     if need > 0:
-        extra += need * q / q.sum()  # beyond every member's room: shared anyway (the rows will give way)
-    lam = np.where(q > 0, extra / np.where(q > 0, q, 1.0), 0.0)
-    return d + extra, lam
+        for m in range(3):
+            extra[m] += need * q[m] / qs
+    lam_out = np.zeros(3)
+    for m in range(3):
+        if q[m] > 0:
+            lam_out[m] = extra[m] / q[m]
+    out = np.empty(3)
+    for m in range(3):
+        out[m] = d[m] + extra[m]
+    return out, lam_out
 
 
 class _Guard(NamedTuple):
@@ -470,6 +593,32 @@ def _barrier_at(p_i: np.ndarray, gd: _Guard, cfg: ControllerConfig) -> float:
     di = float(fov_radius(p_i[2], p_i[3], r))
     dmax, _ = smooth_max3(di, float(fov_radius(pj[0, 2], pj[0, 3], r)), float(fov_radius(pk[0, 2], pk[0, 3], r)))
     return float(h[0]) + 2.0 * M * (di - dmax)
+
+
+@njit(cache=True)
+def _guard_changes(p_i: np.ndarray, u: np.ndarray, kinds: np.ndarray, partners: np.ndarray,
+                   barriers: np.ndarray, par: np.ndarray) -> np.ndarray:
+    """(G,) (`_barrier_at`(p_i + dt u, guard) - guard.barrier) / dt for every guard, compiled (bit for bit).
+    kinds: (G,) 1 for a pocket (partner partners[g, 0]), 2 for a triangle (partners[g, 0:2])."""
+    dt, r, M = par[P_DT], par[P_R], par[P_M]
+    p = p_i + dt * u
+    out = np.empty(kinds.size)
+    for g in range(kinds.size):
+        if kinds[g] == 1:
+            q = partners[g, 0]
+            dx, dy = q[0] - p[0], q[1] - p[1]
+            val = math.sqrt(dx * dx + dy * dy) - r * q[2] / q[3] - r * p[2] / p[3]
+        else:
+            h, _, _, ok = hole_barriers(p, partners[g, 0:1], partners[g, 1:2], r, M)
+            if not ok[0]:
+                val = -math.inf
+            else:
+                di = r * p[2] / p[3]
+                pj, pk = partners[g, 0], partners[g, 1]
+                dmax, _ = smooth_max3_nb(di, r * pj[2] / pj[3], r * pk[2] / pk[3], par[P_SMOOTH])
+                val = h[0] + 2.0 * M * (di - dmax)
+        out[g] = (val - barriers[g]) / dt
+    return out
 
 
 def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.ndarray,
@@ -589,9 +738,15 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
     if len(g_lo) and result.status == "solved" and cfg.cbf.enabled:
         owed = [gd.tier != TIER_TRADE for gd in guards]
 
+        kinds = np.array([len(gd.partners) for gd in guards], dtype=np.int64)
+        partners = np.zeros((len(guards), 2, 4))
+        for t, gd in enumerate(guards):
+            partners[t, :len(gd.partners)] = gd.partners
+        values = np.array([gd.barrier for gd in guards])
+        par = cfg.kernel_params
+
         def changes(u: np.ndarray) -> np.ndarray:
-            p_next = p_i + cfg.dt * u
-            return np.array([_barrier_at(p_next, gd, cfg) - gd.barrier for gd in guards]) / cfg.dt
+            return _guard_changes(p_i, np.ascontiguousarray(u, dtype=float), kinds, partners, values, par)
 
         u = result.u
         uu = float(u @ u)

@@ -414,6 +414,7 @@ class _Solver:
         self.osqp = osqp.OSQP()
         self.osqp.setup(sp.identity(nv, format="csc"), np.zeros(nv), pattern, self.lo.copy(), self.hi.copy(),
                         **SETTINGS)
+        self.infty = float(self.osqp.constant("OSQP_INFTY"))
 
     def load(self, Ah: np.ndarray, lh: np.ndarray, hh: np.ndarray, As: np.ndarray, ls: np.ndarray,
              v0: np.ndarray, rho: np.ndarray, coef: np.ndarray | None = None) -> None:
@@ -431,11 +432,17 @@ class _Solver:
         slack_ax = np.ones(2 * S)
         if coef is not None:
             slack_ax[0:2 * ns:2] = coef
-        self.osqp.update(q=q, l=self.lo, u=self.hi, Ax=np.concatenate([self.dense.T.ravel(), slack_ax]))
+        # OSQP's own `update` and `solve`, minus the interface's bookkeeping (the derivative cache, the
+        # result namespace): the same calls into the solver, a fraction of the per-agent overhead.
+        core = self.osqp._solver
+        core.update_data_vec(q=q, l=np.maximum(self.lo, -self.infty), u=np.minimum(self.hi, self.infty))
+        core.update_data_mat(P_x=None, P_i=None, A_x=np.concatenate([self.dense.T.ravel(), slack_ax]), A_i=None)
 
     def run(self) -> tuple[np.ndarray | None, str]:
-        res = self.osqp.solve(raise_error=False)
-        x = np.asarray(res.x, dtype=float)
-        if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED or not np.all(np.isfinite(x)):
-            return None, str(res.info.status)
+        core = self.osqp._solver
+        core.solve()
+        info = core.info
+        x = np.asarray(core.solution.x, dtype=float)
+        if info.status_val != osqp.SolverStatus.OSQP_SOLVED or not np.all(np.isfinite(x)):
+            return None, str(info.status)
         return x, "solved"
