@@ -11,11 +11,13 @@ import signal
 import sys
 
 from protocol.geodesy import GeoOrigin
+from protocol.links import DEFAULT_BAUD, LinkSyntaxError, parse_link
 from protocol.mavlink import SigningKeyError, load_signing_keys, parse_signing_keys
 from protocol.simctl import TOKEN_ENV
 
+from .link import Link
 from .mission import MissionError, default_mission, load_mission
-from .sim import Fault, SimConfig, Simulator, install_signal_handlers
+from .sim import Fault, SerialSpec, SimConfig, Simulator, install_signal_handlers
 
 __all__ = ["build_parser", "main"]
 
@@ -47,9 +49,72 @@ def _port(text: str) -> int:
     return p
 
 
+ALL = 0  # --serial-pty all[:BAUD]: every vehicle
+
+
+def _baud(text: str, spec: str) -> int:
+    if not text.isdigit() or not 50 <= int(text) <= 4_000_000:
+        raise argparse.ArgumentTypeError(f"baud rate must be a number within 50..4000000, got {spec!r}")
+    return int(text)
+
+
+def _sysid(text: str, spec: str) -> int:
+    if not text.isdigit() or not 1 <= int(text) <= 255:
+        raise argparse.ArgumentTypeError(f"expected a system id 1..255, got {spec!r}")
+    return int(text)
+
+
+def _serial_pty(text: str) -> tuple[int, int]:
+    """SYSID[:BAUD] or all[:BAUD] -> (sysid, or ALL, baud)."""
+    who, _, baud = text.strip().partition(":")
+    b = _baud(baud, text) if baud else DEFAULT_BAUD
+    return (ALL if who.lower() == "all" else _sysid(who, text)), b
+
+
+def _serial_device(text: str) -> tuple[int, str, int]:
+    """SYSID=DEVICE[:BAUD] -> (sysid, device, baud); DEVICE as protocol.links reads a serial link."""
+    who, sep, rest = text.strip().partition("=")
+    if not sep or not rest:
+        raise argparse.ArgumentTypeError(f"expected SYSID=DEVICE[:BAUD] (e.g. 1=/dev/ttyUSB0:57600), got {text!r}")
+    try:
+        link = parse_link(f"serial:{rest}")
+    except LinkSyntaxError as e:
+        raise argparse.ArgumentTypeError(f"{text!r}: {e.why}") from None
+    assert link.device is not None and link.baud is not None
+    return _sysid(who, text), link.device, link.baud
+
+
+def serial_specs(args: argparse.Namespace, n: int) -> dict[int, SerialSpec]:
+    """sysid -> SerialSpec from --serial-pty and --serial: `all` covers every vehicle not named otherwise;
+    a vehicle named twice is an error."""
+    named: dict[int, SerialSpec] = {}
+    everyone: SerialSpec | None = None
+    for sysid, baud in args.serial_pty:
+        if sysid == ALL:
+            if everyone is not None:
+                raise ValueError("--serial-pty all given twice")
+            everyone = SerialSpec(baud)
+            continue
+        if sysid in named:
+            raise ValueError(f"vehicle {sysid} has two serial links (--serial-pty / --serial)")
+        named[sysid] = SerialSpec(baud)
+    for sysid, device, baud in args.serial:
+        if sysid in named:
+            raise ValueError(f"vehicle {sysid} has two serial links (--serial-pty / --serial)")
+        named[sysid] = SerialSpec(baud, device)
+    for sysid in named:
+        if not 1 <= sysid <= n:
+            raise ValueError(f"serial link for vehicle {sysid}: there are vehicles 1..{n}")
+    if everyone is not None:
+        for sysid in range(1, n + 1):
+            named.setdefault(sysid, everyone)
+    return dict(sorted(named.items()))
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="agent-sim", description="A team of PX4-like quadcopters with zoom "
-                                 "cameras in one process, speaking MAVLink 2 over UDP on 127.0.0.1.")
+                                 "cameras in one process, speaking MAVLink 2 over UDP on 127.0.0.1 or over serial "
+                                 "devices.")
     ap.add_argument("--vehicles", "-n", type=int, help="number of vehicles (default 1, or the mission's)")
     ap.add_argument("--mission", help="mission TOML: start positions, lens, limits, client ports")
     ap.add_argument("--base-port", type=_port, default=14540,
@@ -89,6 +154,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--usb-base-port", type=_port, default=0,
                     help="vehicle i's USB link on 127.0.0.1:(P+i), where alone SETUP_SIGNING sets its key, as PX4 "
                     "takes it only over USB (default 0: no USB link)")
+    ap.add_argument("--serial-pty", type=_serial_pty, action="append", default=[], metavar="SYSID[:BAUD]",
+                    help="vehicle SYSID's MAVLink link on a new pseudo-terminal instead of UDP, at BAUD (default "
+                    "57600; the radio's byte budget, baud / 10 bytes/s each way); its path (/dev/pts/N) is in the "
+                    "ready line; 'all[:BAUD]' for every vehicle; repeatable")
+    ap.add_argument("--serial", type=_serial_device, action="append", default=[], metavar="SYSID=DEVICE[:BAUD]",
+                    help="vehicle SYSID's MAVLink link on an existing serial device (a USB-serial cable to a "
+                    "ground station), at BAUD (default 57600); repeatable")
     ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return ap
 
@@ -137,7 +209,8 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
     # The control token comes in the environment (not on the command line, where `ps` shows it); it is
     # removed from it at once.
     token = os.environ.pop(TOKEN_ENV, None) or None
-    return SimConfig(mission=mission, base_port=args.base_port, gcs_port=args.gcs_port,
+    serial = serial_specs(args, mission.n)
+    return SimConfig(serial=serial, mission=mission, base_port=args.base_port, gcs_port=args.gcs_port,
                      local_base_port=args.local_base_port, speed_up=args.speed_up, lockstep=args.lockstep,
                      tick_hz=args.tick_hz, control_port=args.control_port, zenoh_port=args.zenoh_port,
                      zenoh_connect=args.zenoh_connect, origin=args.home, faults=faults, watch_fd=args.watch_fd,
@@ -159,14 +232,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"agent-sim: {e}", file=sys.stderr)
         return 2
     install_signal_handlers(sim)
+    udp = [lk if isinstance(lk, Link) else None for lk in sim.links]
+    serial = [{"sysid": lk.sysid, "device": lk.device, "baud": lk.baud, "pty": lk.pty, "link": lk.url}
+              for lk in sim.serial_links]
     ready = {"vehicles": sim.n, "sysids": [i + 1 for i in range(sim.n)],
-             "client_ports": [lk.default_dests[0][1] for lk in sim.links],
-             "local_ports": [lk.local_port for lk in sim.links], "gcs_port": cfg.gcs_port or None,
+             "client_ports": [lk.default_dests[0][1] if lk else None for lk in udp],
+             "local_ports": [lk.local_port if lk else None for lk in udp], "gcs_port": cfg.gcs_port or None,
              "control_port": sim.control.port if sim.control else None,
              "zenoh": f"tcp/127.0.0.1:{cfg.zenoh_port}" if cfg.zenoh_port else None,
              "mission": cfg.mission.name, "lockstep": cfg.lockstep, "speed_up": cfg.speed_up,
              "signing": bool(cfg.signing_keys), "usb_ports": [lk.local_port for lk in sim.usb] or None,
-             "control_token": cfg.control_token is not None}
+             "control_token": cfg.control_token is not None, "serial": serial or None}
     # One machine-readable line on stdout tells scripts and tests that every socket is bound.
     try:
         print("agent-sim ready " + json.dumps(ready), flush=True)
@@ -178,6 +254,13 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         stats = sim.stats()
         sim.close()
+        for st in stats["serial"] or ():
+            logging.getLogger("agent_sim").info(
+                "vehicle %d on %s at %d baud: sent %d frames, %d bytes (%.0f bytes/s of sim time, budget %d); "
+                "dropped over budget %d frames (%d bytes), unread %d; received %d frames, %d bytes, %d frames "
+                "dropped over budget", st["sysid"], st["device"], st["baud"], st["sent_frames"], st["sent_bytes"],
+                st["sent_bytes_per_s"], st["budget_bytes_per_s"], st["dropped_frames"], st["dropped_bytes"],
+                st["unread_frames"], st["received_frames"], st["received_bytes"], st["rx_dropped_frames"])
         logging.getLogger("agent_sim").info("stopped at t=%.2f s after %d ticks%s; %s", sim.t, sim.ticks,
                                             " (parent gone)" if sim.parent_gone else "", json.dumps(stats))
     return 0

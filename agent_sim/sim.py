@@ -7,6 +7,10 @@ lockstep a setpoint sent before a `step` request is always in force during that 
 
 Signing (`SimConfig.signing_keys`, or SETUP_SIGNING on a vehicle's USB link) and the bounds on what the
 vehicles read and send are in `agent_sim.link`; the control port's token in `agent_sim.control`.
+
+A vehicle in `SimConfig.serial` has its MAVLink link on a serial device instead of UDP (`link.SerialLink`:
+a pseudo-terminal made here, or an existing device), with the radio's byte budget in sim time; its file
+descriptor is waited on with the sockets and read without blocking, in lockstep too.
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ from . import handlers, messages
 from .camera import CameraBank
 from .control import ControlServer
 from .fleet import Fleet
-from .link import Link, RateLimitedLog, VehicleSigning
+from .link import Link, LinkBase, RateLimitedLog, SerialLink, VehicleSigning
 from .mission import SimMission
 from .params import ParamTable
 from .telemetry import STREAM_IDS, Streams, camera_heartbeat, heartbeat
@@ -53,6 +57,21 @@ class Fault:
     sysid: int
     kind: str  # "silence" | "remove"
     at: float  # sim time [s]
+
+
+@dataclass(frozen=True)
+class SerialSpec:
+    """A vehicle's MAVLink link on a serial device: `device` None = a new pseudo-terminal (its slave path is
+    reported), else an existing device such as /dev/ttyUSB0; `baud` bits/s, 8N1."""
+
+    baud: int = 57600
+    device: str | None = None
+
+    def __post_init__(self) -> None:
+        if not 50 <= self.baud <= 4_000_000:
+            raise ValueError(f"serial baud rate {self.baud} outside 50..4000000")
+        if self.device is not None and not self.device.startswith("/"):
+            raise ValueError(f"serial device {self.device!r} must be an absolute path such as /dev/ttyUSB0")
 
 
 @dataclass
@@ -75,6 +94,7 @@ class SimConfig:
     signing_keys: list[bytes] = field(default_factory=list, repr=False)
     usb_base_port: int = 0  # vehicle i's USB link (SETUP_SIGNING) on 127.0.0.1:(P+i); 0: none
     control_token: str | None = field(default=None, repr=False)  # required in every control request
+    serial: dict[int, SerialSpec] = field(default_factory=dict)  # sysid -> its link on a serial device
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed_up) and 0 < self.speed_up <= 1000):
@@ -101,6 +121,12 @@ class SimConfig:
         for f in self.faults:
             if not 1 <= f.sysid <= n:
                 raise ValueError(f"fault for sysid {f.sysid}: there are vehicles 1..{n}")
+        for sysid in self.serial:
+            if not 1 <= sysid <= n:
+                raise ValueError(f"serial link for sysid {sysid}: there are vehicles 1..{n}")
+        devices = [sp.device for sp in self.serial.values() if sp.device is not None]
+        if len(set(devices)) != len(devices):
+            raise ValueError("two vehicles on the same serial device: one device, one vehicle")
 
 
 class Simulator:
@@ -132,7 +158,7 @@ class Simulator:
         self.cam_hb_due = np.zeros(n)
         self.cam_pub_due = np.zeros(n)
         self.cam_moving_due = np.zeros(n)
-        self.links: list[Link] = []
+        self.links: list[LinkBase] = []
         self.usb: list[Link] = []
         keys = cfg.signing_keys * n if len(cfg.signing_keys) == 1 else list(cfg.signing_keys)
         self.signing = [VehicleSigning(keys[i] if keys else None) for i in range(n)]
@@ -156,9 +182,18 @@ class Simulator:
                 if cfg.gcs_port:
                     dests.append(("127.0.0.1", cfg.gcs_port))
                 local = cfg.local_base_port + i if cfg.local_base_port else 0
-                link = Link(i + 1, dests, local, signing=self.signing[i])
+                spec = cfg.serial.get(i + 1)
+                link: LinkBase
+                if spec is not None:
+                    link = SerialLink(i + 1, spec.baud, spec.device, clock=self._now, warn=self.warn,
+                                      signing=self.signing[i])
+                    log.info("vehicle %d: MAVLink on %s %s at %d baud (%d bytes/s each way)%s", i + 1,
+                             "pseudo-terminal" if spec.device is None else "serial device", link.device, spec.baud,
+                             spec.baud // 10, f": a client opens {link.url}" if spec.device is None else "")
+                else:
+                    link = Link(i + 1, dests, local, signing=self.signing[i])
                 self.links.append(link)
-                self.sel.register(link.sock, selectors.EVENT_READ, i)
+                self.sel.register(link, selectors.EVENT_READ, i)
                 if cfg.usb_base_port:
                     usb = Link(i + 1, [], cfg.usb_base_port + i, signing=self.signing[i], link_id=USB_LINK_ID,
                                usb=True)
@@ -181,6 +216,13 @@ class Simulator:
         except Exception:
             self.close()
             raise
+
+    def _now(self) -> float:
+        return self.t
+
+    @property
+    def serial_links(self) -> list[SerialLink]:
+        return [lk for lk in self.links if isinstance(lk, SerialLink)]
 
     # ----- hooks used by handlers -------------------------------------------------------------------
     def after_ack(self, fn: Callable[[], None]) -> None:
@@ -264,13 +306,19 @@ class Simulator:
 
     # ----- the tick -----------------------------------------------------------------------------------
     def read_links(self) -> None:
-        for i, link in enumerate(self.usb):  # a key set over USB before a step is in force during it
-            self._read_usb(i, link)
+        for i, usb in enumerate(self.usb):  # a key set over USB before a step is in force during it
+            self._read_usb(i, usb)
         for i, link in enumerate(self.links):
             self._read_link(i, link)
 
-    def _read_link(self, i: int, link: Link) -> None:
-        for msg in link.receive(self.warn, self.t):
+    def _read_link(self, i: int, link: LinkBase) -> None:
+        msgs = link.receive(self.warn, self.t)
+        if isinstance(link, SerialLink) and link.broken and link.fd >= 0:
+            try:  # an unplugged device is ready forever (hang-up): stop waiting on it
+                self.sel.unregister(link)
+            except (KeyError, ValueError):
+                pass
+        for msg in msgs:
             link.begin_reply(self.t)  # what the handler sends answers msg: within the reply budget
             try:
                 handlers.handle(self, i, msg)
@@ -438,7 +486,8 @@ class Simulator:
                 "peers_refused": sum(lk.peers_refused for lk in self.links + self.usb),
                 "signing": sum(sg.active for sg in self.signing),
                 "rejected": dict(sum((sg.rejected for sg in self.signing), Counter())),
-                "control_refused": self.control.refused if self.control else 0}
+                "control_refused": self.control.refused if self.control else 0,
+                "serial": [lk.stats(self.t) for lk in self.serial_links] or None}
 
     # ----- main loop -------------------------------------------------------------------------------
     def request_stop(self, *_: object) -> None:

@@ -4,7 +4,14 @@ Each vehicle is reached through a link string: `udpin:HOST:PORT` (PX4 SITL: the 
 14540 + i, we listen), `udpout:HOST:PORT`, `tcp:HOST:PORT`, or `serial:DEVICE[:BAUD]` (a telemetry radio),
 or any MAVSDK, pymavlink or MAVProxy form of them (`protocol.links`: `udpin://0.0.0.0:14540`,
 `serial:///dev/ttyUSB0:57600`, `/dev/ttyUSB0,57600`, ...).
-Vehicles that share a link string share one connection; messages are sorted by system id.
+Vehicles that share a link string share one connection (a serial device: whatever its spelling, one
+radio); messages are sorted by system id.
+
+Serial links (`SerialConnection`, pymavlink's serial connection): written without ever blocking the run.
+A telemetry radio carries baud / 10 bytes per second; what the supervisor sends beyond what the device
+takes (its kernel buffer full, and SERIAL_QUEUE_MAX bytes queued here) is dropped as whole frames, counted
+and reported as a `serial_dropped` event, never half a frame and never a stalled control loop. A device
+that fails (unplugged) is reported once as a `link_error` event, and again when it works again.
 
 Telemetry is parsed into `Telemetry` with NaN/inf rejection (the previous value stays, the rejection
 is reported once per message type and then every 100th time). Every frame sent and received goes to
@@ -28,10 +35,12 @@ signing_key` / `signing_keys` files (`signing_keys_for`); they are never logged.
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 import secrets
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -76,10 +85,86 @@ EventSink = Callable[..., None]  # (kind, message, agent=None, **extra)
 REJECT_EVENT_PERIOD = 5.0  # [s wall] at most one mavlink_rejected event per link this often
 MAX_DATAGRAMS_PER_POLL = 1000  # per UDP connection and poll: a flood cannot hold the run in poll()
 ACCEPT_UNSIGNED = frozenset({mav.MAVLINK_MSG_ID_RADIO_STATUS})  # what a radio sends and cannot sign
+SERIAL_QUEUE_MAX = 4096  # [bytes] queued per serial link while the device takes no more; beyond: frames dropped
+SERIAL_EVENT_PERIOD = 5.0  # [s wall] at most one serial_dropped event per link this often
 
 
 class LinkError(RuntimeError):
     """A vehicle that cannot be reached or refuses what the mission needs; the message names it."""
+
+
+class ListenOnly(LinkError):
+    """Something was about to be sent on a listen-only (shadow) link."""
+
+
+def _refuse_write(buf) -> None:
+    raise ListenOnly(f"{len(buf)} bytes not sent: the link is listen-only (shadow mode)")
+
+
+class SerialConnection(mavutil.mavserial):
+    """pymavlink's serial connection, with writes that never block: each frame is written whole or queued
+    (up to SERIAL_QUEUE_MAX bytes, finished before the next one, so the device only ever gets whole frames),
+    and dropped whole, counted, when the queue is full (the device does not take what is sent: a radio
+    slower than the traffic). `flush()` writes what is queued (Links.poll does, on every poll)."""
+
+    def __init__(self, device: str, baud: int, **kwargs: Any):
+        self._queue: deque[bytes] = deque()
+        self._queue_off = 0
+        self.queued_bytes = 0
+        self.written_bytes = 0
+        self.dropped = 0  # frames dropped whole: the queue was full
+        self.dropped_bytes = 0
+        self.error: str | None = None  # the last write error (cleared by a write that works)
+        super().__init__(device, baud=baud, **kwargs)
+        os.set_blocking(self.port.fileno(), False)
+
+    def write(self, buf: Any) -> int:
+        data = bytes(buf)
+        if self.queued_bytes + len(data) > SERIAL_QUEUE_MAX:
+            self.flush()
+            if self.queued_bytes + len(data) > SERIAL_QUEUE_MAX:
+                self.dropped += 1
+                self.dropped_bytes += len(data)
+                return 0
+        self._queue.append(data)
+        self.queued_bytes += len(data)
+        self.flush()
+        return len(data)
+
+    def flush(self) -> None:
+        fd = self.port.fileno() if self.port.is_open else None
+        while self._queue and fd is not None:
+            head = self._queue[0]
+            try:
+                n = os.write(fd, memoryview(head)[self._queue_off:])
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                if exc.errno == errno.EAGAIN:
+                    return
+                self.error = f"write failed: {exc}"
+                self.dropped += len(self._queue)
+                self.dropped_bytes += self.queued_bytes - self._queue_off
+                self._queue.clear()
+                self._queue_off = self.queued_bytes = 0
+                return
+            self.error = None
+            self.written_bytes += n
+            self._queue_off += n
+            self.queued_bytes -= n
+            if self._queue_off >= len(head):
+                self._queue.popleft()
+                self._queue_off = 0
+
+
+def connection_key(url: str) -> str:
+    """What identifies the physical link of a link string: a serial device whatever its spelling (one radio,
+    one connection), else the string itself."""
+    try:
+        link = parse_link(url)
+    except LinkSyntaxError:
+        return url
+    return link.key if link.is_serial else url
 
 
 def open_connection(url: str):
@@ -93,7 +178,8 @@ def open_connection(url: str):
     try:
         if link.is_serial:  # mavserial itself: mavlink_connection reads a device path with ':' in it as UDP
             mavutil.set_dialect("common")
-            conn = mavutil.mavserial(link.device, baud=link.baud, source_system=GCS_SYSID, source_component=GCS_COMPID)
+            assert link.device is not None and link.baud is not None
+            conn = SerialConnection(link.device, link.baud, source_system=GCS_SYSID, source_component=GCS_COMPID)
             if link.flow_control:
                 conn.set_rtscts(True)
             return conn
@@ -138,6 +224,17 @@ def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+def _ack_is_ours(msg) -> bool:
+    """A COMMAND_ACK that answers this supervisor: MAVLink 2's target_system / target_component (PX4 and
+    agent-sim fill them with the requester's ids) are ours or unset (0: a MAVLink 1 ack, an autopilot that
+    leaves them out). Behind a router (MAVProxy hands every vehicle message to every output) the acks of
+    another station's commands (QGroundControl, MAVProxy itself as 255:230) arrive here too, and must not
+    be taken for the answer to ours. A station with our own ids (255:190) cannot be told apart."""
+    target_system = getattr(msg, "target_system", 0) or 0
+    target_component = getattr(msg, "target_component", 0) or 0
+    return target_system in (0, GCS_SYSID) and target_component in (0, GCS_COMPID)
+
+
 @dataclass
 class Telemetry:
     """The newest telemetry of one vehicle. Times `t_*` on the run's clock [s], `wall_*` time.monotonic()."""
@@ -173,6 +270,7 @@ class Vehicle:
         self._ack_serial = 0
         self.offset: np.ndarray | None = None  # world ENU of the local NED origin [m]
         self.active = True  # part of the formation
+        self.listen_only = False  # shadow mode: every send raises (`Links(listen_only=True)`)
 
     # --- receiving ---------------------------------------------------------------------------------
     def _reject(self, kind: str, why: str) -> None:
@@ -223,7 +321,7 @@ class Vehicle:
                     self._reject(kind, "non-finite zoomLevel")
                     return
                 tel.camera_focal, tel.camera_t = self.lens.from_percent(float(msg.zoomLevel)), t
-        if kind == "COMMAND_ACK":
+        if kind == "COMMAND_ACK" and _ack_is_ours(msg):
             self._ack_serial += 1
             self.acks[(comp, msg.command)] = (msg.result, self._ack_serial)
 
@@ -248,14 +346,20 @@ class Vehicle:
     def ack_marker(self, compid: int, cmd: int) -> int:
         return self.acks.get((compid, cmd), (0, 0))[1]
 
+    def _refuse_in_shadow(self, what: str) -> None:
+        if self.listen_only:
+            raise ListenOnly(f"agent {self.agent_id}: {what} not sent: the links are listen-only (shadow mode)")
+
     def send_command(self, cmd: int, params: Iterable[float] = (), compid: int | None = None,
                      confirmation: int = 0) -> None:
+        self._refuse_in_shadow(f"command {int(cmd)}")
         p = [float(x) for x in params] + [0.0] * 7
         self.conn.mav.command_long_send(self.sysid, self.autopilot if compid is None else compid, int(cmd),
                                         confirmation, *p[:7])
 
     def send_velocity(self, v_enu: np.ndarray, time_boot_ms: int = 0) -> None:
         """One velocity-only SET_POSITION_TARGET_LOCAL_NED (world ENU in, NED on the wire)."""
+        self._refuse_in_shadow("velocity setpoint")
         sp = velocity_setpoint(v_enu)
         self.conn.mav.set_position_target_local_ned_send(time_boot_ms & 0xFFFFFFFF, self.sysid, self.autopilot,
                                                          **sp.as_kwargs())
@@ -270,10 +374,14 @@ class Links:
     """All vehicle links of a run. `poll()` drains every connection without blocking."""
 
     def __init__(self, specs: list[tuple[int, int, str]], *, tlog: TlogWriter | None, autopilot: int, camera: int,
-                 lens: LensRange, origin: GeoOrigin, events: EventSink, signing_keys: list[bytes] | None = None):
+                 lens: LensRange, origin: GeoOrigin, events: EventSink, signing_keys: list[bytes] | None = None,
+                 listen_only: bool = False):
         """specs: (agent id, system id, link string) per agent, in mission order; signing_keys: None (signing
-        off) or one 32-byte key per agent."""
+        off) or one 32-byte key per agent; listen_only: shadow mode, not one byte goes out (no GCS heartbeat
+        either, so that the supervisor never stands in for the pilot's ground station in PX4's data-link-loss
+        check): every connection's write raises `ListenOnly`."""
         self.tlog = tlog
+        self.listen_only = listen_only
         self.events = events
         self.conns: dict[str, Any] = {}
         self.by_conn: dict[str, dict[int, Vehicle]] = {}
@@ -281,12 +389,16 @@ class Links:
         self.signed = signing_keys is not None
         self.rejected = 0  # frames dropped for want of a valid signature, all connections
         self._rejects: dict[str, list] = {}  # link string -> [count, count at the last event, wall time of it]
+        self._serial_seen: dict[str, list] = {}  # serial link -> [dropped at the last event, wall time of it, error]
         if signing_keys is not None and len(signing_keys) != len(specs):
             raise LinkError(f"{len(signing_keys)} signing keys for {len(specs)} agents")
         try:
-            for k, (agent_id, sysid, url) in enumerate(specs):
+            for k, (agent_id, sysid, given) in enumerate(specs):
+                url = connection_key(given)  # a serial device is one connection whatever its spelling
                 if url not in self.conns:
-                    conn = open_connection(url)
+                    conn = open_connection(given)
+                    if listen_only:
+                        conn.write = _refuse_write  # pymavlink sends everything through the connection's write
                     if tlog is not None:
                         conn.mav.set_send_callback(self._sent)
                     if signing_keys is not None:
@@ -297,8 +409,9 @@ class Links:
                 elif signing_keys is not None and self.conns[url].mav.signing.secret_key != signing_keys[k]:
                     raise LinkError(f"agent {agent_id} shares the link {url} with another agent but not its signing "
                                     "key: one link, one key")
-                v = Vehicle(k, agent_id, sysid, url, self.conns[url], autopilot=autopilot, camera=camera, lens=lens,
+                v = Vehicle(k, agent_id, sysid, given, self.conns[url], autopilot=autopilot, camera=camera, lens=lens,
                             origin=origin, events=events)
+                v.listen_only = listen_only
                 self.by_conn[url][sysid] = v
                 self.vehicles.append(v)
         except BaseException:
@@ -330,19 +443,52 @@ class Links:
             if isinstance(conn, mavutil.mavudp):
                 n += self._poll_udp(url, conn, table, t)
                 continue
+            serial = isinstance(conn, SerialConnection)
+            if serial:
+                conn.flush()
             while True:
                 try:
                     msg = conn.recv_msg()
-                except (OSError, ValueError) as exc:  # a refused datagram, a garbled frame
-                    self.events("link_error", f"{url}: {exc}")
+                except (OSError, ValueError) as exc:  # a refused datagram, a garbled frame, a device gone
+                    if serial:
+                        self._serial_error(url, f"read failed: {exc}")
+                    else:
+                        self.events("link_error", f"{url}: {exc}")
                     break
                 if msg is None:
                     break
                 if self._use(url, conn, table, msg, t):
                     n += 1
+            if serial:
+                self._serial_report(url, conn)
         self.received += n
         self.send_heartbeats(t)
         return n
+
+    def _serial_error(self, url: str, why: str | None) -> None:
+        """A serial link's failure (why) or recovery (None), each reported once."""
+        rec = self._serial_seen.setdefault(url, [0, -math.inf, None])
+        if why == rec[2]:
+            return
+        if why is not None:
+            self.events("link_error", f"{url}: {why}")
+        elif rec[2] is not None:
+            self.events("link_error", f"{url}: works again")
+        rec[2] = why
+
+    def _serial_report(self, url: str, conn: SerialConnection) -> None:
+        """What the supervisor could not send on a serial link: a serial_dropped event at most every
+        SERIAL_EVENT_PERIOD s; a write error once."""
+        rec = self._serial_seen.setdefault(url, [0, -math.inf, None])
+        if conn.error is not None:
+            self._serial_error(url, conn.error)
+        now = time.monotonic()
+        if conn.dropped > rec[0] and now - rec[1] >= SERIAL_EVENT_PERIOD:
+            new, rec[0], rec[1] = conn.dropped - rec[0], conn.dropped, now
+            agent = next(iter(self.by_conn[url].values())).agent_id if len(self.by_conn[url]) == 1 else None
+            self.events("serial_dropped", f"{url}: {new} frame(s) to the vehicle dropped: the device takes no more "
+                        f"(at {conn.baud} baud it carries {int(conn.baud) // 10} bytes/s); {conn.dropped} so far",
+                        agent=agent, count=conn.dropped, bytes=conn.dropped_bytes)
 
     def _use(self, url: str, conn, table: dict[int, Vehicle], msg, t: float) -> bool:
         """One parsed message: a rejected (unsigned, badly signed, replayed) frame is counted; a valid one
@@ -413,8 +559,10 @@ class Links:
     def send_heartbeats(self, t: float, force: bool = False) -> int:
         """A GCS HEARTBEAT on every connection whose last one is GCS_HEARTBEAT_PERIOD old (run clock t [s];
         `force`: on all). A `udpin` link answers the addresses it has heard from, so it starts once the
-        vehicle's first message has arrived. Returns the number sent."""
+        vehicle's first message has arrived. Returns the number sent (none when listen-only)."""
         n = 0
+        if self.listen_only:
+            return 0
         for url, conn in self.conns.items():
             last = self._heartbeat_t.get(url, -math.inf)
             if not (force or t - last >= GCS_HEARTBEAT_PERIOD or t < last):
