@@ -94,6 +94,7 @@ def _cmd_run(args: argparse.Namespace, console: Console) -> int:
 
     from gcs.replay import load_source, refuse_overwrite
     from gcs.run import MissionRunner, RunOptions
+    from protocol.mavlink import DEFAULT_GCS_PORT
 
     mission = load_source(args.mission)  # a mission file, or a run directory / its mission.jsonl
     if args.speed_up is not None and not (0 < args.speed_up <= 1000):
@@ -108,6 +109,11 @@ def _cmd_run(args: argparse.Namespace, console: Console) -> int:
         faults.append((int(mt.group(1)), mt.group(2), float(mt.group(3))))
     if faults and not args.sim:
         raise MissionError("--sim-fault needs --sim")
+    if args.gcs_port is not None and not args.sim:
+        raise MissionError("--gcs-port needs --sim (real vehicles send where their own MAVLink settings say)")
+    if args.gcs_port is not None and not 0 <= args.gcs_port <= 65535:
+        raise MissionError(f"--gcs-port = {args.gcs_port}: must be a UDP port, 1-65535 (0: off)")
+    gcs_port = DEFAULT_GCS_PORT if args.gcs_port is None else args.gcs_port
     log = Path(args.log) if args.log else Path("runs") / f"{mission.name}-run"
     refuse_overwrite(args.mission, log)
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
@@ -123,11 +129,13 @@ def _cmd_run(args: argparse.Namespace, console: Console) -> int:
 
         opts = RunOptions(sim=args.sim, lockstep=args.speed_up is None, speed_up=args.speed_up, sim_args=sim_args,
                           sim_faults=faults, duration=args.duration, log_dir=log, cbf=False if args.no_cbf else None,
-                          external_agents=args.external_agents, agents_timeout=args.agents_timeout,
-                          zenoh_port=args.zenoh_port, sim_unsigned=args.sim_unsigned, progress=progress)
+                          external_agents=args.external_agents, agents_timeout=args.agents_timeout, shadow=args.shadow,
+                          zenoh_port=args.zenoh_port, sim_unsigned=args.sim_unsigned, gcs_port=gcs_port,
+                          progress=progress, operator=_terminal_input())
         s = MissionRunner(mission, opts, say=say).run()
     table = Table(title=f"gcs run {s.mission}: {s.reason}", show_header=False)
-    rows = [("flown", f"{s.duration:.2f} s of mission time, {s.steps} steps, {s.wall:.1f} s wall")]
+    rows = [("shadowed" if s.shadow else "flown",
+             f"{s.duration:.2f} s of mission time, {s.steps} steps, {s.wall:.1f} s wall")]
     if s.H_initial is not None:
         rows.append(("H initial -> final", f"{s.H_initial:.1f} -> {s.H_final:.1f}"))
     rows += [("steps with holes", str(s.steps_with_holes)),
@@ -135,7 +143,9 @@ def _cmd_run(args: argparse.Namespace, console: Console) -> int:
              ("QP fallbacks / missing commands", f"{s.qp_fallbacks} / {s.missing_commands}"),
              ("commands refused / clamped", f"{s.commands_refused} / {s.setpoints_clamped}")]
     # Every agent once: where it ended, and why when that is not simply landed.
-    for name, ids in (("landed", s.landed), ("held", s.held), ("lost", s.lost), ("not landed", s.not_landed)):
+    buckets = ((("watched", s.watched), ("lost", s.lost)) if s.shadow else
+               (("landed", s.landed), ("held", s.held), ("lost", s.lost), ("not landed", s.not_landed)))
+    for name, ids in buckets:
         text = ", ".join(f"{a}" if name == "landed" and not s.inactive.get(a) else f"{a} ({s.outcome_why.get(a, '')})"
                          for a in ids)
         rows.append((name, text or "none"))
@@ -143,12 +153,24 @@ def _cmd_run(args: argparse.Namespace, console: Console) -> int:
         rows.append((f"agent {a} inactive", why))
     if s.latency_ms:
         lat = np.array(s.latency_ms)
-        rows.append(("telemetry -> setpoint", f"median {np.median(lat):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms"))
+        what = "telemetry -> command (not sent)" if s.shadow else "telemetry -> setpoint"
+        rows.append((what, f"median {np.median(lat):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms"))
+    if s.readmitted:
+        rows.append(("re-admitted by the operator", ", ".join(map(str, s.readmitted))))
     rows.append(("log", f"{log / 'mission.jsonl'}, {log / 'mission.tlog'}"))
     for k, v in rows:
         table.add_row(k, v)
     console.print(table)
     return s.exit_code
+
+
+def _terminal_input():
+    """The operator's command input (gcs/run/operator.py): standard input when it is a terminal, else none
+    (a run started from a script, a pipe or /dev/null reads nothing from it)."""
+    try:
+        return sys.stdin if sys.stdin is not None and sys.stdin.isatty() else None
+    except (ValueError, OSError):  # a closed standard input
+        return None
 
 
 def _cmd_agent(args: argparse.Namespace, console: Console) -> int:
@@ -255,11 +277,17 @@ def build_parser() -> argparse.ArgumentParser:
                      "default the run signs every link with a throw-away key given to the simulator)")
     run.add_argument("--sim-arg", action="append", metavar="ARGS", help="with --sim: extra agent-sim options, "
                      "e.g. --sim-arg='--silence 2@8' (repeatable)")
+    run.add_argument("--gcs-port", type=int, default=None, metavar="PORT", help="with --sim: the simulated "
+                     "vehicles also send to 127.0.0.1:PORT, where QGroundControl or MAVProxy listen (default 14550, "
+                     "as PX4 SITL; 0: off)")
     run.add_argument("--sim-fault", action="append", metavar="SYSID:KIND@T", help="with --sim: at mission time T "
                      "[s] the simulator silences (KIND silence) or removes (remove) vehicle SYSID (repeatable)")
     run.add_argument("--duration", type=float, help="override [mission] duration [s]")
     run.add_argument("--log", help="log directory (mission.jsonl, mission.tlog; default runs/<mission>-run)")
     run.add_argument("--no-cbf", action="store_true", help="plain gradient ascent, no hole barrier")
+    run.add_argument("--shadow", action="store_true", help="follow vehicles flown by someone else (a pilot, a "
+                     "script): run every controller on their telemetry and log what it would command; send the "
+                     "vehicles nothing (no heartbeat, arm, mode, setpoint or zoom)")
     run.add_argument("--external-agents", action="store_true", help="do not run the controllers here: wait for "
                      "one `gcs agent` process per agent on the zenoh router")
     run.add_argument("--agents-timeout", type=float, default=60.0, help="with --external-agents: seconds to wait "

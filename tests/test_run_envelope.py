@@ -292,7 +292,7 @@ def _watcher(**settings):
     from gcs.run.step import ControlStep, Watch
 
     cs = ControlStep.__new__(ControlStep)  # only what _verdict needs
-    cs.settings, cs.env, cs.summary = RunSettings(**settings), ENV, RunSummary("m", 0, "")
+    cs.settings, cs.env, cs.summary, cs.shadow = RunSettings(**settings), ENV, RunSummary("m", 0, ""), False
     return cs, Watch(window=20, lag=6)
 
 

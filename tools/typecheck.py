@@ -16,7 +16,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 STRICT = ("gcs/core/", "protocol/")
-BUDGET = 27
+BUDGET = 23
 _ERROR = re.compile(r"^(?P<path>[^:]+):\d+: error:")
 
 

@@ -151,7 +151,7 @@ class AgentController:
         self.mission, self.cfg, self.grid, self.bus = mission, cfg, grid, bus
         self.stale_age, self.wait = float(stale_age), float(wait)
         self._gathered = False
-        self.memory: GuardMemory | None = None  # this agent's guards, carried from step to step (decide)
+        self.memory = GuardMemory()  # this agent's guards, carried from step to step (decide), as in Team
         self.events = events
         self.qp = cfg.make_qp()
         self.inbox = inbox if inbox is not None else Inbox(bus, mission.name, mission.ids, events=events,
@@ -304,6 +304,10 @@ class AgentController:
 
     def step(self, t: float) -> AgentCommand | None:
         return self.decide_step(t) if self.perceive_step(t) else None
+
+    def reset_memory(self) -> None:
+        """Forget the guards (an agent re-admitted after a gap: what it guarded then is no guide now)."""
+        self.memory = GuardMemory()
 
     def close(self) -> None:
         try:

@@ -35,10 +35,11 @@ RATE_PER_S = 5.0  # then at most this many per wall second
 # The run's own life: bounded by construction (once per run, per phase or per agent), never held back.
 LIFECYCLE_KINDS = frozenset({
     "sim_started", "sim_stopped", "sim_fault", "zenoh_up", "agents_up", "connected", "camera_mismatch",
-    "camera_information_request", "stream_rate", "arm", "takeoff_done", "offboard", "at_start", "mission_start",
+    "camera_information_request", "stream_rate", "link_budget", "arm", "takeoff_done", "offboard", "at_start",
+    "mission_start",
     "mission_end", "no_vehicle", "vehicle_lost", "link_back", "held", "hold_failed",
     "interrupted", "error", "hold", "land", "landed", "land_timeout", "land_error", "not_landed", "outcome",
-    "suppressed", "agent_ready", "agent_done", "agent_timeout"})
+    "suppressed", "agent_ready", "agent_done", "agent_timeout", "shadow", "readmitted", "admit_failed"})
 
 
 class Interrupted(Exception):
@@ -48,7 +49,8 @@ class Interrupted(Exception):
 @dataclass
 class RunSummary:
     """The closing summary. Each agent ends in exactly one of landed, held, lost, not_landed (set at the
-    end of the run); `inactive` says which were marked inactive during the mission, when and why."""
+    end of the run; in shadow mode: watched or lost); `inactive` says which were marked inactive during
+    the mission, when and why."""
 
     mission: str
     exit_code: int
@@ -72,6 +74,9 @@ class RunSummary:
     held: list[int] = field(default_factory=list)
     lost: list[int] = field(default_factory=list)
     not_landed: list[int] = field(default_factory=list)
+    watched: list[int] = field(default_factory=list)  # shadow mode: heard to the end (flown by someone else)
+    readmitted: list[int] = field(default_factory=list)  # agents the operator re-admitted (in order)
+    shadow: bool = False
     outcome_why: dict[int, str] = field(default_factory=dict)  # agent -> why it ended where it did
     latency_ms: list[float] = field(default_factory=list)
     loop_ms: list[float] = field(default_factory=list)

@@ -15,9 +15,11 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
 from gcs.mission import Mission
+from protocol.links import parse_link
 from protocol.mavlink import MavCmd, MavResult, interval_us
 from protocol.px4 import Px4Mode, set_mode_params
 
+from .budget import fit_rates, supervisor_rates
 from .events import RunEvents, StopRequest
 from .link import LANDED_ON_GROUND, LinkError, Links, Vehicle, command_all
 from .settings import RunSettings
@@ -72,7 +74,10 @@ class Flight:
         self.events(what.replace(" ", "_"), f"{what}: accepted by {len(vehicles)} vehicle(s)")
 
     # --- before the mission -----------------------------------------------------------------------------
-    def connect(self) -> None:
+    def connect(self, shadow: bool = False) -> None:
+        """Every vehicle heard (HEARTBEAT, health, position), its world origin fixed, its camera known and
+        its streams at our rates. `shadow`: listen only: nothing is requested (the camera and the rates
+        are what the vehicle sends of itself)."""
         s, vs = self.settings, self.links.vehicles
 
         def ok() -> bool:
@@ -97,6 +102,8 @@ class Flight:
             self.events("connected", f"agent {v.agent_id}: system {v.sysid} on {v.url}, mode "
                         f"{v.tel.mode.label if v.tel.mode else v.tel.custom_mode}", agent=v.agent_id,
                         sysid=v.sysid, link=v.url, world=v.world()[0].tolist())
+        if shadow:
+            return
         self._command(vs, MavCmd.REQUEST_MESSAGE, (mav.MAVLINK_MSG_ID_CAMERA_INFORMATION,),
                       "camera information request", compid=s.camera_compid)
         if not self._wait_until(lambda: all(v.tel.camera_info for v in vs), s.command_timeout * s.command_retries):
@@ -110,22 +117,46 @@ class Flight:
                 self.events("camera_mismatch", f"agent {v.agent_id}: camera half diagonal {r_cam:.2f} mm, mission "
                             f"sensing.r = {self.m.sensing.r} mm", agent=v.agent_id)
 
-    # Streams the supervisor reads at what it needs them: positions at least twice per control period,
-    # the rest slowly (PX4's defaults on an offboard link are far higher; every message costs a parse).
-    def _stream_rates(self) -> dict[int, float]:
-        return {mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: max(30.0, 2.0 / self.m.dt),
-                mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 2.0,  # the world origin is fixed at connect
-                mav.MAVLINK_MSG_ID_ATTITUDE: 2.0,  # not used by the controller
-                mav.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0}
+    # Streams the supervisor reads at what it needs them (`budget.supervisor_rates`: positions at least
+    # twice per control period, the rest slowly; PX4's defaults on an offboard link are far higher and
+    # every message costs a parse), lowered on a link that cannot carry them (`budget.fit_rates`).
+    def _stream_rates(self, rates: dict[str, float] | None = None) -> dict[int, float]:
+        named = supervisor_rates(self.m) if rates is None else rates
+        return {getattr(mav, f"MAVLINK_MSG_ID_{name}"): hz for name, hz in named.items()}
+
+    def _fitted_rates(self, vs: list[Vehicle]) -> dict[int, dict[str, float]]:
+        """sysid -> the rates its physical link carries (a radio shared by several vehicles is one link)."""
+        links = [(v.agent_id, parse_link(v.url)) for v in vs]
+        by_agent = {v.agent_id: v.sysid for v in vs}
+        out: dict[int, dict[str, float]] = {}
+        for fit in fit_rates(self.m, signed=self.links.signed, links=links):
+            agents = ", ".join(map(str, fit.before.agents))
+            if fit.changed or not fit.ok:
+                self.events("link_budget", f"agents {agents} on {fit.before.link}: {fit.before.need:.0f} B/s needed "
+                            f"at the supervisor's rates, {fit.before.usable:.0f} usable; "
+                            + (f"requesting {'; '.join(fit.changes)} ({fit.after.need:.0f} B/s)" if fit.ok else
+                               f"it cannot carry the mission even at the floors: {fit.why}; {fit.advice} (flying at "
+                               "the floors: expect lost setpoints; `gcs check` fails this link)"),
+                            agents=list(fit.before.agents), need=fit.before.need, usable=fit.before.usable,
+                            rates=fit.rates, ok=fit.ok)
+            for a in fit.before.agents:
+                out[by_agent[a]] = fit.rates
+        return out
 
     def _set_stream_rates(self, vs: list[Vehicle]) -> None:
         s = self.settings
-        for msg_id, hz in self._stream_rates().items():
-            res = command_all(self.links, self.clock, vs, MavCmd.SET_MESSAGE_INTERVAL, (msg_id, interval_us(hz)),
-                              timeout=s.command_timeout, retries=s.command_retries)
-            refused = [k for k, r in res.items() if r != MavResult.ACCEPTED]
-            if refused:  # not fatal: the vehicle keeps its own rate
-                self.events("stream_rate", f"message {msg_id} at {hz:g} Hz not accepted by systems {refused}")
+        fitted = self._fitted_rates(vs)
+        groups: dict[tuple[tuple[str, float], ...], list[Vehicle]] = {}
+        for v in vs:
+            groups.setdefault(tuple(sorted(fitted[v.sysid].items())), []).append(v)
+        for rates, members in groups.items():
+            for msg_id, hz in self._stream_rates(dict(rates)).items():
+                res = command_all(self.links, self.clock, members, MavCmd.SET_MESSAGE_INTERVAL,
+                                  (msg_id, interval_us(hz)), timeout=s.command_timeout,
+                                  retries=s.command_retries)
+                refused = [k for k, r in res.items() if r != MavResult.ACCEPTED]
+                if refused:  # not fatal: the vehicle keeps its own rate
+                    self.events("stream_rate", f"message {msg_id} at {hz:g} Hz not accepted by systems {refused}")
 
     def arm(self) -> None:
         self._command(self.links.vehicles, MavCmd.COMPONENT_ARM_DISARM, ARM, "arm")

@@ -36,7 +36,7 @@ from gcs.core.controller import ControllerConfig
 from gcs.log import MissionLogWriter
 from gcs.mission import Mission, MissionError
 from protocol.camera import LensRange
-from protocol.mavlink import client_port
+from protocol.mavlink import DEFAULT_GCS_PORT, client_port
 from protocol.ports import free_port
 from protocol.px4 import Px4Mode
 from protocol.simctl import SimControlClient
@@ -50,6 +50,7 @@ from .events import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_SETUP, Interrup
 from .flight import Flight, Landing
 from .keys import AGENTS_FILE, RunCredentials, run_credentials
 from .link import LANDED_ON_GROUND, LinkError, Links, signing_keys_for
+from .operator import OperatorInput
 from .settings import RunSettings, run_settings
 from .simchild import SimChild, SimulatorDied
 from .step import CommandInbox, ControlStep
@@ -83,13 +84,16 @@ class RunOptions:
     sim_args: list[str] = field(default_factory=list)
     sim_unsigned: bool = False  # with sim: no MAVLink 2 signing (by default a throw-away key signs the run)
     sim_faults: list[tuple[int, str, float]] = field(default_factory=list)  # (sysid, kind, mission time [s])
+    gcs_port: int = DEFAULT_GCS_PORT  # with sim: its vehicles also send to 127.0.0.1:gcs_port (0: not)
     duration: float | None = None
     log_dir: Path = Path("runs/run")
     cbf: bool | None = None
     external_agents: bool = False
+    shadow: bool = False  # follow vehicles flown by someone else: send them nothing, log what we would send
     agents_timeout: float = 60.0
     zenoh_port: int | None = None
     progress: Any = None  # callable(k, total) or None
+    operator: Any = None  # a text stream of operator commands (gcs/run/operator.py), e.g. a terminal's stdin
 
 
 def preflight(m: Mission, cfg: ControllerConfig) -> dict[str, Any]:
@@ -112,6 +116,9 @@ class MissionRunner:
     """One `gcs run`: `run()` flies the mission and returns its summary (the exit status in it)."""
 
     def __init__(self, mission: Mission, opts: RunOptions, say=print):
+        if opts.shadow and opts.sim:
+            raise MissionError("--shadow follows vehicles someone else flies: start agent-sim yourself (or point the "
+                               "mission at the vehicles) instead of --sim")
         if opts.duration is not None:
             if not (math.isfinite(opts.duration) and opts.duration > 0):
                 raise MissionError(f"--duration = {opts.duration!r}: must be positive")
@@ -128,7 +135,8 @@ class MissionRunner:
         self.lens = LensRange(mission.limits.focal_min, mission.limits.focal_max)
         self.events = RunEvents(say)
         self.stop = StopRequest()
-        self.summary = RunSummary(mission.name, EXIT_FAILED, "not started", log_dir=str(opts.log_dir))
+        self.summary = RunSummary(mission.name, EXIT_FAILED, "not started", log_dir=str(opts.log_dir),
+                                  shadow=opts.shadow)
         # What `_open` opens, in order; `_close` closes whatever of it was opened.
         self.writer: MissionLogWriter | None = None
         self.tlog: TlogWriter | None = None
@@ -142,7 +150,8 @@ class MissionRunner:
         self.controllers: list[AgentController] = []
 
     def run(self) -> RunSummary:
-        preflight(self.m, self.cfg)
+        if not self.opts.shadow:  # a shadow starts where the vehicles are, not at the mission's start
+            preflight(self.m, self.cfg)
         sm = self.summary
         with self.stop.installed():
             try:
@@ -168,7 +177,7 @@ class MissionRunner:
                 finally:
                     landing = None
                     armed = self.links is not None and any(v.tel.armed for v in self.links.vehicles)
-                    if armed and not self._sim_dead():
+                    if armed and not self._sim_dead() and not self.opts.shadow:
                         try:
                             landing = self._land()
                         except SimulatorDied:  # died during the landing: the outcome says so
@@ -184,7 +193,10 @@ class MissionRunner:
         end; the exit status: 0 only if every step of the mission was flown, no vehicle was marked
         inactive and all landed; 1 if a vehicle was lost, held or not landed (whatever else happened)."""
         sm, s = self.summary, self.settings
-        sm.landed, sm.held, sm.lost, sm.not_landed = [], [], [], []
+        sm.landed, sm.held, sm.lost, sm.not_landed, sm.watched = [], [], [], [], []
+        if self.opts.shadow and self.links is not None:
+            self._shadow_outcome()
+            return
         if self.links is None:  # nothing was reached
             for a in self.m.agents:
                 sm.lost.append(int(a.id))
@@ -237,14 +249,54 @@ class MissionRunner:
                 notes.append(f"mission cut short after {sm.steps} of {sm.planned_steps} steps")
             sm.exit_code, sm.reason = EXIT_FAILED, "; ".join(notes) + "; all landed"
 
+    def _shadow_outcome(self) -> None:
+        """Shadow mode: each agent watched (heard to the end) or lost; exit 0 only when every step was run
+        with every vehicle heard."""
+        sm, s, links = self.summary, self.settings, self.links
+        assert links is not None
+        now = self.clock.now() if self.clock is not None else 0.0
+        for v in links.vehicles:
+            tel = v.tel
+            if tel.heartbeat_t is None:
+                where, why = sm.lost, "never answered"
+            elif v.heartbeat_age(now) > s.link_timeout:
+                where, why = sm.lost, f"no HEARTBEAT for {v.heartbeat_age(now):.1f} s at the end"
+            else:
+                mode = tel.mode.label if tel.mode else str(tel.custom_mode)
+                state = "on the ground" if tel.landed_state == LANDED_ON_GROUND or not tel.armed else "flying"
+                where, why = sm.watched, f"{state} in {mode}, flown by someone else"
+            where.append(v.agent_id)
+            sm.outcome_why[v.agent_id] = why
+        self.events("outcome", f"shadow: watched {sm.watched}, lost {sm.lost}", watched=sm.watched, lost=sm.lost,
+                    why={str(k): v for k, v in sm.outcome_why.items()})
+        if sm.exit_code == EXIT_OK and (sm.lost or sm.inactive or not sm.mission_flown):
+            notes = []
+            if sm.lost:
+                notes.append(f"lost: {', '.join(map(str, sm.lost))}")
+            if sm.inactive:
+                notes.append(f"agent(s) {', '.join(map(str, sm.inactive))} marked inactive")
+            if not sm.mission_flown:
+                notes.append(f"cut short after {sm.steps} of {sm.planned_steps} steps")
+            sm.exit_code, sm.reason = EXIT_FAILED, "shadow run; " + "; ".join(notes)
+
     # --- the phases --------------------------------------------------------------------------------------
     def _phases(self) -> None:
-        ev, flight = self.events, self.flight
+        ev, flight, links = self.events, self.flight, self.links
+        assert flight is not None and links is not None  # opened by _open
         if self.opts.external_agents:
             ev.phase = "agents"
             self._wait_agents()
         ev.phase = "connect"
-        flight.connect()
+        flight.connect(shadow=self.opts.shadow)
+        if self.opts.shadow:
+            ev("shadow", "shadow mode: the vehicles are flown by someone else; the controllers run on their "
+               "telemetry and the log holds what they would command; nothing is sent to any vehicle (no "
+               "heartbeat, no command, no setpoint)")
+            starts = {int(a.id): float(a.focal_length) for a in self.m.agents}
+            ev.phase = "mission"
+            self._mission({v.agent_id: v.tel.camera_focal if v.tel.camera_focal is not None else starts[v.agent_id]
+                           for v in links.vehicles})
+            return
         ev.phase = "arm"
         flight.arm()
         ev.phase = "takeoff"
@@ -268,9 +320,11 @@ class MissionRunner:
         m, o, ev, sm = self.m, self.opts, self.events, self.summary
         steps = int(round(m.duration / m.dt)) + 1
         sm.planned_steps = steps
+        operator = OperatorInput(o.operator) if o.operator is not None and not o.shadow else None
         step = ControlStep(m, cfg=self.cfg, settings=self.settings, vehicles=self.links.vehicles, bus=self.bus,
                            controllers=self.controllers, inbox=self.inbox, focal=focal, events=ev,
-                           writer=self.writer, summary=sm, wait=self.settings.command_wait(m.dt, self.clock.lockstep))
+                           writer=self.writer, summary=sm, wait=self.settings.command_wait(m.dt, self.clock.lockstep),
+                           shadow=o.shadow, operator=operator)
         ev.t0 = self.clock.now()
         if o.sim_faults:
             sim_t0 = float(self.simctl.ping()["t"])
@@ -279,7 +333,8 @@ class MissionRunner:
                 ev("sim_fault", f"simulator fault scheduled: system {sysid} {kind} at t = {at} s",
                    sysid=sysid, fault=kind, at=at)
         ev("mission_start", f"{steps} steps of {m.dt} s, {m.n} agents, "
-           f"{'external' if o.external_agents else 'in-process'} controllers")
+           f"{'external' if o.external_agents else 'in-process'} controllers"
+           + ("; type `admit K` + Enter here to re-admit an inactive agent, `status`, `help`" if operator else ""))
         wall0 = time.monotonic()
         for k in range(steps):
             t = k * m.dt
@@ -328,15 +383,18 @@ class MissionRunner:
         resolved["cbf"]["enabled"] = self.cfg.cbf.enabled
         self.writer = ev.writer = MissionLogWriter(
             o.log_dir, resolved, source="gcs run", cbf=self.cfg.cbf.enabled, sim=o.sim,
-            lockstep=bool(o.sim and o.lockstep), external_agents=o.external_agents, tlog=TLOG_FILE,
-            label=f"{m.name} flown ({'with' if self.cfg.cbf.enabled else 'without'} barrier, gcs run)")
+            lockstep=bool(o.sim and o.lockstep), external_agents=o.external_agents, tlog=TLOG_FILE, shadow=o.shadow,
+            label=f"{m.name} {'shadowed' if o.shadow else 'flown'} ({'with' if self.cfg.cbf.enabled else 'without'} "
+                  f"barrier, gcs run{' --shadow' if o.shadow else ''})")
         self.tlog = TlogWriter(o.log_dir / TLOG_FILE, ev, clock=lambda: self.clock if o.sim and o.lockstep else None)
         if o.sim:
             self.sim = SimChild(m, o.log_dir, lockstep=o.lockstep, speed_up=o.speed_up, extra_args=o.sim_args,
-                                events=ev, signing_keys=self.signing)
+                                events=ev, signing_keys=self.signing, gcs_port=o.gcs_port)
             ready = self.sim.start()
-            ev("sim_started", f"agent-sim pid {self.sim.proc.pid}, vehicles send to 127.0.0.1:{self.sim.base_port}+k, "
-               f"control port {self.sim.control_port}", ready=ready)
+            watch = (f" and to the ground-station port 127.0.0.1:{o.gcs_port} (QGroundControl, MAVProxy)"
+                     if o.gcs_port else "")
+            ev("sim_started", f"agent-sim pid {self.sim.proc.pid}, vehicles send to 127.0.0.1:{self.sim.base_port}+k"
+               f"{watch}, control port {self.sim.control_port}", ready=ready)
             urls = self.sim.links()
             self.simctl = self.sim.control_client(timeout=10.0)
         else:
@@ -349,7 +407,8 @@ class MissionRunner:
         ev.clock = self.clock
         specs = [(a.id, s.sysids[k], urls[k]) for k, a in enumerate(m.agents)]
         self.links = Links(specs, tlog=self.tlog, autopilot=s.autopilot_compid, camera=s.camera_compid,
-                           lens=self.lens, origin=s.origin, events=ev, signing_keys=self.signing)
+                           lens=self.lens, origin=s.origin, events=ev, signing_keys=self.signing,
+                           listen_only=o.shadow)
         self.flight = Flight(m, s, self.links, self.clock, ev, self.stop)
         port = o.zenoh_port if o.zenoh_port is not None else s.zenoh_port
         port = port or free_port(socket.SOCK_STREAM)

@@ -1,8 +1,9 @@
 """`gcs run --sim`: the built-in simulator (`agent-sim`) as a child process on free loopback ports.
 
 The child gets a minimal mission file with the keys it reads (written into the log directory as
-`sim-mission.toml`), `--base-port` on a free block of UDP ports (vehicle k sends to base + k), no
-ground-station port, a control port, and `--lockstep` (the supervisor steps it: fast and repeatable)
+`sim-mission.toml`), `--base-port` on a free block of UDP ports (vehicle k sends to base + k), the
+ground-station port (`--gcs-port`, 14550 by default, as PX4 SITL: QGroundControl or MAVProxy there watch
+the flight; 0: none), a control port, and `--lockstep` (the supervisor steps it: fast and repeatable)
 or `--speed-up K`. Its stderr goes to `agent-sim.log` in the log directory. `stop()` sends SIGTERM
 and waits; the process is killed if it does not exit within 10 s.
 
@@ -39,6 +40,7 @@ import time
 from pathlib import Path
 
 from gcs.mission import Mission
+from protocol.mavlink import DEFAULT_GCS_PORT
 from protocol.ports import free_port, free_udp_block
 from protocol.simctl import TOKEN_ENV, SimControlClient
 
@@ -85,9 +87,12 @@ class SimChild:
     """The simulator child of one run. `start()` returns the ready line (dict)."""
 
     def __init__(self, mission: Mission, directory: Path, *, lockstep: bool = True, speed_up: float | None = None,
-                 extra_args: list[str] | None = None, events=None, signing_keys: list[bytes] | None = None):
+                 extra_args: list[str] | None = None, events=None, signing_keys: list[bytes] | None = None,
+                 gcs_port: int = DEFAULT_GCS_PORT):
         """events: the run's event sink (kind, message, **extra), told once if the child dies; signing_keys:
-        the vehicles' MAVLink 2 keys (one per agent), None: the child runs unsigned."""
+        the vehicles' MAVLink 2 keys (one per agent), None: the child runs unsigned; gcs_port: every vehicle
+        also sends to 127.0.0.1:gcs_port, where a ground station (QGroundControl, MAVProxy) listens, as PX4
+        SITL does (0: not)."""
         self.mission = mission
         self.events = events
         self.dead: str | None = None  # how the child ended, once check() has seen it gone
@@ -96,6 +101,7 @@ class SimChild:
         self.lockstep = lockstep
         self.speed_up = speed_up
         self.extra_args = list(extra_args or [])
+        self.gcs_port = int(gcs_port)
         self.proc: subprocess.Popen | None = None
         self.ready: dict = {}
         self.base_port = 0
@@ -117,7 +123,7 @@ class SimChild:
         self.base_port = free_udp_block(self.mission.n)
         self.control_port = free_port()
         args = [sys.executable, "-m", "agent_sim", "--mission", str(path), "--base-port", str(self.base_port),
-                "--gcs-port", "0", "--control-port", str(self.control_port), "--log-level", "WARNING"]
+                "--gcs-port", str(self.gcs_port), "--control-port", str(self.control_port), "--log-level", "WARNING"]
         if self.lockstep:
             args.append("--lockstep")
         elif self.speed_up:

@@ -12,6 +12,19 @@ the envelope, with a stale position, or not following its setpoints is held (AUT
 blocking the loop and retried); a disarmed one or one without a link cannot be commanded; one in its
 own offboard-loss failsafe is left to it until the landing; one taken over (its mode changed by
 someone else while our setpoints streamed) is left to whoever took it, and not landed by us.
+
+Re-admission is the operator's act alone (`admit K` typed into the terminal, gcs/run/operator.py): an
+inactive vehicle that is armed, in the air, heard, with a fresh position and inside the envelope gets
+hold setpoints (zero velocity) streamed for ADMIT_STREAM, then OFFBOARD (retried as any command); when
+its HEARTBEAT says OFFBOARD it is active again, with a fresh watch and a fresh guard memory, and its
+controller flies it from where it is. A vehicle disarmed in the air or on the ground is not re-admitted.
+
+In shadow mode (`shadow=True`, `gcs run --shadow`) the vehicles are flown by someone else and nothing is
+sent to them: each step runs the same controllers on their telemetry and logs what would have been
+commanded (through the same envelope); an agent's focal length is its camera's report (the mission's
+start value until one comes). The watch keeps only what tells whether the controllers' input is alive
+(the link, the position stream): armed, mode and tracking are the pilot's business, and leaving the
+envelope is an event, not a hold.
 """
 
 from __future__ import annotations
@@ -39,7 +52,8 @@ from .agent import AgentController
 from .bus import EPS, Bus
 from .envelope import Envelope, check_state, clamp_command
 from .events import RunEvents, RunSummary, StopRequest
-from .link import Vehicle
+from .link import LANDED_ON_GROUND, Vehicle
+from .operator import HELP, OperatorCommand, OperatorInput
 from .settings import RunSettings
 
 LINK_BACK_AGE = 1.5  # [s] a vehicle lost for its link whose HEARTBEAT is younger than this has its link back
@@ -49,6 +63,7 @@ STREAM_GRACE = 0.25  # [s] a HEARTBEAT this old with no position since: the posi
 OFFBOARD_GAP = 0.5  # [s] a vehicle that leaves OFFBOARD longer than this after our last setpoint is in its
 #                      offboard-loss failsafe (COM_OF_LOSS_T, 1 s by default); sooner, someone else took it
 # What the supervisor does with a vehicle marked inactive, by reason.
+ADMIT_STREAM = 0.3  # [s] hold setpoints streamed to a vehicle being re-admitted before OFFBOARD (PX4 needs them)
 ACTIONS = {"link": "none", "disarmed": "none", "failsafe": "none", "taken_over": "leave", "stale": "hold",
            "envelope": "hold", "not_following": "hold"}
 
@@ -156,6 +171,11 @@ class Watch:
     hold_next: float = 0.0
     held: bool = False
     hold_failed: bool = False
+    outside: bool = False  # shadow: outside the envelope at the last check (an event when it goes out)
+    admitting: bool = False  # the operator asked to re-admit it; hold setpoints are streaming
+    admit_steps: int = 0  # steps of hold setpoints streamed so far
+    admit_tries: int = 0  # OFFBOARD requests sent
+    admit_next: float = 0.0  # run clock [s] of the next OFFBOARD request
     lost_heartbeat: float | None = None
     back: bool = False
     local_seq: int = -1  # the position message count at the last check
@@ -175,12 +195,16 @@ class ControlStep:
 
     def __init__(self, m: Mission, *, cfg: ControllerConfig, settings: RunSettings, vehicles: list[Vehicle], bus: Bus,
                  controllers: list[AgentController], inbox: CommandInbox, focal: dict[int, float],
-                 events: RunEvents, writer: MissionLogWriter | None, summary: RunSummary, wait: float):
-        """focal: agent id -> the focal length last commanded; wait: wall seconds for a step's commands."""
+                 events: RunEvents, writer: MissionLogWriter | None, summary: RunSummary, wait: float,
+                 shadow: bool = False, operator: OperatorInput | None = None):
+        """focal: agent id -> the focal length last commanded (shadow: the one to assume until the camera
+        reports); wait: wall seconds for a step's commands; shadow: send nothing, log what would be sent."""
         self.m, self.cfg, self.settings, self.vehicles = m, cfg, settings, vehicles
         self.bus, self.controllers, self.inbox = bus, controllers, inbox
         self.events, self.writer, self.summary, self.wait = events, writer, summary, wait
         self.focal = focal
+        self.shadow = shadow
+        self.operator = operator
         self.env = Envelope.of(m.limits, m.polygon, settings.envelope_margin, m.dt)
         self.grid = m.grid()
         self.ids = m.ids
@@ -195,13 +219,21 @@ class ControlStep:
         """Step k at mission time t; `now` is the run's clock after this step's poll. False when no
         vehicle is active any more (nothing was sent)."""
         vs = self.vehicles
+        if self.operator is not None:
+            for cmd in self.operator.take():
+                self._operator_command(cmd, t, now)
         self._check(t, now)
         self._holds(now)
+        self._admissions(t, now)
         active = np.array([v.active for v in vs])
         if not active.any():
             self.events("no_vehicle", f"no active vehicle left at t = {t:.2f} s; ending the mission")
             return False
         self.inbox.open_step(t)
+        if self.shadow:  # the pilot zooms: the agent's focal length is what its camera reports
+            for v in vs:
+                if v.active and v.tel.camera_focal is not None:
+                    self.focal[v.agent_id] = float(v.tel.camera_focal)
         self._publish(t)
         self._perceive_all(t, [c for c in self.controllers if vs[int(np.flatnonzero(self.ids == c.id)[0])].active])
         for c in self.controllers:
@@ -219,9 +251,9 @@ class ControlStep:
         hb = v.heartbeat_age(now)
         if hb > s.link_timeout:
             return "link", f"no HEARTBEAT for {hb:.1f} s (link_timeout {s.link_timeout} s)"
-        if not tel.armed:
+        if not tel.armed and not self.shadow:
             return "disarmed", "disarmed in the air (its HEARTBEAT no longer has the armed flag)"
-        if tel.mode is not Px4Mode.OFFBOARD:
+        if tel.mode is not Px4Mode.OFFBOARD and not self.shadow:
             mode = tel.mode.label if tel.mode else str(tel.custom_mode)
             gap = math.inf if w.last_setpoint is None else now - w.last_setpoint
             if gap > OFFBOARD_GAP:
@@ -250,6 +282,14 @@ class ControlStep:
             return None
         pos, vel = world
         why = check_state(pos, self.env)
+        if self.shadow:
+            if (why is not None) != w.outside:
+                w.outside = why is not None
+                self.events("outside_envelope" if w.outside else "inside_envelope",
+                            f"agent {v.agent_id}: " + (f"outside the envelope: {why} (shadow: an observation, "
+                                                       "nothing is sent)" if w.outside else "back inside the envelope"),
+                            agent=v.agent_id)
+            return None
         if why is not None:
             return "envelope", f"outside the envelope: {why}"
         if len(w.sent) == w.sent.maxlen and s.tracking_tolerance > 0:  # after TRACKING_LAG of the mission
@@ -283,7 +323,7 @@ class ControlStep:
         aid, sm, w = v.agent_id, self.summary, self.watch[v.agent_id]
         sm.inactive[aid] = f"t = {t:.2f} s: {why}"
         sm.inactive_kind[aid] = reason
-        action = ACTIONS.get(reason, "none")
+        action = "none" if self.shadow else ACTIONS.get(reason, "none")
         if reason == "link":
             w.lost_heartbeat = v.tel.heartbeat_t
         self.events("vehicle_lost", f"agent {aid} (system {v.sysid}) inactive: {why}"
@@ -319,6 +359,105 @@ class ControlStep:
         v.send_command(MavCmd.DO_SET_MODE, set_mode_params(Px4Mode.AUTO_LOITER), confirmation=min(w.hold_tries, 255))
         w.hold_tries += 1
         w.hold_next = now + s.command_timeout
+
+    # --- the operator ------------------------------------------------------------------------------------
+    def _operator_command(self, cmd: OperatorCommand, t: float, now: float) -> None:
+        say = self.events
+        if cmd.verb == "help":
+            say("operator", HELP)
+        elif cmd.verb == "invalid":
+            say("operator", cmd.text)
+        elif cmd.verb == "status":
+            for v in self.vehicles:
+                w, aid = self.watch[v.agent_id], v.agent_id
+                state = ("active" if v.active else "being re-admitted" if w.admitting else
+                         f"inactive ({self.summary.inactive.get(aid, '')})")
+                say("operator", f"agent {aid} (system {v.sysid}): {state}", agent=aid)
+        elif cmd.verb == "admit":
+            found = next((x for x in self.vehicles if x.agent_id == cmd.agent), None)
+            why = self._admit_refusal(found, now)
+            if why is not None or found is None:
+                say("operator", f"admit {cmd.agent}: refused: {why}", agent=cmd.agent)
+                return
+            v = found
+            w = self.watch[v.agent_id]
+            w.admitting, w.admit_steps, w.admit_tries, w.admit_next = True, 0, 0, 0.0
+            w.hold = False  # a hold still being sent would fight the OFFBOARD request
+            say("operator", f"admit {v.agent_id}: re-admitting at t = {t:.2f} s: hold setpoints, then OFFBOARD",
+                agent=v.agent_id)
+
+    def _admit_refusal(self, v: Vehicle | None, now: float) -> str | None:
+        """Why vehicle v cannot be re-admitted now (None: it can)."""
+        if v is None:
+            return f"no such agent (the agents are {', '.join(map(str, self.ids))})"
+        if self.shadow:
+            return "shadow mode sends nothing"
+        if v.active:
+            return "it is active"
+        w, tel, s = self.watch[v.agent_id], v.tel, self.settings
+        if w.admitting:
+            return "it is being re-admitted"
+        if self.summary.inactive_kind.get(v.agent_id) == "disarmed" or not tel.armed:
+            return "it is disarmed: land it and start a new run"
+        if tel.landed_state == LANDED_ON_GROUND:
+            return "it is on the ground"
+        if v.heartbeat_age(now) > s.link_timeout:
+            return f"no HEARTBEAT for {v.heartbeat_age(now):.1f} s"
+        if tel.local_t is None or now - tel.local_t > s.position_timeout:
+            return "no fresh LOCAL_POSITION_NED"
+        world = v.world()
+        why = None if world is None else check_state(world[0], self.env)
+        if world is None or why is not None:
+            return f"outside the envelope: {why}"
+        return None
+
+    def _admissions(self, t: float, now: float) -> None:
+        """One step of every re-admission under way: hold setpoints, then OFFBOARD, then active."""
+        s = self.settings
+        for v in self.vehicles:
+            w, aid = self.watch[v.agent_id], v.agent_id
+            if not w.admitting:
+                continue
+            w.admitting = False  # for the check: whatever else, is it still fit?
+            why = self._admit_refusal(v, now)
+            w.admitting = why is None
+            if why is not None:
+                self.events("admit_failed", f"agent {aid}: re-admission abandoned: {why}", agent=aid)
+                continue
+            if v.tel.mode is Px4Mode.OFFBOARD and w.admit_steps * self.m.dt >= ADMIT_STREAM:
+                self._readmit(v, t, now)
+                continue
+            v.send_velocity(np.zeros(3), int(now * 1000))
+            w.admit_steps += 1
+            if w.admit_steps * self.m.dt < ADMIT_STREAM or now < w.admit_next:
+                continue
+            if w.admit_tries >= s.command_retries:
+                w.admitting = False
+                mode = v.tel.mode.label if v.tel.mode else str(v.tel.custom_mode)
+                self.events("admit_failed", f"agent {aid}: not in OFFBOARD after {w.admit_tries} requests (mode "
+                            f"{mode}); still inactive", agent=aid)
+                continue
+            v.send_command(MavCmd.DO_SET_MODE, set_mode_params(Px4Mode.OFFBOARD), confirmation=min(w.admit_tries, 255))
+            w.admit_tries += 1
+            w.admit_next = now + s.command_timeout
+
+    def _readmit(self, v: Vehicle, t: float, now: float) -> None:
+        aid, sm = v.agent_id, self.summary
+        old = self.watch[aid]
+        fresh = Watch(old.errors.maxlen or 1, old.sent.maxlen or 1)
+        fresh.last_setpoint = now
+        self.watch[aid] = fresh
+        kind = sm.inactive_kind.pop(aid, None)
+        sm.inactive[aid] = f"{sm.inactive.get(aid, '')}; re-admitted by the operator at t = {t:.2f} s"
+        sm.readmitted.append(aid)
+        if v.tel.camera_focal is not None:
+            self.focal[aid] = float(v.tel.camera_focal)
+        for c in self.controllers:
+            if c.id == aid:
+                c.reset_memory()
+        v.active = True
+        self.events("readmitted", f"agent {aid} (system {v.sysid}) re-admitted by the operator at t = {t:.2f} s "
+                    f"(it was {kind}); its controller flies it from where it is", agent=aid, was=kind)
 
     def _holds(self, now: float) -> None:
         for v in self.vehicles:
@@ -401,13 +540,14 @@ class ControlStep:
                 self.events("setpoint_clamped", f"agent {aid}: command for t = {t:.2f} s clamped: "
                             + "; ".join(out.notes) + f" ({sm.setpoints_clamped} so far)", agent=aid,
                             u=list(c.u), sent=out.u.tolist())
-            v.send_velocity(out.velocity, int(now * 1000))
-            v.send_zoom(out.focal)
-            watch = self.watch[aid]
-            watch.last_setpoint = now
-            watch.sent.append(out.velocity)
+            if not self.shadow:
+                v.send_velocity(out.velocity, int(now * 1000))
+                v.send_zoom(out.focal)
+                watch = self.watch[aid]
+                watch.last_setpoint = now
+                watch.sent.append(out.velocity)
+                self.focal[aid] = out.focal
             sm.latency_ms.append((time.monotonic() - v.tel.local_wall) * 1e3)
-            self.focal[aid] = out.focal
             grad[a], u_nom[a], u[a] = c.grad, c.u_nom, out.u
             if c.h_min is not None:
                 h_all.append(c.h_min)
