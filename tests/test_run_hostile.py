@@ -682,7 +682,11 @@ def test_a_flood_of_junk_on_3000_ids_does_not_stall_the_loop(tmp_path):
     # What came in: the counts the supervisor kept (the last event of each kind, or its summary).
     counted = {k: max([e.get("count", 0) for e in ev if e["kind"] == k] + [0])
                for k in ("bad_payload", "unknown_agent")}
+    # Held back: the closing `suppressed` count of each kind plus what the events that passed later carried
+    # (`suppressed` on an event: how many of its kind were held back before it).
     held = {e.get("held_kind"): e["count"] for e in ev if e["kind"] == "suppressed"}
+    held = {k: held.get(k, 0) + sum(e.get("suppressed", 0) for e in ev if e["kind"] == k)
+            for k in ("bad_payload", "unknown_agent")}
     fig["junk_heard"] = {k: max(counted[k], held.get(k, 0) + sum(1 for e in ev if e["kind"] == k)) for k in counted}
     print(f"HOSTILE flood_3000_ids heard {fig['junk_heard']}")
     # Most of the flood reached the supervisor (zenoh may drop some on a loaded machine), and was held back.
