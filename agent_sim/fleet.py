@@ -19,6 +19,7 @@ from protocol.mavlink import (
     MAV_FRAME_BODY_OFFSET_NED,
     MAV_FRAME_LOCAL_NED,
     MAV_FRAME_LOCAL_OFFSET_NED,
+    MAV_SEVERITY_CRITICAL,
     MAV_SEVERITY_INFO,
     MAV_SEVERITY_WARNING,
     TypeMask,
@@ -37,6 +38,9 @@ FAILSAFE_MODES = [Px4Mode.POSCTL, Px4Mode.ALTCTL, Px4Mode.MANUAL, Px4Mode.AUTO_R
                   Px4Mode.AUTO_LOITER]
 # NAV_DLL_ACT value -> mode (PX4: 0 disabled, 1 Hold, 2 Return, 3 Land; 5 Terminate, 6 Disarm not simulated).
 DLL_MODES = {1: Px4Mode.AUTO_LOITER, 2: Px4Mode.AUTO_RTL, 3: Px4Mode.AUTO_LAND}
+# GF_ACTION value -> mode (PX4: 0 none, 1 warning, 2 Hold, 3 Return, 4 Terminate, 5 Land).
+GF_MODES = {2: Px4Mode.AUTO_LOITER, 3: Px4Mode.AUTO_RTL, 5: Px4Mode.AUTO_LAND}
+GF_WARN, GF_TERMINATE = 1, 4
 RC_DISABLED = 4  # COM_RC_IN_MODE: stick input disabled
 NO_DATA_LINK = "No connection to the ground control station"  # PX4's preflight check (rcAndDataLinkCheck)
 HOLD_LUT = np.zeros(len(MODES), dtype=bool)  # mode index -> holds position
@@ -95,6 +99,7 @@ class Fleet:
         # as lost (PX4 boots with it lost; the first GCS heartbeat makes it present).
         self.gcs_seen = np.full(n, -math.inf)
         self.dl_lost = np.ones(n, dtype=bool)
+        self.fence_breached = np.zeros(n, dtype=bool)  # outside GF_MAX_HOR_DIST / GF_MAX_VER_DIST at the last tick
         self.notices: list[tuple[int, int, str]] = []  # (vehicle, MAV_SEVERITY, STATUSTEXT) to send
 
     # ----- queries -------------------------------------------------------------------------------
@@ -232,6 +237,7 @@ class Fleet:
             if self.mode[k] != M[dll]:
                 self.set_mode(k, dll, t)
                 ev.append(ModeEvent(k, dll, why))
+        ev += self._geofence(t)
         # Takeoff reached its altitude -> Hold (AUTO.LOITER), as PX4 does.
         done = (self.mode == M[Px4Mode.AUTO_TAKEOFF]) & armed & (self.pos[:, 2] >= self.takeoff_z - 0.05)
         for i in np.flatnonzero(done) if done.any() else ():
@@ -252,6 +258,40 @@ class Fleet:
             if self.mode[k] in (M[Px4Mode.AUTO_LAND], M[Px4Mode.AUTO_RTL]):
                 self.set_mode(k, Px4Mode.AUTO_LOITER, t)
             ev.append(ModeEvent(k, self.mode_of(k), "auto-disarmed on the ground"))
+        return ev
+
+    def _geofence(self, t: float) -> list[ModeEvent]:
+        """PX4's distance geofence about home (the spawn point): GF_MAX_HOR_DIST horizontally, GF_MAX_VER_DIST
+        above home (0: off). A breach while armed in the air, once per excursion: PX4's critical text, then
+        GF_ACTION (1 the text only, 2 Hold, 3 Return, 5 Land, 4 flight termination: disarmed, it falls)."""
+        P = self.params
+        hor, ver, action = P["GF_MAX_HOR_DIST"], P["GF_MAX_VER_DIST"], P["GF_ACTION"]
+        if not ((hor > 0) | (ver > 0)).any():
+            self.fence_breached[:] = False
+            return []
+        d = self.pos - self.spawn
+        over_h = (hor > 0) & (np.hypot(d[:, 0], d[:, 1]) > hor)
+        over_v = (ver > 0) & (d[:, 2] > ver)
+        out = (over_h | over_v) & self.armed & ~self.landed()
+        new = out & ~self.fence_breached & (action > 0)
+        self.fence_breached = out
+        ev: list[ModeEvent] = []
+        for i in np.flatnonzero(new) if new.any() else ():
+            k = int(i)
+            text = (f"Maximum distance from home reached ({hor[k]:.5f})" if over_h[k] else
+                    f"Maximum altitude above home reached ({ver[k]:.5f})")  # PX4 navigator's geofence texts
+            self.notices.append((k, MAV_SEVERITY_CRITICAL, text))
+            act = int(action[k])
+            why = f"geofence breach (GF_ACTION {act})"
+            if act == GF_TERMINATE:
+                self.notices.append((k, MAV_SEVERITY_CRITICAL, "Geofence violation: flight termination"))
+                self.disarm(k)
+                ev.append(ModeEvent(k, self.mode_of(k), why + ": flight termination"))
+            elif act in GF_MODES and self.mode[k] != M[GF_MODES[act]] and self.mode[k] != M[Px4Mode.AUTO_LAND]:
+                mode = GF_MODES[act]
+                self.notices.append((k, MAV_SEVERITY_WARNING, f"Geofence violation: switching to {mode.label}"))
+                self.set_mode(k, mode, t)
+                ev.append(ModeEvent(k, mode, why))
         return ev
 
     def velocity_command(self, t: float) -> tuple[np.ndarray, np.ndarray]:

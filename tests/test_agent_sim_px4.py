@@ -304,3 +304,56 @@ def test_geofence_parameters_readable_settable_typed_as_px4(sim1):
     assert _set(cli, step, "GF_MAX_VER_DIST", 20000.0, 9).param_value == 12.0
     assert _set(cli, step, "GF_MAX_VER_DIST", 7, 6).param_value == 12.0  # INT32 bits for a FLOAT
     assert "PARAM_SET refused" in sim.log()
+
+
+def _fly_out(sim, cli, step, v_east: float, v_up: float) -> None:
+    """Arm, take off to 2.5 m, OFFBOARD, then a velocity setpoint (ENU east, up) streamed every step."""
+    assert cli.command(1, 1, 400, 1, step=step).result == 0
+    assert cli.command(1, 1, 22, 0, 0, 0, math.nan, math.nan, math.nan, math.nan, step=step).result == 0
+    _climb_until_hold(cli, step)
+    for _ in range(10):
+        cli.setpoint_velocity_ned(1, 0.0, v_east, -v_up)
+        step()
+    assert cli.set_mode(1, Px4Mode.OFFBOARD, step=step).result == 0
+
+
+@pytest.mark.parametrize("action, mode", [(2, "AUTO.LOITER"), (5, "AUTO.LAND"), (1, "OFFBOARD")])
+def test_a_horizontal_geofence_breach_runs_gf_action(sim1, action, mode):
+    """GF_MAX_HOR_DIST 3 m about home: flying east at 2 m/s in OFFBOARD, the vehicle crosses it; PX4's critical
+    text, then GF_ACTION: 2 Hold (stops near the fence), 5 Land, 1 the text only (it flies on)."""
+    sim, cli, step = sim1
+    _set(cli, step, "GF_MAX_HOR_DIST", 3.0, 9)
+    _set(cli, step, "GF_ACTION", action, 6)
+    n = len(cli.log)
+    _fly_out(sim, cli, step, 2.0, 0.0)
+    crossed_at = None
+    for k in range(200):  # 4 s of sim time
+        cli.setpoint_velocity_ned(1, 0.0, 2.0, 0.0)
+        step()
+        x = sim.ctl.truth()["vehicles"][0]["position"][0] if k % 5 == 0 else None
+        if crossed_at is None and x is not None and x > 3.0:
+            crossed_at = k
+    assert crossed_at is not None
+    said = texts(cli, n)
+    assert (1, CRITICAL, "Maximum distance from home reached (3.00000)") in said, said
+    assert sum(1 for _, _, t in said if t.startswith("Maximum distance")) == 1  # once per excursion
+    truth = sim.ctl.truth()["vehicles"][0]
+    assert truth["mode"] == mode, truth
+    if action == 2:
+        assert 3.0 < truth["position"][0] < 4.5, truth  # held just past the fence, not at the setpoint's 8 m
+    elif action == 1:
+        assert truth["position"][0] > 6.0, truth
+
+
+def test_a_vertical_geofence_breach_holds(sim1):
+    sim, cli, step = sim1
+    _set(cli, step, "GF_MAX_VER_DIST", 4.0, 9)
+    n = len(cli.log)
+    _fly_out(sim, cli, step, 0.0, 1.0)
+    for _ in range(250):
+        cli.setpoint_velocity_ned(1, 0.0, 0.0, -1.0)
+        step()
+    said = texts(cli, n)
+    assert (1, CRITICAL, "Maximum altitude above home reached (4.00000)") in said, said
+    truth = sim.ctl.truth()["vehicles"][0]
+    assert truth["mode"] == "AUTO.LOITER" and 4.0 < truth["position"][2] < 5.0, truth  # GF_ACTION's default 2
