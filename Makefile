@@ -40,8 +40,10 @@ test-fast: lint
 
 # The benchmarks of the core, the simulator and the supervisor (each prints a table; --json FILE too).
 bench: $(STAMP)
-	$(BIN)/python tools/bench_core.py
-	$(BIN)/python tools/bench_sim.py
+	mkdir -p $(RUNS)
+	$(BIN)/python tools/bench_core.py --json $(RUNS)/bench_core.json
+	$(BIN)/python tools/bench_scaling.py --json $(RUNS)/bench_scaling.json
+	$(BIN)/python tools/bench_sim.py --json $(RUNS)/bench_sim.json
 	$(BIN)/python tools/bench_run.py
 	$(BIN)/python tools/campaign.py --missions 300 --jobs 2 --json $(RUNS)/campaign.json
 

@@ -7,9 +7,18 @@
    between one vehicle's LOCAL_POSITION_NED as the client sees them. 'holds' = ratio within 1 %,
    median rate >= 49 Hz, no resynchronisation.
 2. Lockstep: 4 vehicles, 50 Hz LOCAL_POSITION_NED, stepped by 0.02, 0.05 or 0.1 s with a setpoint to
-   each vehicle per step, physics at 100 or 50 Hz; reported: simulated seconds per wall second (target >= 50).
+   each vehicle per step, physics at 100 or 50 Hz; reported: simulated seconds per wall second (target >= 50;
+   issue 12: >= 100 at 0.05 s steps on 100 Hz physics).
+3. A `gcs simulate` step (gcs.simulate.simulate, in this process) with and without its hole counting and
+   logging, for the paper mission and lattice teams of 64 and 100 (bench_core.team_mission) at 0.05 m:
+   'bare' = the team step and the integration (`step_metrics` replaced by a stub returning zeros, no log),
+   '+holes' = the exact hole count, '+H' = all of `step_metrics` (H, H_C, H_O and the holes), 'full' = that
+   and the mission log written (what `gcs simulate --log` does). Per step: the time between the
+   simulator's progress calls, median over every step of two interleaved rounds of the four variants.
+   Target (issue 12): full within 10 % of bare.
 
-    python tools/bench_sim.py [--sizes 25,50,100,150] [--seconds 8] [--json FILE]
+    python tools/bench_sim.py [--sizes 25,50,100,150] [--seconds 8] [--only realtime lockstep simulate]
+                              [--sim-agents 4 64 100] [--sim-seconds 1.0] [--json FILE]
 """
 
 from __future__ import annotations
@@ -23,13 +32,18 @@ import socket
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tools"))
 
 from pymavlink.dialects.v20 import common as m  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
 
 from protocol.ports import free_port, free_udp_block  # noqa: E402
 from protocol.simctl import TOKEN_ENV, SimControlClient  # noqa: E402
@@ -185,33 +199,117 @@ def lockstep(n: int, sim_seconds: float, dt: float = 0.02, tick_hz: float = 100.
         os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
 
 
+TARGET_LOCKSTEP = 50.0  # x real time (the earlier target), every step size
+TARGET_LOCKSTEP_12 = 100.0  # issue 12: 0.05 s steps on 100 Hz physics
+TARGET_RT_VEHICLES = 100
+TARGET_SIM_OVERHEAD = 0.10  # hole counting and logging add under 10 % to a `gcs simulate` step
+
+
+def simulate_steps(n: int, sim_seconds: float, rounds: int = 2) -> dict[str, Any]:
+    """Per-step wall time of gcs.simulate.simulate with its hole counting and logging on and off (see the
+    module docstring); the variants interleaved, `rounds` times each."""
+    import importlib
+
+    from bench_core import team_mission
+
+    from gcs.core.coverage import Cost
+    from gcs.core.holes import exact_holes
+    from gcs.core.sensing import fov_radius
+
+    gsim = importlib.import_module("gcs.simulate")  # the module (gcs.simulate is also the function's name)
+    real_metrics = gsim.step_metrics
+    mission = team_mission(n).with_section("mission", duration=sim_seconds).with_section("domain", resolution=0.05)
+
+    def bare(states: Any, grid: Any, cfg: Any, polygon: Any) -> tuple[Cost, int]:
+        return Cost(0.0, 0.0, 0.0), 0
+
+    def holes_only(states: Any, grid: Any, cfg: Any, polygon: Any) -> tuple[Cost, int]:
+        import numpy as np
+        s = np.asarray(states, float).reshape(-1, 4)
+        return Cost(0.0, 0.0, 0.0), exact_holes(s[:, :2], fov_radius(s[:, 2], s[:, 3], cfg.model.r), polygon).count
+
+    variants = {"bare": (bare, False), "+holes": (holes_only, False), "+H": (real_metrics, False),
+                "full": (real_metrics, True)}
+    steps: dict[str, list[float]] = {k: [] for k in variants}
+    gsim.simulate(mission, duration=min(sim_seconds, 0.2))  # warm every kernel
+    try:
+        for _ in range(rounds):
+            for name, (metrics, log) in variants.items():
+                gsim.step_metrics = metrics  # type: ignore[assignment]
+                marks: list[float] = []
+                with tempfile.TemporaryDirectory(prefix="bench-sim-") as d:
+                    gsim.simulate(mission, log_dir=Path(d) / "log" if log else None,
+                                  progress=lambda k, total, marks=marks: marks.append(time.perf_counter()))
+                steps[name] += [b - a for a, b in zip(marks[1:], marks[2:], strict=False)]
+    finally:
+        gsim.step_metrics = real_metrics
+    ms = {k: 1e3 * statistics.median(v) for k, v in steps.items()}
+    return {"agents": n, "sim_seconds": sim_seconds, "steps_per_variant": len(steps["bare"]),
+            "ms": ms, "overhead": ms["full"] / ms["bare"] - 1.0}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="25,50,100,150,200")
     ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--only", nargs="+", choices=("realtime", "lockstep", "simulate"),
+                    default=["realtime", "lockstep", "simulate"])
+    ap.add_argument("--sim-agents", type=int, nargs="+", default=[4, 64, 100])
+    ap.add_argument("--sim-seconds", type=float, default=1.0, help="simulated seconds per gcs simulate run")
     ap.add_argument("--json", help="write the results to this file")
     a = ap.parse_args()
-    rt = [real_time(int(n), a.seconds) for n in a.sizes.split(",")]
-    # Step sizes: 0.02 s (50 Hz control), 0.05 s (the paper mission's 20 Hz, what `gcs run --sim` steps),
-    # 0.1 s; physics ticks at the default 100 Hz and at 50 Hz.
-    # Each: the median of three runs of 30 s of sim time (one run is under a second of wall time).
-    ls = [sorted((lockstep(4, 30.0, dt, hz) for _ in range(3)), key=lambda r: r["speed_up"])[1]
-          for hz in (100.0, 50.0) for dt in (0.02, 0.05, 0.1)]
-    print("Real time, 50 Hz LOCAL_POSITION_NED per vehicle, 20 Hz setpoints to all, simulator on one core")
-    print(f"{'vehicles':>8} {'sim/wall':>8} {'LPOS Hz med':>11} {'min':>6} {'late med ms':>11} "
-          f"{'late p99 ms':>11} {'tick med ms':>11} {'tick p99 ms':>11} {'gap p99 ms':>10} {'holds':>6}")
-    for r in rt:
-        print(f"{r['vehicles']:>8} {r['sim_per_wall']:>8.3f} {r['lpos_hz_median']:>11.1f} "
-              f"{r['lpos_hz_min']:>6.1f} {r['tick_late_ms_median']:>11.2f} {r['tick_late_ms_p99']:>11.2f} "
-              f"{r['tick_cost_ms_median']:>11.2f} {r['tick_cost_ms_p99']:>11.2f} "
-              f"{r['lpos_gap_ms_p99']:>10.1f} {('yes' if r['holds'] else 'no'):>6}")
-    print("\nLockstep, 4 vehicles, 50 Hz LOCAL_POSITION_NED, one setpoint per vehicle per step")
-    print(f"{'tick Hz':>7} {'step dt s':>9} {'sim s':>6} {'wall s':>7} {'x real time':>11} {'LPOS Hz':>8}")
-    for r in ls:
-        print(f"{r['tick_hz']:>7.0f} {r['step_dt']:>9.2f} {r['sim_seconds']:>6.1f} {r['wall_seconds']:>7.2f} "
-              f"{r['speed_up']:>11.1f} {r['lpos_per_vehicle_hz']:>8.1f}")
+    console = Console(width=160)
+    load0 = os.getloadavg()
+    out: dict[str, Any] = {"date": time.strftime("%Y-%m-%d %H:%M %Z"), "loadavg_start": load0}
+    if "realtime" in a.only:
+        rt = [real_time(int(n), a.seconds) for n in a.sizes.split(",")]
+        out["real_time"] = rt
+        t = Table(title="Real time, 50 Hz LOCAL_POSITION_NED per vehicle, 20 Hz setpoints to all, simulator on one "
+                  f"core (target: {TARGET_RT_VEHICLES} vehicles hold real time)")
+        for col in ("vehicles", "sim/wall", "LPOS Hz med", "min", "late med ms", "late p99 ms", "tick med ms",
+                    "tick p99 ms", "gap p99 ms", "holds"):
+            t.add_column(col, justify="right")
+        for r in rt:
+            t.add_row(str(r["vehicles"]), f"{r['sim_per_wall']:.3f}", f"{r['lpos_hz_median']:.1f}",
+                      f"{r['lpos_hz_min']:.1f}", f"{r['tick_late_ms_median']:.2f}", f"{r['tick_late_ms_p99']:.2f}",
+                      f"{r['tick_cost_ms_median']:.2f}", f"{r['tick_cost_ms_p99']:.2f}",
+                      f"{r['lpos_gap_ms_p99']:.1f}", "yes" if r["holds"] else "no")
+        console.print(t)
+    if "lockstep" in a.only:
+        # Step sizes: 0.02 s (50 Hz control), 0.05 s (the paper mission's 20 Hz, what `gcs run --sim` steps),
+        # 0.1 s; physics ticks at the default 100 Hz and at 50 Hz.
+        # Each: the median of three runs of 30 s of sim time (one run is under a second of wall time).
+        ls = [sorted((lockstep(4, 30.0, dt, hz) for _ in range(3)), key=lambda r: r["speed_up"])[1]
+              for hz in (100.0, 50.0) for dt in (0.02, 0.05, 0.1)]
+        out["lockstep"] = ls
+        t = Table(title="Lockstep, 4 vehicles, 50 Hz LOCAL_POSITION_NED, one setpoint per vehicle per step")
+        for col in ("tick Hz", "step dt s", "sim s", "wall s", "x real time", "LPOS Hz", "target", "status"):
+            t.add_column(col, justify="right")
+        for r in ls:
+            target = TARGET_LOCKSTEP_12 if (r["tick_hz"], r["step_dt"]) == (100.0, 0.05) else TARGET_LOCKSTEP
+            t.add_row(f"{r['tick_hz']:.0f}", f"{r['step_dt']:.2f}", f"{r['sim_seconds']:.1f}",
+                      f"{r['wall_seconds']:.2f}", f"{r['speed_up']:.1f}", f"{r['lpos_per_vehicle_hz']:.1f}",
+                      f">= {target:g}", "met" if r["speed_up"] >= target else "not met")
+        console.print(t)
+    if "simulate" in a.only:
+        sims = [simulate_steps(n, a.sim_seconds) for n in a.sim_agents]
+        out["simulate"] = sims
+        t = Table(title="A `gcs simulate` step at 0.05 m, ms (median over the steps of two interleaved rounds): "
+                  "bare = team step + integration; +holes; +H = step_metrics; full = + the mission log")
+        for col in ("agents", "steps", "bare", "+holes", "+H", "full", "added", "target", "status"):
+            t.add_column(col, justify="right")
+        for s in sims:
+            ms = s["ms"]
+            t.add_row(str(s["agents"]), str(s["steps_per_variant"]), f"{ms['bare']:.2f}", f"{ms['+holes']:.2f}",
+                      f"{ms['+H']:.2f}", f"{ms['full']:.2f}", f"{100 * s['overhead']:+.1f} %",
+                      f"< {100 * TARGET_SIM_OVERHEAD:.0f} %",
+                      "met" if s["overhead"] < TARGET_SIM_OVERHEAD else "not met")
+        console.print(t)
+    out["loadavg_end"] = os.getloadavg()
+    console.print(f"load average (1, 5, 15 min) at the start {', '.join(f'{x:.2f}' for x in load0)}, at the end "
+                  f"{', '.join(f'{x:.2f}' for x in out['loadavg_end'])}; {os.cpu_count()} cores", highlight=False)
     if a.json:
-        Path(a.json).write_text(json.dumps({"real_time": rt, "lockstep": ls}, indent=2))
+        Path(a.json).write_text(json.dumps(out, indent=2))
     return 0
 
 
