@@ -9,6 +9,14 @@ payload id is not its key's id, is dropped (`bad_payload`); both are counted and
 `events`, which rate-limits them per kind. Close the bus (or use it as a context manager): zenoh runs
 plain-function handlers on non-daemon threads, and an open session would keep the interpreter alive.
 
+What this session puts reaches this session's own subscribers in the putting thread, at once (`put`: the
+same checks and decoding as a sample from the network, one decode per put for all of them), and goes to
+the network for every other session (publishers declared `allowed_destination=REMOTE`): zenoh would hand
+a local sample to its own thread, which then holds the GIL while it decodes, and the putting thread waits
+for it (about 2 ms a put in a flight, most of a control step's exchange). The in-process controllers
+and the supervisor thus exchange through memory, in order and deterministically, while everything still
+goes out on zenoh for anyone who listens.
+
 `TimedSamples` keeps what arrived per agent for readers that pick by time: a sample stamped far in the
 future or the past never hides the good ones (the "keep the newest by t" rule it replaces let one sample
 stamped t = 1e9 block an agent for good).
@@ -121,12 +129,24 @@ class Bus:
         self.unknown = 0  # samples dropped for a key of no agent of the mission
         self._lock = threading.Lock()
         self.closed = False
+        # This session's own subscriptions, for local delivery: (key expression, its sample handler).
+        self._local: list[tuple[zenoh.KeyExpr, Callable[[str, bytes, dict], None]]] = []
+        self._routes: dict[str, list[Callable[[str, bytes, dict], None]]] = {}  # key -> the handlers it reaches
 
     def put(self, key: str, data: bytes) -> None:
+        """`data` on `key`: to the network (every other session), and to this session's own subscribers
+        now, in this thread (see the module docstring)."""
         pub = self._pubs.get(key)
         if pub is None:
-            pub = self._pubs[key] = self.session.declare_publisher(key)
+            pub = self._pubs[key] = self.session.declare_publisher(key, allowed_destination=zenoh.Locality.REMOTE)
         pub.put(data)
+        routes = self._routes.get(key)
+        if routes is None:
+            ke = zenoh.KeyExpr(key)
+            routes = self._routes[key] = [h for sub_ke, h in self._local if sub_ke.intersects(ke)]
+        decoded: dict = {}  # decode function -> its result (or the PayloadError), shared by the handlers
+        for h in routes:
+            h(key, data, decoded)
 
     def _bad_sample(self, key: str, exc: Exception | str) -> None:
         with self._lock:
@@ -148,18 +168,21 @@ class Bus:
         whose payload must carry the key's id; None: any key, no id check."""
         allowed = None if ids is None else {str(i) for i in ids}
 
-        def on_sample(sample) -> None:
-            k = str(sample.key_expr)
+        def on_bytes(k: str, data: bytes, decoded: dict) -> None:
             kid = None
             if allowed is not None:
                 kid = key_id(k)
                 if kid not in allowed:
                     self._unknown(k)
                     return
-            try:
-                obj = decode(sample.payload.to_bytes())
-            except PayloadError as exc:
-                self._bad_sample(k, exc)
+            if decode not in decoded:
+                try:
+                    decoded[decode] = decode(data)
+                except PayloadError as exc:
+                    decoded[decode] = exc
+            obj = decoded[decode]
+            if isinstance(obj, PayloadError):
+                self._bad_sample(k, obj)
                 return
             if kid is not None and str(getattr(obj, "id", kid)) != kid:
                 self._bad_sample(k, f"payload id {getattr(obj, 'id', None)!r} on the key of agent {kid}")
@@ -169,6 +192,11 @@ class Bus:
             except Exception as exc:  # a handler bug must not kill zenoh's thread silently
                 self.events("handler_error", f"{k}: {type(exc).__name__}: {exc}", key=k)
 
+        def on_sample(sample) -> None:
+            on_bytes(str(sample.key_expr), sample.payload.to_bytes(), {})
+
+        self._local.append((zenoh.KeyExpr(key), on_bytes))
+        self._routes.clear()
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
     def liveliness(self, key: str, handler: Callable[[str, bool], None]) -> None:
