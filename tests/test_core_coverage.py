@@ -162,3 +162,30 @@ def test_team_pass_equals_each_agents_own_computation():
         own = local_coverage(states[a], states[neighbours[a]], grid, model)
         np.testing.assert_array_equal(team[a].grad, own.grad)
         assert team[a].conic_neighbours == own.conic_neighbours
+
+
+def test_cost_from_the_team_pass_fields_is_the_same_bit_for_bit():
+    """`coverage_cost` of the states the team pass just evaluated reads that pass's fields (the offline
+    simulator's log figures); it gives exactly what the computation from scratch gives, and other states
+    or another grid are computed afresh."""
+    from gcs.core import coverage as C
+    from gcs.core.grid import make_grid
+    from gcs.core.sensing import SensingModel
+
+    model = SensingModel(4.0, 4.0, 3.0, 0.3)
+    grid = make_grid(np.array([[-6.0, -6.0], [6.0, -6.0], [6.0, 6.0], [-6.0, 6.0]]), 0.05, 10.0,
+                     [(3000.0, np.array([0.6, 2.8]), np.array([[20.0, 6.0], [6.0, 20.0]]))])
+    rng = np.random.default_rng(5)
+    states = np.column_stack([rng.uniform(-5, 5, (9, 2)), rng.uniform(2.5, 3.5, 9), rng.uniform(3.5, 5.5, 9)])
+    C.team_local_coverage(states, [np.array([k for k in range(9) if k != a]) for a in range(9)], grid, model)
+    assert C._last_fields and C._last_fields[0].grid is grid
+    memo = C.coverage_cost(states, grid, model)
+    C._last_fields.clear()
+    assert memo == C.coverage_cost(states, grid, model)
+    moved = states.copy()
+    moved[0, 0] += 0.3
+    C.team_local_coverage(states, [np.array([k for k in range(9) if k != a]) for a in range(9)], grid, model)
+    C._last_fields[:] = [C._last_fields[0]]
+    fresh = C.coverage_cost(moved, grid, model)
+    C._last_fields.clear()
+    assert fresh == C.coverage_cost(moved, grid, model)

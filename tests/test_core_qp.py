@@ -297,3 +297,39 @@ def test_a_priced_request_is_met_as_far_as_its_price(price):
     assert res.status == "solved"
     assert res.u[0] == pytest.approx(min(price, 1.0), abs=1e-6)
     assert res.slack[1] == pytest.approx(max(0.0, 1.0 - price), abs=1e-6)
+
+
+def test_a_request_missed_at_the_all_hard_answer_skips_osqp_with_the_same_answer(monkeypatch):
+    """A request far from holding at the all-hard answer sends the filter straight to the relaxed
+    problem (no OSQP solve); the answer is the one the full path gives."""
+    import gcs.core.qp as Q
+
+    runs = []
+    hard = Q._Solver.solve_hard
+    monkeypatch.setattr(Q._Solver, "solve_hard", lambda self, *a: runs.append(1) or hard(self, *a))
+    A = np.array([[1.0, 0, 0, 0], [1.0, 0, 0, 0], [0.0, 1.0, 0, 0]])
+    lo, hi = np.array([-1.5, 1.0, -0.2]), np.array([1.5, INF, INF])
+    soft, price = np.array([0.0, 0.1, 1.0]), np.array([0.0, 0.6, 0.0])
+    u_nom = np.array([0.0, -1.0, 0.0, 0.0])
+    fast = FilterQP(2, 1.0, soft_rows=2).solve(u_nom, A, lo, hi, np.zeros(4), soft=soft, price=price)
+    assert not runs
+    monkeypatch.setattr(Q, "REQUEST_MISS", INF)  # never skip
+    full = FilterQP(2, 1.0, soft_rows=2).solve(u_nom, A, lo, hi, np.zeros(4), soft=soft, price=price)
+    assert runs
+    assert fast.status == full.status == "solved"
+    np.testing.assert_allclose(fast.u, full.u, rtol=0, atol=1e-12)
+    assert fast.u[0] == pytest.approx(0.6, abs=1e-6) and fast.u[1] == pytest.approx(-0.2, abs=1e-9)
+
+
+def test_a_feasible_nominal_runs_no_solver(monkeypatch):
+    """u_nom inside every row is the answer itself, without an OSQP solve."""
+    import gcs.core.qp as Q
+
+    runs = []
+    hard = Q._Solver.solve_hard
+    monkeypatch.setattr(Q._Solver, "solve_hard", lambda self, *a: runs.append(1) or hard(self, *a))
+    u_nom = np.array([0.1, -0.2, 0.05, 0.3])
+    res = FilterQP(2, 0.5, soft_rows=2).solve(u_nom, np.eye(4)[:3], np.full(3, -1.0), np.array([1.0, 1.0, INF]),
+                                              np.zeros(4), soft=np.array([0.0, 0.0, 1.0]))
+    assert not runs and res.status == "solved" and res.exact
+    np.testing.assert_array_equal(res.u, np.sqrt([1, 1, 1, 0.5]) * u_nom / np.sqrt([1, 1, 1, 0.5]))

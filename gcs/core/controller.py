@@ -54,11 +54,11 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from gcs.core.barrier import SMOOTH_MAX, hole_barriers, smooth_max3
+from gcs.core.barrier import SMOOTH_MAX, hole_barriers
 from gcs.core.coverage import FieldCache, LocalCoverage, local_coverage
 from gcs.core.exact import py_hypot, smooth_max3_nb
 from gcs.core.grid import Grid
-from gcs.core.neighbours import critical_power_edges, fov_overlap, power_edges, regular_triangles
+from gcs.core.neighbours import _TOL, _power_spans, _power_vertices, tie_break
 from gcs.core.qp import FilterQP
 from gcs.core.sensing import SensingModel, fov_radius
 
@@ -85,8 +85,8 @@ POCKET_GAP = 0.02  # [m] how far apart a guarded pocket's two fields of view sta
 # pow whose exponent is read at run time cannot be folded into x * x by the compiler.
 P_R, P_M, P_GAIN, P_METRIC, P_GAMMA, P_CLIMB, P_ZOOM, P_ZMIN, P_ZMAX, P_FMIN, P_FMAX, P_AIN, P_SMOOTH, P_DT = (
     0, 1, 2, 3, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16)
-P_TWO, P_THREE, P_ALPHA = 17, 18, 19
-N_PARAMS = 20
+P_TWO, P_THREE, P_ALPHA, P_SPEED = 17, 18, 19, 20
+N_PARAMS = 21
 _OCTAGON = np.array([[math.cos(a), math.sin(a)] for a in np.arange(4) * math.pi / 4])
 
 
@@ -192,6 +192,13 @@ class ControllerConfig:
         return np.vstack(rows)
 
     @cached_property
+    def fence_normals(self) -> np.ndarray:
+        """(V, 2) the geofence edges' inward unit normals (the static rows' first two columns), (0, 2)
+        without a geofence."""
+        out: np.ndarray = np.ascontiguousarray(self.static_rows[6:, :2])
+        return out
+
+    @cached_property
     def kernel_params(self) -> np.ndarray:
         """(N_PARAMS,) what the compiled kernels need, indexed by the P_* constants."""
         par = np.zeros(N_PARAMS)
@@ -204,6 +211,7 @@ class ControllerConfig:
         par[P_AIN] = lim.speed * math.cos(math.pi / 8)
         par[P_SMOOTH], par[P_DT] = SMOOTH_MAX, self.dt
         par[P_TWO], par[P_THREE], par[P_ALPHA] = 2.0, 3.0, self.cbf.alpha_gain
+        par[P_SPEED] = lim.speed
         par.flags.writeable = False
         return par
 
@@ -284,6 +292,95 @@ def gaps(p_i: np.ndarray, nbr_states: np.ndarray, r: float) -> np.ndarray:
     return gap
 
 
+@njit(cache=True)
+def _perceive_nb(p_i: np.ndarray, nbr: np.ndarray, tie_own: float, tie: np.ndarray, par: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`perceive`'s geometry compiled (the same arithmetic as `reaching`, `gaps`, `pocket_band`,
+    `power_edges`, `fov_overlap`, `regular_triangles` and `critical_power_edges`): from agent i's state and
+    its neighbours' (m, 4) with their tie-break weights, (reach (m,), near (m,): the neighbours the
+    triangulation uses, local index b = 1 + position among near; edge0 (q,): the b with a power edge
+    (0, b), ascending; overlap0 (q,) whether those fields of view overlap i's; crit0 (q,) whether that
+    edge crosses the segment of centres; tris (t, 2): (b, c), b < c, of the regular triangles (0, b, c))."""
+    r = par[P_R]
+    m = nbr.shape[0]
+    di = r * p_i[2] / p_i[3]
+    gap, band = _pocket_gaps_nb(p_i, nbr, par)
+    reach = np.zeros(m, dtype=np.bool_)
+    near = np.zeros(m, dtype=np.bool_)
+    cnt = 1
+    for k in range(m):
+        dx, dy = nbr[k, 0] - p_i[0], nbr[k, 1] - p_i[1]
+        reach[k] = math.sqrt(dx * dx + dy * dy) < r * nbr[k, 2] / nbr[k, 3] + di
+        near[k] = reach[k] or gap[k] < 2.0 * band[k]
+        if near[k]:
+            cnt += 1
+    c = np.empty((cnt, 2))
+    rad = np.empty(cnt)
+    w = np.empty(cnt)
+    c[0, 0], c[0, 1], rad[0] = p_i[0], p_i[1], di
+    w[0] = di * di + tie_own
+    q = 1
+    for k in range(m):
+        if near[k]:
+            c[q, 0], c[q, 1] = nbr[k, 0], nbr[k, 1]
+            rad[q] = r * nbr[k, 2] / nbr[k, 3]
+            w[q] = rad[q] * rad[q] + tie[k]
+            q += 1
+    npairs = cnt * (cnt - 1) // 2
+    pairs = np.empty((npairs, 2), dtype=np.int64)
+    e = 0
+    for a in range(cnt):
+        for b in range(a + 1, cnt):
+            pairs[e, 0], pairs[e, 1] = a, b
+            e += 1
+    spans = _power_spans(c, w, pairs, _TOL)
+    adj = np.zeros((cnt, cnt), dtype=np.bool_)
+    for e in range(npairs):
+        if spans[e, 0] > 0:
+            adj[pairs[e, 0], pairs[e, 1]] = True
+            adj[pairs[e, 1], pairs[e, 0]] = True
+    nq = 0
+    for b in range(1, cnt):
+        if adj[0, b]:
+            nq += 1
+    edge0 = np.empty(nq, dtype=np.int64)
+    overlap0 = np.zeros(nq, dtype=np.bool_)
+    crit0 = np.zeros(nq, dtype=np.bool_)
+    q = 0
+    for b in range(1, cnt):
+        if adj[0, b]:
+            edge0[q] = b
+            dx, dy = c[0, 0] - c[b, 0], c[0, 1] - c[b, 1]
+            overlap0[q] = math.sqrt(dx * dx + dy * dy) < rad[0] + rad[b]
+            sp = spans[b - 1]  # the pair (0, b) is row b - 1
+            crit0[q] = sp[1] < sp[3] and sp[3] < sp[2]
+            q += 1
+    ntri = 0
+    for x in range(nq):
+        for y in range(x + 1, nq):
+            if adj[edge0[x], edge0[y]]:
+                ntri += 1
+    cand = np.empty((ntri, 3), dtype=np.int64)
+    t = 0
+    for x in range(nq):
+        for y in range(x + 1, nq):
+            if adj[edge0[x], edge0[y]]:
+                cand[t, 0], cand[t, 1], cand[t, 2] = 0, edge0[x], edge0[y]
+                t += 1
+    ok = _power_vertices(c, w, cand)
+    nt = 0
+    for t in range(ntri):
+        if ok[t]:
+            nt += 1
+    tris = np.empty((nt, 2), dtype=np.int64)
+    q = 0
+    for t in range(ntri):
+        if ok[t]:
+            tris[q, 0], tris[q, 1] = cand[t, 1], cand[t, 2]
+            q += 1
+    return reach, near, edge0, overlap0, crit0, tris
+
+
 def perceive(own_id: int, p_i: np.ndarray, nbr_ids: np.ndarray, nbr_states: np.ndarray, grid: Grid,
              cfg: ControllerConfig, cache: FieldCache | None = None,
              coverage: LocalCoverage | None = None) -> Perception:
@@ -294,28 +391,20 @@ def perceive(own_id: int, p_i: np.ndarray, nbr_ids: np.ndarray, nbr_states: np.n
     cache: fields already computed this step (see FieldCache); results do not depend on it.
     coverage: `local_coverage` of i over the neighbours that reach it (in order), if already computed.
     """
-    p_i = np.asarray(p_i, float)
+    p_i = np.ascontiguousarray(p_i, dtype=float)
     nbr_ids = np.asarray(nbr_ids, dtype=int).reshape(-1)
-    nbr_states = np.asarray(nbr_states, float).reshape(-1, 4)
-    r = cfg.model.r
-    reach = reaching(p_i, nbr_states, r)
+    nbr_states = np.ascontiguousarray(nbr_states, dtype=float).reshape(-1, 4)
+    ties = tie_break(np.concatenate([[own_id], nbr_ids]))
+    reach, near, edge0, overlap0, crit0, tri_bc = _perceive_nb(p_i, nbr_states, float(ties[0]), ties[1:],
+                                                               cfg.kernel_params)
     lc = coverage if coverage is not None else local_coverage(p_i, nbr_states[reach], grid, cfg.model, cache)
-    gap = gaps(p_i, nbr_states, r)
-    band = cfg.pocket_band(p_i, nbr_states) if len(nbr_states) else np.zeros(0)
-    near = reach | (gap < 2.0 * band)
-    ids, states, gap = nbr_ids[near], nbr_states[near], gap[near]
-    centres = np.vstack([p_i[:2], states[:, :2]])
-    radii = np.concatenate([[fov_radius(p_i[2], p_i[3], r)], fov_radius(states[:, 2], states[:, 3], r)])
-    all_ids = np.concatenate([[own_id], ids])
-    pe = power_edges(centres, radii, all_ids)
-    overlap = fov_overlap(centres, radii)
+    all_ids = np.concatenate([[own_id], nbr_ids[near]]).tolist()
     conic = {int(k) for k in nbr_ids[reach][list(lc.conic_neighbours)]}
-    edges = frozenset(int(all_ids[b]) for a, b in pe if a == 0 and overlap[0, b] and int(all_ids[b]) in conic)
-    tris = tuple(sorted(tuple(sorted((int(all_ids[b]), int(all_ids[c])))) for a, b, c
-                        in regular_triangles(centres, radii, all_ids, pe) if a == 0))
-    cand = [(0, b) for a, b in sorted(pe) if a == 0]
-    pockets = tuple(sorted(int(all_ids[b]) for _, b in critical_power_edges(centres, radii, all_ids, cand)))
-    return Perception(lc.grad, edges, tris, pockets)  # type: ignore[arg-type]
+    nb = [all_ids[b] for b in edge0.tolist()]
+    edges = frozenset(j for j, ov in zip(nb, overlap0.tolist(), strict=True) if ov and j in conic)
+    tris = tuple(sorted(tuple(sorted((all_ids[b], all_ids[c]))) for b, c in tri_bc.tolist()))
+    pockets = tuple(sorted(j for j, cr in zip(nb, crit0.tolist(), strict=True) if cr))
+    return Perception(lc.grad, edges, tris, pockets)
 
 
 def _clip(x: float, bound: float) -> float:
@@ -367,6 +456,65 @@ def _limit_rows(p_i: np.ndarray, cfg: ControllerConfig) -> tuple[np.ndarray, np.
     lo_a, hi_a = np.concatenate(lo), np.concatenate(hi)
     safe = np.array([u_f[0], u_f[1], min(max(0.0, lo_a[4]), hi_a[4]), min(max(0.0, lo_a[5]), hi_a[5])])
     return A, lo_a, hi_a, safe
+
+
+@njit(cache=True)
+def _limit_bounds_nb(p_i: np.ndarray, fence: np.ndarray, n_in: np.ndarray, par: np.ndarray
+                     ) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray]:
+    """`_limit_rows`'s bounds and `safe` compiled (the same arithmetic), for an agent inside the geofence:
+    (True, lo, hi, safe); (False, ...) when some fence row demands motion (outside Q: the caller uses
+    `_limit_rows`). fence: (V, 2) or (0, 2) without a geofence, n_in its inward normals."""
+    gamma, climb, zoom, a = par[P_GAMMA], par[P_CLIMB], par[P_ZOOM], par[P_AIN]
+    z, lam = p_i[2], p_i[3]
+    low_z = _pmin(_pmax(-gamma * (z - par[P_ZMIN]), -climb), climb)
+    high_z = _pmin(_pmax(gamma * (par[P_ZMAX] - z), -climb), climb)
+    low_l = _pmin(_pmax(-gamma * (lam - par[P_FMIN]), -zoom), zoom)
+    high_l = _pmin(_pmax(gamma * (par[P_FMAX] - lam), -zoom), zoom)
+    V = fence.shape[0]
+    lo = np.empty(6 + V)
+    hi = np.empty(6 + V)
+    for c in range(4):
+        lo[c], hi[c] = -a, a
+    lo[4], hi[4] = _pmin(low_z, high_z), high_z
+    lo[5], hi[5] = _pmin(low_l, high_l), high_l
+    inside = True
+    for v in range(V):
+        d = -gamma * (n_in[v, 0] * (p_i[0] - fence[v, 0]) + n_in[v, 1] * (p_i[1] - fence[v, 1]))
+        lo[6 + v], hi[6 + v] = d, np.inf
+        if d > 0:
+            inside = False
+    safe = np.zeros(4)
+    safe[2] = _pmin(_pmax(0.0, lo[4]), hi[4])
+    safe[3] = _pmin(_pmax(0.0, lo[5]), hi[5])
+    return inside, lo, hi, safe
+
+
+def _limit_rows_fast(p_i: np.ndarray, cfg: ControllerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`_limit_rows`, compiled for an agent inside the geofence (the common case; the same numbers)."""
+    fence = cfg.fence if cfg.fence is not None else np.zeros((0, 2))
+    inside, lo, hi, safe = _limit_bounds_nb(p_i, np.ascontiguousarray(fence, dtype=float), cfg.fence_normals,
+                                            cfg.kernel_params)
+    if not inside:
+        return _limit_rows(p_i, cfg)
+    return cfg.static_rows, lo, hi, safe
+
+
+@njit(cache=True)
+def _pocket_gaps_nb(p_i: np.ndarray, ps: np.ndarray, par: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`gaps(p_i, ps, r)` and `cfg.pocket_band(p_i, ps)` compiled (the same arithmetic)."""
+    r, dt = par[P_R], par[P_DT]
+    speed, climb, zoom = par[P_SPEED], par[P_CLIMB], par[P_ZOOM]
+    m = ps.shape[0]
+    gap = np.empty(m)
+    band = np.empty(m)
+    di = r * p_i[2] / p_i[3]
+    rate_i = speed + r / p_i[3] * climb + r * p_i[2] / (p_i[3] * p_i[3]) * zoom
+    for k in range(m):
+        dx, dy = ps[k, 0] - p_i[0], ps[k, 1] - p_i[1]
+        gap[k] = math.sqrt(dx * dx + dy * dy) - r * ps[k, 2] / ps[k, 3] - di
+        rate = speed + r / ps[k, 3] * climb + r * ps[k, 2] / (ps[k, 3] * ps[k, 3]) * zoom
+        band[k] = POCKET_STEPS * dt * (rate_i + rate) + POCKET_BASE
+    return gap, band
 
 
 def _separation_rows(p_i: np.ndarray, nbr_states: np.ndarray, cfg: ControllerConfig
@@ -571,34 +719,115 @@ def _allocation_nb(trio: np.ndarray, grads: np.ndarray, own_row: np.ndarray, bud
     return out, lam_out
 
 
-class _Guard(NamedTuple):
-    value: float  # barrier minus its level (the QP keeps it >= 0)
-    row: np.ndarray
-    lo: float
-    barrier: float  # the barrier's value now (B_T [m^2] or the gap g [m])
-    partners: np.ndarray  # (2, 4) the triangle's other two states, or (1, 4) the pocket's other state
-    tier: float = TIER_HOLE
-    price: float = 0.0  # > 0: a request (see FilterQP.solve)
-
-
-def _barrier_at(p_i: np.ndarray, gd: _Guard, cfg: ControllerConfig) -> float:
-    """The guard's barrier with agent i in state p_i and its partners where they are."""
-    r, M = cfg.model.r, cfg.cbf.M
-    if len(gd.partners) == 1:
-        return float(gaps(p_i, gd.partners, r)[0])
-    pj, pk = gd.partners[0:1], gd.partners[1:2]
-    h, _, _, ok = hole_barriers(p_i, pj, pk, r, M)
-    if not ok[0]:
-        return -math.inf
-    di = float(fov_radius(p_i[2], p_i[3], r))
-    dmax, _ = smooth_max3(di, float(fov_radius(pj[0, 2], pj[0, 3], r)), float(fov_radius(pk[0, 2], pk[0, 3], r)))
-    return float(h[0]) + 2.0 * M * (di - dmax)
+@njit(cache=True)
+def _triangle_guards(p_i: np.ndarray, pj: np.ndarray, pk: np.ndarray, mem_kind: np.ndarray, mem_old: np.ndarray,
+                     grads3: np.ndarray, shared: np.ndarray, par: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`decide`'s triangle guards, compiled (the Python's arithmetic in its order): for the triangles
+    (i, pj[t], pk[t]), whether each is guarded (its level, NaN if not) and h_ijk; and the guards, in
+    order (each guarded triangle's request, if it has one, then its own share): rows (G, 4), columns
+    (G, 6) lo, value (B_T - level), B_T, kind 2, tier, price, and partners (G, 2, 4).
+    mem_kind[t]: 0 no memory (stateless rule), 1 in memory at level mem_old[t], 2 not in memory;
+    grads3[t]: (3, 4) the members' gradients (this agent first), used where shared[t]."""
+    T = pj.shape[0]
+    r, M, dt = par[P_R], par[P_M], par[P_DT]
+    level = np.full(T, np.nan)
+    B_out = np.zeros(T)
+    h_out = np.zeros(T)
+    rows = np.zeros((T, 4))
+    lo_main = np.zeros(T)
+    lo_req = np.zeros(T)
+    price = np.zeros(T)
+    hs, grads, vs, ok = hole_barriers(p_i, pj, pk, r, M)
+    di = r * p_i[2] / p_i[3]
+    dd2 = r / p_i[3]
+    dd3 = -r * p_i[2] / math.pow(p_i[3], par[P_TWO])
+    trio = np.empty((3, 4))
+    for t in range(T):
+        if not ok[t]:
+            continue  # collinear centres: no radical centre (Assumption 2)
+        h = hs[t]
+        power = math.pow(vs[t, 0] - p_i[0], par[P_TWO]) + math.pow(vs[t, 1] - p_i[1], par[P_TWO]) - di * di
+        dmax, w_i = smooth_max3_nb(di, r * pj[t, 2] / pj[t, 3], r * pk[t, 2] / pk[t, 3], par[P_SMOOTH])
+        B = h + 2.0 * M * (di - dmax)
+        if mem_kind[t] == 0:
+            if not (power < 0 and B >= -STATELESS_BAND):
+                continue
+            lv = 0.0
+        elif mem_kind[t] == 1:
+            if B >= 0:
+                lv = 0.0
+            else:
+                x = _pmax(mem_old[t], B - ENTRY_BAND)
+                lv = x if x < 0.0 else 0.0
+        else:
+            if not power < 0:
+                continue
+            lv = 0.0 if B >= 0 else B - ENTRY_BAND
+        level[t], B_out[t], h_out[t] = lv, B, h
+        coef = 2.0 * M * (1.0 - w_i)
+        rows[t, 0] = grads[t, 0] + coef * 0.0
+        rows[t, 1] = grads[t, 1] + coef * 0.0
+        rows[t, 2] = grads[t, 2] + coef * dd2
+        rows[t, 3] = grads[t, 3] + coef * dd3
+        e = B - lv
+        if e >= 0:
+            budget = _pmin(par[P_ALPHA] * math.pow(e, par[P_THREE]), e / (2.0 * dt))
+        else:
+            budget = e / dt
+        share = -budget / 3.0
+        if shared[t]:
+            trio[0], trio[1], trio[2] = p_i, pj[t], pk[t]
+            alloc, lam = _allocation_nb(trio, grads3[t], rows[t].copy(), budget, par)
+            trade = np.empty(3)
+            neg = np.empty(3)
+            for m in range(3):
+                trade[m] = alloc[m] - share
+                neg[m] = _pmax(-trade[m], 0.0)
+            sold = _seq_sum(neg)
+            cap = TRADE_CAP * _pmax(e, 0.0) / dt
+            if sold > cap:
+                f = cap / sold
+                for m in range(3):
+                    trade[m] = trade[m] * f
+            if trade[0] > 0 and lam[0] > 0:
+                lo_req[t], price[t] = share + trade[0], lam[0]
+            elif trade[0] < 0:
+                share += trade[0]
+        lo_main[t] = share
+    # The guards in `decide`'s order: each guarded triangle's request (if any) just before its own row.
+    G = 0
+    for t in range(T):
+        if not math.isnan(level[t]):
+            G += 2 if price[t] > 0 else 1
+    g_rows = np.empty((G, 4))
+    g_cols = np.empty((G, 6))  # lo, value, barrier, kind (2: triangle), tier, price
+    g_part = np.empty((G, 2, 4))
+    g = 0
+    for t in range(T):
+        if math.isnan(level[t]):
+            continue
+        for req in (True, False):
+            if req and not price[t] > 0:
+                continue
+            g_rows[g] = rows[t]
+            g_cols[g, 0] = lo_req[t] if req else lo_main[t]
+            g_cols[g, 1] = B_out[t] - level[t]
+            g_cols[g, 2] = B_out[t]
+            g_cols[g, 3] = 2.0
+            g_cols[g, 4] = TIER_TRADE if req else TIER_HOLE
+            g_cols[g, 5] = price[t] if req else 0.0
+            g_part[g, 0] = pj[t]
+            g_part[g, 1] = pk[t]
+            g += 1
+    return level, h_out, g_rows, g_cols, g_part
 
 
 @njit(cache=True)
 def _guard_changes(p_i: np.ndarray, u: np.ndarray, kinds: np.ndarray, partners: np.ndarray,
                    barriers: np.ndarray, par: np.ndarray) -> np.ndarray:
-    """(G,) (`_barrier_at`(p_i + dt u, guard) - guard.barrier) / dt for every guard, compiled (bit for bit).
+    """(G,) (the guard's barrier with agent i at p_i + dt u, its partners where they are, minus its value
+    now, barriers[g]) / dt for every guard, compiled (bit for bit with the former Python).
     kinds: (G,) 1 for a pocket (partner partners[g, 0]), 2 for a triangle (partners[g, 0:2])."""
     dt, r, M = par[P_DT], par[P_R], par[P_M]
     p = p_i + dt * u
@@ -640,65 +869,54 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
     nbr_ids = np.asarray(nbr_ids, dtype=int).reshape(-1)
     nbr_states = np.asarray(nbr_states, float).reshape(-1, 4)
     where = {j: k for k, j in enumerate(nbr_ids.tolist())}
-    r, M = cfg.model.r, cfg.cbf.M
+    r = cfg.model.r
     u_nom = cfg.nominal(perception.grad)
-    di = float(fov_radius(p_i[2], p_i[3], r))
     d_delta = np.array([0.0, 0.0, r / p_i[3], -r * p_i[2] / p_i[3] ** 2])  # dDelta_i / dp_i
     barriers: list[tuple[int, int, float]] = []
-    guards: list[_Guard] = []
+    barrier_levels: list[float] = []
     mem_tris: dict[frozenset[int], float] = {}
+    # The guards, in order (each triangle's request before its own row, then the pockets), as arrays:
+    # row, lower bound, value (barrier minus its level, >= 0 kept), barrier now, partners (2, 4) and
+    # their number (2 triangle, 1 pocket), tier, price (> 0: a request, see FilterQP.solve).
+    g_rows: list[np.ndarray] = []
+    g_cols: list[np.ndarray] = []  # lo, value, barrier, kind, tier, price (G, 6)
+    g_part: list[np.ndarray] = []
     tris = [(j, k) for j, k in perception.triangles if j in where and k in where]
     if tris:
-        pj = np.array([nbr_states[where[j]] for j, _ in tris])
-        pk = np.array([nbr_states[where[k]] for _, k in tris])
-        hs, grads, vs, ok = hole_barriers(p_i, pj, pk, r, M)
-        for t, (j, k) in enumerate(tris):
-            if not ok[t]:
-                continue  # collinear centres: no radical centre (Assumption 2)
-            h = float(hs[t])
-            power = float((vs[t, 0] - p_i[0]) ** 2 + (vs[t, 1] - p_i[1]) ** 2) - di * di
-            key = frozenset((own_id, j, k))
-            dmax, w_i = smooth_max3(di, float(fov_radius(pj[t, 2], pj[t, 3], r)),
-                                    float(fov_radius(pk[t, 2], pk[t, 3], r)))
-            B = h + 2.0 * M * (di - dmax)
-            if memory is None:
-                level = 0.0 if power < 0 and B >= -STATELESS_BAND else None
-            elif key in memory.triangles:
-                old = memory.triangles[key]
-                level = 0.0 if B >= 0 else min(0.0, max(old, B - ENTRY_BAND))
-            else:
-                level = (0.0 if B >= 0 else B - ENTRY_BAND) if power < 0 else None
-            if level is None:
-                continue
-            mem_tris[key] = level
-            barriers.append((j, k, h))
-            row = grads[t] + 2.0 * M * (1.0 - w_i) * d_delta
-            budget = cfg.alpha(B - level)
-            share = -budget / 3.0
-            partners = np.array([pj[t], pk[t]])
-            if nbr_grads is not None and j in nbr_grads and k in nbr_grads:
-                trio = np.array([p_i, pj[t], pk[t]])
-                alloc, lam = _allocation(cfg, trio, np.array([perception.grad, nbr_grads[j], nbr_grads[k]]),
-                                         row, budget)
-                trade = alloc - share  # < 0: may decrease B beyond its third; > 0: asked to make up for it
-                sold = float(np.sum(np.maximum(-trade, 0.0)))
-                cap = TRADE_CAP * max(B - level, 0.0) / cfg.dt
-                if sold > cap:
-                    trade *= cap / sold
-                if trade[0] > 0 and lam[0] > 0:  # the third is the guarantee; the rest is a request, met
-                    # as far as it is worth the joint filter's price
-                    guards.append(_Guard(B - level, row, share + float(trade[0]), B, partners, TIER_TRADE,
-                                         float(lam[0])))
-                elif trade[0] < 0:
-                    share += float(trade[0])
-            guards.append(_Guard(B - level, row, share, B, partners))
+        T = len(tris)
+        pj = nbr_states[[where[j] for j, _ in tris]]
+        pk = nbr_states[[where[k] for _, k in tris]]
+        keys = [frozenset((own_id, j, k)) for j, k in tris]
+        if memory is None:
+            mem_kind, mem_old = np.zeros(T, dtype=np.int64), np.zeros(T)
+        else:
+            olds = [memory.triangles.get(key) for key in keys]
+            mem_kind = np.array([2 if o is None else 1 for o in olds], dtype=np.int64)
+            mem_old = np.array([0.0 if o is None else o for o in olds])
+        shared = np.zeros(T, dtype=np.bool_)
+        grads3 = np.zeros((T, 3, 4))
+        if nbr_grads is not None:
+            for t, (j, k) in enumerate(tris):
+                if j in nbr_grads and k in nbr_grads:
+                    shared[t] = True
+                    grads3[t, 0], grads3[t, 1], grads3[t, 2] = perception.grad, nbr_grads[j], nbr_grads[k]
+        pj, pk = np.ascontiguousarray(pj), np.ascontiguousarray(pk)
+        levels_t, h_t, rows_g, cols_g, part_g = _triangle_guards(p_i, pj, pk, mem_kind, mem_old, grads3, shared,
+                                                                 cfg.kernel_params)
+        for t in np.flatnonzero(~np.isnan(levels_t)).tolist():
+            mem_tris[keys[t]] = float(levels_t[t])
+            barriers.append((tris[t][0], tris[t][1], float(h_t[t])))
+            barrier_levels.append(float(levels_t[t]))
+        if len(rows_g):
+            g_rows.append(rows_g)
+            g_cols.append(cols_g)
+            g_part.append(part_g)
     pockets: list[tuple[int, float]] = []
     mem_pairs: set[frozenset[int]] = set()
     pk_ids = [k for k in perception.pockets if k in where]
     if pk_ids:
-        ps = np.array([nbr_states[where[k]] for k in pk_ids])
-        g_all = gaps(p_i, ps, r)
-        band = cfg.pocket_band(p_i, ps)
+        ps = nbr_states[[where[k] for k in pk_ids]]
+        g_all, band = _pocket_gaps_nb(p_i, np.ascontiguousarray(ps), cfg.kernel_params)
         for k, q, g, b in zip(pk_ids, ps, g_all, band, strict=True):
             key = frozenset((own_id, k))
             kept = memory is not None and key in memory.pairs and g < 2.0 * b
@@ -709,41 +927,45 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
             dist = float(np.hypot(p_i[0] - q[0], p_i[1] - q[1]))
             row = np.array([(p_i[0] - q[0]) / dist, (p_i[1] - q[1]) / dist, 0.0, 0.0]) - d_delta
             gm = float(g) - POCKET_GAP  # the barrier: the two fields of view stay POCKET_GAP apart
-            guards.append(_Guard(gm, row, -cfg.alpha_gap(gm) / 2.0, float(g), q[None, :]))
-    lim_A, lim_lo, lim_hi, safe = _limit_rows(p_i, cfg)
+            g_rows.append(row[None, :])
+            g_cols.append(np.array([[-cfg.alpha_gap(gm) / 2.0, gm, float(g), 1.0, TIER_HOLE, 0.0]]))
+            g_part.append(np.stack([q, np.zeros(4)])[None])
+    lim_A, lim_lo, lim_hi, safe = _limit_rows_fast(p_i, cfg)
     sep_A, sep_lo = _separation_rows(p_i, nbr_states, cfg)
     slack = 0.0
-    if cfg.cbf.enabled and guards:
+    if cfg.cbf.enabled and g_rows:
+        g_A = np.concatenate(g_rows) if len(g_rows) > 1 else g_rows[0]
+        cols = np.concatenate(g_cols) if len(g_cols) > 1 else g_cols[0]
+        g_partners = np.concatenate(g_part) if len(g_part) > 1 else g_part[0]
         room = MAX_SOFT_ROWS - len(sep_lo)
-        if len(guards) > room:  # keep the guards closest to their boundary
-            guards = sorted(guards, key=lambda gd: (gd.value, -gd.tier))[:room]
-        g_A = np.array([gd.row for gd in guards])
-        g_lo = np.array([gd.lo for gd in guards])
+        if len(g_A) > room:  # keep the guards closest to their boundary (stable: ties keep their order)
+            keep = np.lexsort((-cols[:, 4], cols[:, 1]))[:room]
+            g_A, cols, g_partners = g_A[keep], cols[keep], g_partners[keep]
+        g_lo, g_tier, g_price = cols[:, 0].copy(), cols[:, 4].copy(), cols[:, 5].copy()
     else:
         g_A, g_lo = np.zeros((0, 4)), np.zeros(0)
-    A = np.vstack([lim_A, sep_A, g_A])
+        cols, g_partners = np.zeros((0, 6)), np.zeros((0, 2, 4))
+        g_tier, g_price = np.zeros(0), np.zeros(0)
+    nl, nsep = len(lim_lo), len(sep_lo)
+    A = np.vstack([lim_A, sep_A, g_A]) if nsep else np.vstack([lim_A, g_A])
     lo = np.concatenate([lim_lo, sep_lo, g_lo])
-    hi = np.concatenate([lim_hi, np.full(len(sep_lo) + len(g_lo), math.inf)])
-    tiers = np.concatenate([np.zeros(len(lim_lo)), np.full(len(sep_lo), TIER_SEPARATION),
-                            np.array([gd.tier for gd in guards]) if len(g_lo) else np.zeros(0)])
-    prices = np.concatenate([np.zeros(len(lim_lo) + len(sep_lo)),
-                             np.array([gd.price for gd in guards]) if len(g_lo) else np.zeros(0)])
+    hi = np.concatenate([lim_hi, np.full(nsep + len(g_lo), math.inf)])
+    tiers = np.concatenate([np.zeros(nl), np.full(nsep, TIER_SEPARATION), g_tier])
+    prices = np.concatenate([np.zeros(nl + nsep), g_price])
     result = qp.solve(u_nom, A, lo, hi, safe, soft=tiers, price=prices)
     # Sampled data: a row is the first-order change of its barrier over the step. Evaluate the barrier
     # exactly where this agent's answer u takes it (partners where they are). Where the first order
     # overestimated it, replace the row by the secant through u = 0 and u (exact at both, so holding
     # still stays allowed) and solve once more; then, if some guard would still fall by more than its
     # share, back u off towards `safe` (u = 0 inside the envelope, where the change is exactly 0).
-    first = len(lim_lo) + len(sep_lo)
+    first = nl + nsep
+    owed = g_tier != TIER_TRADE
     if len(g_lo) and result.status == "solved" and cfg.cbf.enabled:
-        owed = [gd.tier != TIER_TRADE for gd in guards]
-
-        kinds = np.array([len(gd.partners) for gd in guards], dtype=np.int64)
-        partners = np.zeros((len(guards), 2, 4))
-        for t, gd in enumerate(guards):
-            partners[t, :len(gd.partners)] = gd.partners
-        values = np.array([gd.barrier for gd in guards])
+        kinds = cols[:, 3].astype(np.int64)
+        partners = np.ascontiguousarray(g_partners)
+        values = np.ascontiguousarray(cols[:, 2])
         par = cfg.kernel_params
+        floor = np.minimum(g_lo, 0.0) - 1e-9 * (1.0 + np.abs(g_lo))
 
         def changes(u: np.ndarray) -> np.ndarray:
             return _guard_changes(p_i, np.ascontiguousarray(u, dtype=float), kinds, partners, values, par)
@@ -763,8 +985,7 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
 
         def holds(u: np.ndarray) -> bool:
             ch = changes(u)
-            return all(not ow or not np.isfinite(c) or c >= min(lt, 0.0) - 1e-9 * (1.0 + abs(lt))
-                       for ow, c, lt in zip(owed, ch, g_lo, strict=True))
+            return bool(np.all(~owed | ~np.isfinite(ch) | (ch >= floor)))
 
         if not holds(result.u):
             for tau in (0.5, 0.25, 0.125, 0.0):
@@ -774,10 +995,8 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
                     break
     hold_ok = bool(np.all(lo <= 0.0) and np.all(hi >= 0.0))
     if result.slack is not None and len(g_lo):
-        owed_rows = np.array([gd.tier != TIER_TRADE for gd in guards])
-        slack = float(np.max(result.slack[first:][owed_rows], initial=0.0))
-    levels = [mem_tris[frozenset((own_id, j, k))] for j, k, _ in barriers]
-    h_min = min((h for (_, _, h), lv in zip(barriers, levels, strict=True) if lv == 0.0), default=None)
-    entering = tuple((j, k, h, lv) for (j, k, h), lv in zip(barriers, levels, strict=True) if lv < 0.0)
+        slack = float(np.max(result.slack[first:][owed], initial=0.0))
+    h_min = min((h for (_, _, h), lv in zip(barriers, barrier_levels, strict=True) if lv == 0.0), default=None)
+    entering = tuple((j, k, h, lv) for (j, k, h), lv in zip(barriers, barrier_levels, strict=True) if lv < 0.0)
     return Decision(u_nom, result.u, tuple(barriers), result.status, h_min, slack,
                     GuardMemory(mem_tris, frozenset(mem_pairs)), tuple(pockets), entering, hold_ok)

@@ -179,11 +179,75 @@ class Cost(NamedTuple):
     H_O: float
 
 
+@njit(cache=True)
+def _cost_grids(ny: int, nx: int, win: np.ndarray, off: np.ndarray, flat: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The best and the summed field over the grid from a team's fields on their windows (agents in
+    order): what `coverage_cost` accumulates, cell by cell in the same order."""
+    best = np.zeros((ny, nx))
+    total = np.zeros((ny, nx))
+    for a in range(win.shape[0]):
+        j0, j1, i0, i1 = win[a, 0], win[a, 1], win[a, 2], win[a, 3]
+        w = i1 - i0
+        if j1 <= j0 or w <= 0:
+            continue
+        base = off[a]
+        for j in range(j0, j1):
+            for i in range(i0, i1):
+                v = flat[base + (j - j0) * w + (i - i0)]
+                if v > best[j, i]:
+                    best[j, i] = v
+                total[j, i] += v
+    return best, total
+
+
+@njit(cache=True)
+def _weighted_sums(weight: np.ndarray, best: np.ndarray, total: np.ndarray) -> tuple[float, float]:
+    """(sum weight * best, sum weight * (total - best)) over the grid in a fixed order (each row's cells in
+    turn, then the rows), so H does not depend on the BLAS library's threads (OpenBLAS splits a long dot product
+    between its threads, and on a loaded machine waking them costs milliseconds)."""
+    ny, nx = weight.shape
+    h_c = 0.0
+    h_o = 0.0
+    for j in range(ny):  # each row's sum, then the rows' (the rounding of a sum of sqrt(n) sums)
+        r_c = 0.0
+        r_o = 0.0
+        for i in range(nx):
+            w = weight[j, i]
+            r_c += w * best[j, i]
+            r_o += w * (total[j, i] - best[j, i])
+        h_c += r_c
+        h_o += r_o
+    return h_c, h_o
+
+
+class _Fields(NamedTuple):
+    grid: Grid
+    model: SensingModel
+    states: np.ndarray
+    win: np.ndarray
+    off: np.ndarray
+    flat: np.ndarray
+
+
+# The fields of the last team pass (`team_local_coverage`), one entry: `coverage_cost` of the same states
+# on the same grid reads them instead of computing them again (the offline simulator's log figures).
+_last_fields: list[_Fields] = []
+
+
 def coverage_cost(states: np.ndarray, grid: Grid, model: SensingModel) -> Cost:
     """H, H_C and H_O of a team. states: (n, 4) rows (x, y, z, lambda)."""
+    states = np.asarray(states, dtype=float)
+    memo = _last_fields[0] if _last_fields else None
+    if (memo is not None and memo.grid is grid and memo.model == model and memo.states.shape == states.shape
+            and np.array_equal(memo.states, states)):
+        # The same fields (from `field`, on windows that only add cells where f is 0), the same order.
+        best, total = _cost_grids(grid.shape[0], grid.shape[1], memo.win, memo.off, memo.flat)
+        h_c, h_o = _weighted_sums(grid.weight, best, total)
+        return Cost(h_c - h_o, h_c, h_o)
     best = np.zeros(grid.shape)
     total = np.zeros(grid.shape)
-    for p in np.asarray(states, dtype=float):
+    for p in states:
         sy, sx = grid.window(p[0], p[1], float(fov_radius(p[2], p[3], model.r)))
         if sy.start == sy.stop or sx.start == sx.stop:
             continue
@@ -191,8 +255,7 @@ def coverage_cost(states: np.ndarray, grid: Grid, model: SensingModel) -> Cost:
                   grid.x[sx], grid.y[sy])
         np.maximum(best[sy, sx], f, out=best[sy, sx])
         total[sy, sx] += f
-    h_c = float(np.vdot(grid.weight, best))
-    h_o = float(np.vdot(grid.weight, total - best))
+    h_c, h_o = _weighted_sums(grid.weight, best, total)
     return Cost(h_c - h_o, h_c, h_o)
 
 
@@ -299,6 +362,7 @@ def team_local_coverage(states: np.ndarray, neighbours: list[np.ndarray], grid: 
     off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
     m = model
     flat = _team_fields(states, m.r, m.kappa, m.R, m.sigma, grid.x, grid.y, win, off, int(sizes.sum()))
+    _last_fields[:] = [_Fields(grid, model, states.copy(), win, off, flat)]
     ptr = np.zeros(n + 1, dtype=np.int64)
     ptr[1:] = np.cumsum([len(nb) for nb in neighbours])
     idx = np.concatenate([np.asarray(nb, dtype=np.int64) for nb in neighbours]) if ptr[-1] else np.zeros(0, np.int64)

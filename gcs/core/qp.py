@@ -18,19 +18,23 @@ met only as far as that is worth it (not part of the all-hard problem).
 
 The solver works in v = sqrt(W) u, with unit-norm rows, so that a heavy or a light zoom weight does not
 wreck the conditioning. In order, the first answer that passes its check is used:
+0. u_nom itself, when it satisfies every row (requests included): then it is the exact answer, and
+   no solver runs;
 1. every row hard, on OSQP (one solver per agent and soft-row capacity, set up once with a fixed
    sparsity pattern and only updated): the rows active at its answer are taken as the active set and
    the projection onto them is solved exactly; used if it satisfies the KKT conditions (every row
    feasible to 1e-10, every multiplier of the right sign);
 2. the same problem by the exact dual active-set method (Goldfarb-Idnani, `_dual_active_set`, finite,
-   with its own KKT certificate), which also proves it infeasible when it is;
+   with its own KKT certificate), which also proves it infeasible when it is (skipped when step 1's
+   exact answer only failed a request: the minimiser is unique, the method would find it again);
 3. the soft problem, x = (v, s), by the dual active-set method: always feasible, so it always ends;
 4. the soft problem on OSQP at tight tolerances, refined; its own answer if within `ACCEPT`;
 5. else the fallback: the caller's `safe` input, with the reason in the status (the controller logs it
    as a `qp_fallback` event).
 OSQP's own polishing is off: in osqp 1.1 it prints to stdout whenever no row is active, whatever
 `verbose` says (osqp issue #785), and it can accept a polished point far outside tolerance (#790).
-OSQP runs at eps 1e-5 and at most 1000 iterations: it only has to find the active set.
+OSQP runs at eps 1e-5 and at most 200 iterations: it only has to find the active set (when it needs
+more, the problem is badly scaled or degenerate, and the dual active-set method is faster).
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ from numba import njit
 
 # OSQP at moderate tolerance usually finds the active set, which `refine` then solves exactly; when it
 # does not, the dual active-set method does (see the module docstring).
-SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5, "polishing": False, "max_iter": 1000,
+SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5, "polishing": False, "max_iter": 200,
             "verbose": False, "warm_starting": True}
 TIGHT = {"eps_abs": 1e-9, "eps_rel": 1e-9}
 LOOSE = {"eps_abs": SETTINGS["eps_abs"], "eps_rel": SETTINGS["eps_rel"]}
@@ -59,6 +63,9 @@ ACCEPT = 1e-7
 # so a violation is traded for moving closer to u_nom only at rates beyond that.
 RHO = 1e4
 PRICED_SLACK = 1e3
+# A request missed by more than this (times 1 + |v0|_inf, rows of unit norm in v) at the all-hard problem's
+# exact answer is missed at any of its exact answers (they differ by the KKT tolerances, about 1e-9).
+REQUEST_MISS = 1e-6
 INF = math.inf
 
 
@@ -254,14 +261,19 @@ class FilterQP:
         # One OSQP solver per soft-row capacity (0, 2, 4, 8, ... up to soft_rows), set up on first use,
         # each updated in place afterwards: a few barrier rows do not pay for the largest problem.
         self._solvers: dict[tuple[int, bool], _Solver] = {}
+        self._by_count: dict[tuple[int, bool], _Solver] = {}
         self._solver_for(0, hard=True)
 
     def _solver_for(self, ns: int, hard: bool = False) -> _Solver:
         """The OSQP problem for ns soft rows: with them as hard rows (hard=True), or relaxed by slacks."""
+        found = self._by_count.get((ns, hard))
+        if found is not None:
+            return found
         cap = 0 if ns == 0 else min(max(2, 1 << (ns - 1).bit_length()), self.soft_rows)
         key = (cap, hard)
         if key not in self._solvers:
             self._solvers[key] = _Solver(self.rows + cap, 0) if hard else _Solver(self.rows, cap)
+        self._by_count[(ns, hard)] = self._solvers[key]
         return self._solvers[key]
 
     def solve(self, u_nom: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -272,103 +284,81 @@ class FilterQP:
         units of the objective (u - u_nom)^T W (u - u_nom) / 2) instead of the exact penalty: the answer
         meets it only as far as that is worth it. `safe` (4,) is the defined input returned when the
         solver fails or its answer is off (then status says why)."""
-        A = np.asarray(A, dtype=float).reshape(-1, 4)
-        lo = np.asarray(lo, dtype=float).reshape(-1)
-        hi = np.asarray(hi, dtype=float).reshape(-1)
-        u_nom = np.asarray(u_nom, dtype=float).reshape(4)
+        A = np.ascontiguousarray(A, dtype=float).reshape(-1, 4)
+        lo = np.ascontiguousarray(lo, dtype=float).reshape(-1)
+        hi = np.ascontiguousarray(hi, dtype=float).reshape(-1)
+        u_nom = np.ascontiguousarray(u_nom, dtype=float).reshape(4)
         k = A.shape[0]
-        tiers = np.zeros(k) if soft is None else np.asarray(soft, dtype=float).reshape(k)
-        prices = np.zeros(k) if price is None else np.asarray(price, dtype=float).reshape(k)
-        is_soft = tiers > 0
-        asked = is_soft & (prices > 0)  # requests: not part of the all-hard problem of step 1
-        hard_idx, soft_idx = np.flatnonzero(~is_soft), np.flatnonzero(is_soft)
+        tiers = np.zeros(k) if soft is None else np.ascontiguousarray(soft, dtype=float).reshape(k)
+        prices = np.zeros(k) if price is None else np.ascontiguousarray(price, dtype=float).reshape(k)
+        safe = np.asarray(safe, float)
+        # The rows in v = sqrt(W) u with unit norm, the split into hard rows, soft rows and requests
+        # (soft rows with a price: not part of the all-hard problem of step 1), compiled.
+        Av = A / self.scale  # rows in v = sqrt(W) u (numpy's sums: the answer's rounding as before)
+        norm = np.sqrt(np.einsum("ij,ij->i", Av, Av))
+        norm[norm == 0] = 1.0
+        An = Av / norm[:, None]
+        lo_n, hi_n = lo / norm, hi / norm
+        code, v0, scale, hard_idx, soft_idx, first_idx, req_idx = _prepare(A, An, lo, hi, lo_n, hi_n, self.scale,
+                                                                           u_nom, tiers, prices)
         nh, ns = hard_idx.size, soft_idx.size
         if nh > self.rows:
             raise ValueError(f"{nh} hard constraint rows, the filter was built for {self.rows}")
         if ns > self.soft_rows:
             raise ValueError(f"{ns} soft constraint rows, the filter was built for {self.soft_rows}")
-        safe = np.asarray(safe, float)
-        if not (math.isfinite(float(np.sum(u_nom))) and math.isfinite(float(np.sum(A)))
-                and not np.any(np.isnan(lo)) and not np.any(np.isnan(hi))):
+        if code == _NON_FINITE:
             return QPResult(safe, "fallback: non-finite input", INF, slack=np.zeros(k))
-        if ns and np.any(np.isfinite(hi[soft_idx])):
+        if code == _SOFT_BOUNDED:
             raise ValueError("a soft row must have no upper bound")
-        Av = A / self.scale  # rows in v = sqrt(W) u
-        norm = np.sqrt(np.einsum("ij,ij->i", Av, Av))
-        norm[norm == 0] = 1.0
-        An = Av / norm[:, None]
-        lo_n, hi_n = lo / norm, hi / norm
-        if np.any(lo_n[hard_idx] > hi_n[hard_idx]):
+        if code == _CONTRADICTORY:
             return QPResult(safe, "fallback: contradictory bounds", INF, slack=np.zeros(k))
-        v0 = self.scale * u_nom
-        scale = 1.0 + float(np.max(np.abs(v0)))  # multipliers of the meaningful rows are distances in v
-        An_h, lo_h, hi_h = An[hard_idx], lo_n[hard_idx], hi_n[hard_idx]
-        An_s, lo_s = An[soft_idx], lo_n[soft_idx]
 
-        def result(u_v: np.ndarray, s_v: np.ndarray, violation: float, exact: bool) -> QPResult:
+        def result(u_v: np.ndarray, violation: float, exact: bool) -> QPResult:
             # The slack reported is how far the answer leaves each soft row, in the row's units.
-            del s_v
             u = u_v / self.scale
             slack = np.zeros(k)
             slack[soft_idx] = np.maximum(lo[soft_idx] - A[soft_idx] @ u, 0.0)
             return QPResult(u, "solved", violation, exact, slack)
 
+        # 0. u_nom itself satisfies every row (the requests too): it is the answer, exactly (what the
+        #    refinement of OSQP's answer gives then, without the solve).
+        if code == _NOMINAL:
+            return result(v0.copy(), 0.0, True)
         # 1. Every row hard but the requests: OSQP (well scaled, fast), its active set solved exactly and
         #    KKT-checked. When the soft rows can all hold this is the answer (the exact penalty's, for any
-        #    large rho), provided the requests hold there too (then they cost nothing).
-        keep = ~asked[soft_idx]
-        A1 = np.vstack([An_h, An_s[keep]])
-        l1, h1 = np.concatenate([lo_h, lo_s[keep]]), np.concatenate([hi_h, np.full(int(keep.sum()), INF)])
-        req_A, req_lo = An_s[~keep], lo_s[~keep]
-
-        def requests_hold(v: np.ndarray) -> bool:
-            return bool(np.all(req_A @ v >= req_lo - 1e-12))
-
-        first = self._solver_for(int(keep.sum()), hard=True)
-        first.load(A1, l1, h1, np.zeros((0, 4)), np.zeros(0), v0, np.zeros(0))
-        x, status_text = first.run()
-        if x is not None:
-            exact = refine(v0, A1, l1, h1, x[:4], scale=scale)
-            if exact is not None and requests_hold(exact):
-                return result(exact, np.zeros(ns), _violation(A1 @ x[:4], l1, h1), True)
-        #    OSQP did not settle it: the exact dual active-set method on the same rows (it also proves
-        #    them infeasible when they are).
-        ok, xd, kkt, act = _dual_active_set(v0, np.ascontiguousarray(A1), l1, h1, 1e-12)
-        if ok and kkt > 1e-12 * scale:
-            ok, xd = _project_on(v0, np.ascontiguousarray(A1), l1, h1, act, 1e-9 * scale)
-        if ok and requests_hold(xd):
-            return result(xd, np.zeros(ns), 0.0, True)
+        #    large rho), provided the requests hold there too (then they cost nothing). If OSQP does not
+        #    settle it (in at most 200 iterations), the exact dual active-set method on the same rows
+        #    (which also proves them infeasible when they are), unless the refinement already found the
+        #    (unique) minimiser and a request fails there.
+        A1, l1, h1 = An[first_idx], lo_n[first_idx], hi_n[first_idx]
+        # With requests, the all-hard answer is first found by the dual active-set method: when it misses
+        # a request by far more than two exact answers can differ (REQUEST_MISS), step 1 cannot answer
+        # (OSQP and its refinement would find the same point, to rounding), and step 2 follows at once.
+        if req_idx.size == 0 or not _misses_requests(v0, A1, l1, h1, An[req_idx], lo_n[req_idx],
+                                                     REQUEST_MISS * scale):
+            first = self._solver_for(first_idx.size - nh, hard=True)
+            x, status_text = first.solve_hard(A1, l1, h1, v0)
+            stage, ans, violation = _first_stage(v0, A1, l1, h1, An[req_idx], lo_n[req_idx],
+                                                 x if x is not None else v0, x is not None, scale)
+            if stage:
+                return result(ans, violation, True)
+        else:
+            status_text = "not run (a request fails at the all-hard answer)"
         # 2. The soft rows relaxed, x = (v, s): min |v - v0|^2 / 2 + rho . s + |s|^2 / 2, a projection of
         #    (v0, -rho); solved exactly by the dual active-set method and checked by its own certificate.
         #    A request's slack enters as PRICED_SLACK sigma, so that its |sigma|^2 / 2 is negligible
         #    beside the price (the request is met exactly as far as the price says).
-        coef = np.where(asked[soft_idx], PRICED_SLACK, 1.0)
-        rho = np.where(asked[soft_idx], prices[soft_idx] * norm[soft_idx] * coef, RHO * scale * tiers[soft_idx])
-        Ak = np.zeros((nh + 2 * ns, 4 + ns))
-        Ak[:nh, :4] = An_h
-        Ak[nh:nh + ns, :4] = An_s
-        Ak[nh + np.arange(ns), 4 + np.arange(ns)] = coef
-        Ak[nh + ns + np.arange(ns), 4 + np.arange(ns)] = 1.0
-        lk = np.concatenate([lo_h, lo_s, np.zeros(ns)])
-        hk = np.concatenate([hi_h, np.full(2 * ns, INF)])
-        x0 = np.concatenate([v0, -rho])
+        x0, Ak, lk, hk, rho, coef = _soft_rows(v0, An, lo_n, hi_n, norm, hard_idx, soft_idx, tiers, prices, scale)
         rn = np.sqrt(np.einsum("ij,ij->i", Ak, Ak))  # unit rows: a request's row [a, PRICED_SLACK]
         Akc, lkc, hkc = np.ascontiguousarray(Ak / rn[:, None]), lk / rn, hk / rn  # would dominate the Gram
-        ok, xd, kkt, act = _dual_active_set(x0, Akc, lkc, hkc, 1e-12)
-        if ok:  # every row holds (to 1e-12); exact when its certificate or the projection on its active
-            #     set says so
-            if kkt <= 1e-11 * (1.0 + float(np.max(np.abs(x0)))):
-                return result(xd[:4], xd[4:], 0.0, True)
-            good, xp = _project_on(x0, Akc, lkc, hkc, act, 1e-9 * scale)
-            if good:
-                return result(xp[:4], xp[4:], 0.0, True)
-            exact = refine(x0, Ak, lk, hk, xd, (1e-9, 1e-7, 1e-5), scale=scale)
-            if exact is not None:
-                return result(exact[:4], exact[4:], 0.0, True)
-        feasible = xd if ok else None  # feasible but not certified optimal: kept in case OSQP fails too
+        stage, ans = _soft_solve(x0, Ak, lk, hk, Akc, lkc, hkc, scale)
+        if stage == 1:
+            return result(ans[:4], 0.0, True)
+        feasible = ans if stage == 2 else None  # feasible but not certified optimal: kept in case OSQP fails
         # 3. The relaxed problem on OSQP at tight tolerances, refined; its answer if within ACCEPT.
+        An_h, lo_h, hi_h = An[hard_idx], lo_n[hard_idx], hi_n[hard_idx]
         second = self._solver_for(ns)
-        second.load(An_h, lo_h, hi_h, An_s, lo_s, v0, rho, coef)
+        second.load(An_h, lo_h, hi_h, An[soft_idx], lo_n[soft_idx], v0, rho, coef)
         second.osqp.update_settings(**TIGHT)
         try:
             x, status_text = second.run()
@@ -379,14 +369,198 @@ class FilterQP:
             violation = _violation(Ak @ xs, lk, hk)
             exact = refine(x0, Ak, lk, hk, xs, scale=scale)
             if exact is not None:
-                return result(exact[:4], exact[4:], violation, True)
+                return result(exact[:4], violation, True)
             if violation <= ACCEPT:
-                return result(xs[:4], xs[4:], violation, False)
+                return result(xs[:4], violation, False)
         if feasible is not None:  # every row held by the dual active-set method's answer
-            return result(feasible[:4], feasible[4:], 0.0, False)
+            return result(feasible[:4], 0.0, False)
         if x is None:
             return QPResult(safe, f"fallback: OSQP {status_text}", INF, slack=np.zeros(k))
         return QPResult(safe, f"fallback: answer violates a row by {violation:.2e}", violation, slack=np.zeros(k))
+
+
+_NON_FINITE, _SOFT_BOUNDED, _CONTRADICTORY, _NOMINAL, _SOLVE = 0, 1, 2, 3, 4
+
+
+@njit(cache=True)
+def _prepare(A: np.ndarray, An: np.ndarray, lo: np.ndarray, hi: np.ndarray, lo_n: np.ndarray, hi_n: np.ndarray,
+             sqrtw: np.ndarray, u_nom: np.ndarray, tiers: np.ndarray, prices: np.ndarray
+             ) -> tuple[int, np.ndarray, float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`FilterQP.solve`'s set-up, from the rows An in v = sqrt(W) u scaled to unit norm (bounds lo_n,
+    hi_n): v0 = sqrt(W) u_nom, the multipliers' scale 1 + |v0|_inf, the hard and soft row indices, the
+    rows of the all-hard problem (hard rows, then the soft rows that are not requests) and the requests;
+    and a code: non-finite input, a soft row with an upper bound, contradictory hard bounds, u_nom
+    satisfies every row, or solve."""
+    k = A.shape[0]
+    v0 = np.empty(4)
+    nh, nreq = 0, 0
+    for r in range(k):
+        if not tiers[r] > 0:
+            nh += 1
+        elif prices[r] > 0:
+            nreq += 1
+    hard_idx = np.empty(nh, dtype=np.int64)
+    soft_idx = np.empty(k - nh, dtype=np.int64)
+    first_idx = np.empty(k - nreq, dtype=np.int64)
+    req_idx = np.empty(nreq, dtype=np.int64)
+    a, b, q = 0, 0, 0
+    for r in range(k):
+        if tiers[r] > 0:
+            soft_idx[b] = r
+            b += 1
+            if prices[r] > 0:
+                req_idx[q] = r
+                q += 1
+        else:
+            hard_idx[a] = r
+            first_idx[a] = r
+            a += 1
+    f = nh
+    for t in range(soft_idx.size):
+        if not prices[soft_idx[t]] > 0:
+            first_idx[f] = soft_idx[t]
+            f += 1
+    finite = True
+    top = 0.0
+    for c in range(4):
+        v0[c] = sqrtw[c] * u_nom[c]
+        finite = finite and math.isfinite(u_nom[c])
+        top = max(top, abs(v0[c]))
+    for r in range(k):
+        for c in range(4):
+            finite = finite and math.isfinite(A[r, c])
+        finite = finite and not (math.isnan(lo[r]) or math.isnan(hi[r]))
+    scale = 1.0 + top
+    if not finite:
+        return _NON_FINITE, v0, scale, hard_idx, soft_idx, first_idx, req_idx
+    for t in range(soft_idx.size):
+        if math.isfinite(hi[soft_idx[t]]):
+            return _SOFT_BOUNDED, v0, scale, hard_idx, soft_idx, first_idx, req_idx
+    for t in range(nh):
+        if lo_n[hard_idx[t]] > hi_n[hard_idx[t]]:
+            return _CONTRADICTORY, v0, scale, hard_idx, soft_idx, first_idx, req_idx
+    for r in range(k):
+        d = An[r, 0] * v0[0] + An[r, 1] * v0[1] + An[r, 2] * v0[2] + An[r, 3] * v0[3]
+        if not (d >= lo_n[r] and d <= hi_n[r]):
+            return _SOLVE, v0, scale, hard_idx, soft_idx, first_idx, req_idx
+    return _NOMINAL, v0, scale, hard_idx, soft_idx, first_idx, req_idx
+
+
+@njit(cache=True)
+def _first_stage(v0: np.ndarray, A1: np.ndarray, l1: np.ndarray, h1: np.ndarray, RA: np.ndarray, Rl: np.ndarray,
+                 x: np.ndarray, have_x: bool, scale: float) -> tuple[int, np.ndarray, float]:
+    """Step 1 of `FilterQP.solve` after OSQP: (1, answer, violation of OSQP's answer) from the refinement
+    of OSQP's iterate x, (2, answer, 0) from the dual active-set method, or (0, v0, 0) when the all-hard
+    problem has no answer that meets the requests RA v >= Rl (to 1e-12)."""
+    settled = False
+    if have_x:
+        xv = np.ascontiguousarray(x[:4])
+        sign_tol = 1e-9 * scale
+        for t in ACTIVE_TOLS:
+            ok, cand = _refine(v0, A1, l1, h1, xv, t, sign_tol)
+            if ok:
+                if _holds(RA, Rl, cand):
+                    Ax = A1 @ xv
+                    worst = 0.0
+                    for r in range(Ax.size):
+                        worst = max(worst, l1[r] - Ax[r], Ax[r] - h1[r])
+                    return 1, cand, worst
+                settled = True
+                break
+    if not settled:
+        ok, xd, kkt, act = _dual_active_set(v0, A1, l1, h1, 1e-12)
+        if ok and kkt > 1e-12 * scale:
+            ok, xd = _project_on(v0, A1, l1, h1, act, 1e-9 * scale)
+        if ok and _holds(RA, Rl, xd):
+            return 2, xd, 0.0
+    return 0, v0, 0.0
+
+
+@njit(cache=True)
+def _misses_requests(v0: np.ndarray, A1: np.ndarray, l1: np.ndarray, h1: np.ndarray, RA: np.ndarray,
+                     Rl: np.ndarray, miss: float) -> bool:
+    """The all-hard problem's exact answer (dual active-set method) misses some request RA v >= Rl by
+    more than `miss` (REQUEST_MISS (1 + |v0|_inf)): then so does any answer within that of it."""
+    ok, xd, _, _ = _dual_active_set(v0, A1, l1, h1, 1e-12)
+    if not ok:
+        return False
+    d = RA @ xd
+    for r in range(Rl.size):
+        if d[r] < Rl[r] - miss:
+            return True
+    return False
+
+
+@njit(cache=True)
+def _holds(RA: np.ndarray, Rl: np.ndarray, v: np.ndarray) -> bool:
+    """Every request RA v >= Rl holds (to 1e-12)."""
+    if Rl.size == 0:
+        return True
+    d = RA @ v
+    for r in range(Rl.size):
+        if not d[r] >= Rl[r] - 1e-12:
+            return False
+    return True
+
+
+@njit(cache=True)
+def _soft_rows(v0: np.ndarray, An: np.ndarray, lo_n: np.ndarray, hi_n: np.ndarray, norm: np.ndarray,
+               hard_idx: np.ndarray, soft_idx: np.ndarray, tiers: np.ndarray, prices: np.ndarray, scale: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Step 2 of `FilterQP.solve`, the relaxed problem x = (v, s): min |x - x0|^2 / 2 over lk <= Ak x <= hk
+    (hard rows, soft rows with their slacks, s >= 0); (x0, Ak, lk, hk, rho, coef)."""
+    nh, ns = hard_idx.size, soft_idx.size
+    coef = np.empty(ns)
+    rho = np.empty(ns)
+    for t in range(ns):
+        r = soft_idx[t]
+        asked = prices[r] > 0
+        coef[t] = PRICED_SLACK if asked else 1.0
+        rho[t] = prices[r] * norm[r] * coef[t] if asked else RHO * scale * tiers[r]
+    m, nv = nh + 2 * ns, 4 + ns
+    Ak = np.zeros((m, nv))
+    lk = np.empty(m)
+    hk = np.full(m, np.inf)
+    for t in range(nh):
+        r = hard_idx[t]
+        Ak[t, :4] = An[r]
+        lk[t], hk[t] = lo_n[r], hi_n[r]
+    for t in range(ns):
+        r = soft_idx[t]
+        Ak[nh + t, :4] = An[r]
+        Ak[nh + t, 4 + t] = coef[t]
+        Ak[nh + ns + t, 4 + t] = 1.0
+        lk[nh + t] = lo_n[r]
+        lk[nh + ns + t] = 0.0
+    x0 = np.empty(nv)
+    x0[:4] = v0
+    x0[4:] = -rho
+    return x0, Ak, lk, hk, rho, coef
+
+
+@njit(cache=True)
+def _soft_solve(x0: np.ndarray, Ak: np.ndarray, lk: np.ndarray, hk: np.ndarray, Akc: np.ndarray, lkc: np.ndarray,
+                hkc: np.ndarray, scale: float) -> tuple[int, np.ndarray]:
+    """Step 2 of `FilterQP.solve` by the dual active-set method on the unit rows (Akc, lkc, hkc):
+    (1, x) when certified (its certificate, the projection on its active set or the refinement),
+    (2, x) feasible but not certified, (0, x) not solved."""
+    ok, xd, kkt, act = _dual_active_set(x0, Akc, lkc, hkc, 1e-12)
+    if ok:  # every row holds (to 1e-12); exact when its certificate or the projection on its active set
+        #     says so
+        top = 0.0
+        for c in range(x0.size):
+            top = max(top, abs(x0[c]))
+        if kkt <= 1e-11 * (1.0 + top):
+            return 1, xd
+        good, xp = _project_on(x0, Akc, lkc, hkc, act, 1e-9 * scale)
+        if good:
+            return 1, xp
+        for t in (1e-9, 1e-7, 1e-5):
+            good, cand = _refine(x0, Ak, lk, hk, xd, t, 1e-9 * scale)
+            if good:
+                return 1, cand
+        return 2, xd
+    return 0, xd
 
 
 class _Solver:
@@ -438,6 +612,15 @@ class _Solver:
         core.update_data_vec(q=q, l=np.maximum(self.lo, -self.infty), u=np.minimum(self.hi, self.infty))
         core.update_data_mat(P_x=None, P_i=None, A_x=np.concatenate([self.dense.T.ravel(), slack_ax]), A_i=None)
 
+    def solve_hard(self, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v0: np.ndarray
+                   ) -> tuple[np.ndarray | None, str]:
+        """`load` (every row hard, no slacks: S = 0) and `run`, the vectors built in compiled code."""
+        q, lv, uv, ax = _hard_vectors(A, lo, hi, v0, self.H, self.infty)
+        core = self.osqp._solver
+        core.update_data_vec(q=q, l=lv, u=uv)
+        core.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
+        return self.run()
+
     def run(self) -> tuple[np.ndarray | None, str]:
         core = self.osqp._solver
         core.solve()
@@ -446,3 +629,20 @@ class _Solver:
         if info.status_val != osqp.SolverStatus.OSQP_SOLVED or not np.all(np.isfinite(x)):
             return None, str(info.status)
         return x, "solved"
+
+
+@njit(cache=True)
+def _hard_vectors(A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v0: np.ndarray, H: int, infty: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What `_Solver.load` gives OSQP for H hard rows and no slacks: q = -v0, the bounds clipped to
+    OSQP's infinity (unused rows free), and A's values column by column (unused rows 0)."""
+    q = -v0
+    lv = np.full(H, -infty)
+    uv = np.full(H, infty)
+    ax = np.zeros(4 * H)
+    for r in range(lo.size):
+        lv[r] = max(lo[r], -infty)
+        uv[r] = min(hi[r], infty)
+        for c in range(4):
+            ax[c * H + r] = A[r, c]
+    return q, lv, uv, ax

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gcs.core.controller import ControllerConfig, Decision, GuardMemory, Perception, decide, perceive, reaching
+from gcs.core.controller import ControllerConfig, Decision, GuardMemory, Perception, decide, perceive
 from gcs.core.coverage import team_local_coverage
 from gcs.core.grid import Grid
 from gcs.core.qp import FilterQP
@@ -58,9 +58,14 @@ class Team:
         perceptions: dict[int, Perception] = {}
         # Each agent's coverage from the agents that reach it, for the whole team in one compiled pass.
         heard: dict[int, np.ndarray] = {a: idx[idx != a] for a in idx.tolist()}
-        near = {a: heard[a][reaching(states[a], states[heard[a]], self.cfg.model.r)] for a in idx.tolist()}
-        local = team_local_coverage(states[idx], [np.searchsorted(idx, near[a]) for a in idx.tolist()], self.grid,
-                                    self.cfg.model)
+        # `reaching` for every pair at once (the same arithmetic): j's field of view overlaps a's.
+        s = states[idx]
+        fov = self.cfg.model.r * s[:, 2] / s[:, 3]
+        dx = s[None, :, 0] - s[:, None, 0]
+        dy = s[None, :, 1] - s[:, None, 1]
+        reach = np.sqrt(dx * dx + dy * dy) < fov[None, :] + fov[:, None]
+        np.fill_diagonal(reach, False)
+        local = team_local_coverage(s, [np.flatnonzero(row) for row in reach], self.grid, self.cfg.model)
         for a, lc in zip(idx.tolist(), local, strict=True):
             perceptions[a] = perceive(int(self.ids[a]), states[a], self.ids[heard[a]], states[heard[a]],
                                       self.grid, self.cfg, coverage=lc)
