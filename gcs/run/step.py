@@ -62,8 +62,8 @@ TRACKING_LAG = 0.3  # [s] a vehicle's velocity may lag its setpoints by this muc
 STREAM_GRACE = 0.25  # [s] a HEARTBEAT this old with no position since: the position stream has stopped
 OFFBOARD_GAP = 0.5  # [s] a vehicle that leaves OFFBOARD longer than this after our last setpoint is in its
 #                      offboard-loss failsafe (COM_OF_LOSS_T, 1 s by default); sooner, someone else took it
-# What the supervisor does with a vehicle marked inactive, by reason.
 ADMIT_STREAM = 0.3  # [s] hold setpoints streamed to a vehicle being re-admitted before OFFBOARD (PX4 needs them)
+# What the supervisor does with a vehicle marked inactive, by reason.
 ACTIONS = {"link": "none", "disarmed": "none", "failsafe": "none", "taken_over": "leave", "stale": "hold",
            "envelope": "hold", "not_following": "hold"}
 
@@ -394,9 +394,13 @@ class ControlStep:
             return "shadow mode sends nothing"
         if v.active:
             return "it is active"
-        w, tel, s = self.watch[v.agent_id], v.tel, self.settings
-        if w.admitting:
+        if self.watch[v.agent_id].admitting:
             return "it is being re-admitted"
+        return self._unfit(v, now)
+
+    def _unfit(self, v: Vehicle, now: float) -> str | None:
+        """Why inactive vehicle v may not fly in the formation again now (None: it may)."""
+        tel, s = v.tel, self.settings
         if self.summary.inactive_kind.get(v.agent_id) == "disarmed" or not tel.armed:
             return "it is disarmed: land it and start a new run"
         if tel.landed_state == LANDED_ON_GROUND:
@@ -418,10 +422,9 @@ class ControlStep:
             w, aid = self.watch[v.agent_id], v.agent_id
             if not w.admitting:
                 continue
-            w.admitting = False  # for the check: whatever else, is it still fit?
-            why = self._admit_refusal(v, now)
-            w.admitting = why is None
+            why = self._unfit(v, now)
             if why is not None:
+                w.admitting = False
                 self.events("admit_failed", f"agent {aid}: re-admission abandoned: {why}", agent=aid)
                 continue
             if v.tel.mode is Px4Mode.OFFBOARD and w.admit_steps * self.m.dt >= ADMIT_STREAM:
