@@ -27,7 +27,7 @@ __all__ = ["HELP", "OperatorCommand", "OperatorInput", "parse_command"]
 
 HELP = "operator commands: `admit K` (re-admit agent K), `status`, `help`"
 MAX_LINE = 200  # characters of a line that are looked at (a paste of garbage is cut, not parsed)
-MAX_QUEUED = 32  # commands waiting for the loop; beyond it lines are dropped with a note
+MAX_QUEUED = 32  # commands waiting for the loop; beyond it lines are dropped, counted (`dropped`) and reported
 
 
 @dataclass(frozen=True)

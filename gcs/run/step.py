@@ -205,6 +205,7 @@ class ControlStep:
         self.focal = focal
         self.shadow = shadow
         self.operator = operator
+        self._operator_dropped = 0
         self.env = Envelope.of(m.limits, m.polygon, settings.envelope_margin, m.dt)
         self.grid = m.grid()
         self.ids = m.ids
@@ -222,6 +223,10 @@ class ControlStep:
         if self.operator is not None:
             for cmd in self.operator.take():
                 self._operator_command(cmd, t, now)
+            if self.operator.dropped > self._operator_dropped:
+                self.events("operator", f"{self.operator.dropped - self._operator_dropped} typed command(s) "
+                            "dropped: more came in one step than the queue holds")
+                self._operator_dropped = self.operator.dropped
         self._check(t, now)
         self._holds(now)
         self._admissions(t, now)
