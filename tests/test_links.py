@@ -76,7 +76,7 @@ BAD = [
     ("udpout://0.0.0.0:14550", "0.0.0.0 is where one listens"),
     ("tcp:0.0.0.0:5760", "0.0.0.0 is where one listens"),
     ("udpout://:14550", "needs the host"),
-    ("udpbcast:127.255.255.255:14550", "broadcast"),
+    ("udpbcast:127.0.0.1:14550", "broadcast"),  # refused by its scheme: parsed, never opened
     ("mcast:", "multicast"),
     ("udp-b://:14555@:14550", "broadcast"),
     ("udpin:[::1]:14550", "IPv6"),
