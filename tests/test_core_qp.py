@@ -313,8 +313,9 @@ def test_a_request_missed_at_the_all_hard_answer_skips_osqp_with_the_same_answer
     u_nom = np.array([0.0, -1.0, 0.0, 0.0])
     fast = FilterQP(2, 1.0, soft_rows=2).solve(u_nom, A, lo, hi, np.zeros(4), soft=soft, price=price)
     assert not runs
-    monkeypatch.setattr(Q, "REQUEST_MISS", INF)  # never skip
-    full = FilterQP(2, 1.0, soft_rows=2).solve(u_nom, A, lo, hi, np.zeros(4), soft=soft, price=price)
+    # The path after the compiled front (`_front` has REQUEST_MISS compiled in), told never to skip.
+    monkeypatch.setattr(Q, "REQUEST_MISS", INF)
+    full = FilterQP(2, 1.0, soft_rows=2)._solve_osqp(u_nom, A, lo, hi, np.zeros(4), soft, price)
     assert runs
     assert fast.status == full.status == "solved"
     np.testing.assert_allclose(fast.u, full.u, rtol=0, atol=1e-12)
@@ -333,3 +334,52 @@ def test_a_feasible_nominal_runs_no_solver(monkeypatch):
                                               np.zeros(4), soft=np.array([0.0, 0.0, 1.0]))
     assert not runs and res.status == "solved" and res.exact
     np.testing.assert_array_equal(res.u, np.sqrt([1, 1, 1, 0.5]) * u_nom / np.sqrt([1, 1, 1, 0.5]))
+
+
+def test_compiled_sums_are_numpys_to_the_last_bit():
+    """The compiled set-up replaces numpy's einsum row norms and small matrix-vector products; the filter's
+    answers (and the offline log) stay bit for bit only if they sum in numpy's order. Rows as the filter
+    builds them: dense, and sparse with exact zeros (the relaxed problem's slack columns)."""
+    from gcs.core.qp import _einsum_sq, _matvec
+
+    rng = np.random.default_rng(12)
+    for n in range(1, 41):
+        R = rng.normal(size=(200, n)) * 10.0 ** rng.integers(-3, 4, size=(200, n))
+        R[rng.random((200, n)) < 0.4] = 0.0
+        want = np.einsum("ij,ij->i", R, R)
+        got = np.array([_einsum_sq(np.ascontiguousarray(r)) for r in R])
+        np.testing.assert_array_equal(got, want, err_msg=f"row length {n}")
+    for k in range(1, 41):
+        for _ in range(20):
+            A = rng.normal(size=(k, 4)) * 10.0 ** rng.integers(-3, 4, size=(k, 4))
+            u = rng.normal(size=4) * 10.0 ** rng.integers(-2, 3, size=4)
+            np.testing.assert_array_equal(_matvec(A, u), A @ u, err_msg=f"{k} rows")
+
+
+def test_the_compiled_front_answers_as_the_solver_path_does():
+    """`_front` (no OSQP) and `_solve_osqp` (the path after it) give the same answer, to the last bit,
+    on random problems `_front` settles: u_nom inside every row, and requests missed at the all-hard answer."""
+    import gcs.core.qp as Q
+
+    rng = np.random.default_rng(5)
+    settled = 0
+    for _ in range(300):
+        k = int(rng.integers(2, 9))
+        A = rng.normal(size=(k, 4))
+        tiers = np.where(rng.random(k) < 0.5, 1.0, 0.0)
+        tiers[0] = 0.0
+        prices = np.where((tiers > 0) & (rng.random(k) < 0.5), rng.uniform(0.05, 2.0, k), 0.0)
+        tiers[prices > 0] = 0.1
+        lo = rng.normal(size=k) - np.where(tiers > 0, 0.0, 1.0)
+        hi = np.where(tiers > 0, INF, lo + rng.uniform(0.5, 3.0, k))
+        u_nom = rng.normal(size=4)
+        qp = FilterQP(8, 0.3, soft_rows=8)
+        code, u, slack = Q._front(A, lo, hi, u_nom, tiers, prices, qp.scale, qp.rows, qp.soft_rows)
+        if code != Q._F_DONE:
+            continue
+        settled += 1
+        full = qp._solve_osqp(u_nom, A, lo, hi, np.zeros(4), tiers, prices)
+        assert full.status == "solved"
+        np.testing.assert_array_equal(u, full.u)
+        np.testing.assert_array_equal(slack, full.slack)
+    assert settled > 30

@@ -59,7 +59,7 @@ from gcs.core.coverage import FieldCache, LocalCoverage, local_coverage
 from gcs.core.exact import py_hypot, smooth_max3_nb
 from gcs.core.grid import Grid
 from gcs.core.neighbours import _TOL, _power_spans, _power_vertices, tie_break
-from gcs.core.qp import FilterQP
+from gcs.core.qp import FilterQP, _matvec
 from gcs.core.sensing import SensingModel, fov_radius
 
 # Metres per lens unit: mission files give focal lengths (and r) in millimetres. The paper's w_lambda is
@@ -850,6 +850,157 @@ def _guard_changes(p_i: np.ndarray, u: np.ndarray, kinds: np.ndarray, partners: 
     return out
 
 
+@njit(cache=True)
+def _decide_rows(p_i: np.ndarray, grad: np.ndarray, nbr: np.ndarray, tri_idx: np.ndarray, mem_kind: np.ndarray,
+                 mem_old: np.ndarray, grads3: np.ndarray, shared: np.ndarray, pk_idx: np.ndarray,
+                 pk_mem: np.ndarray, lim_A: np.ndarray, lim_lo: np.ndarray, lim_hi: np.ndarray, sep_A: np.ndarray,
+                 sep_lo: np.ndarray, par: np.ndarray, enabled: bool, max_soft: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                            np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                            np.ndarray, bool]:
+    """`decide` from its inputs as arrays to the filter QP's problem, compiled: u_nom (4,); per triangle
+    (i, nbr[tri_idx[t, 0]], nbr[tri_idx[t, 1]]) its level (NaN if not guarded) and h_ijk; per pocket
+    candidate nbr[pk_idx[q]] (pk_mem[q]: guarded at the last step) whether it is guarded and its gap; the
+    QP's rows A, lo, hi, tiers, prices (the limits, the separation rows, then the guards when the barrier
+    is enabled: each triangle's request before its own row, then the pockets, at most max_soft soft rows
+    with the separation rows, those closest to their boundary kept); the guards' lower bounds, kinds,
+    partners (G, 2, 4), values (barrier minus level) and whether each is owed (not a request); and
+    whether u = 0 satisfies every row."""
+    u_nom = np.empty(4)
+    for c in range(4):
+        u_nom[c] = par[P_GAIN] * grad[c] / par[P_METRIC + c]
+    T = tri_idx.shape[0]
+    pj = np.empty((T, 4))
+    pk = np.empty((T, 4))
+    for t in range(T):
+        pj[t] = nbr[tri_idx[t, 0]]
+        pk[t] = nbr[tri_idx[t, 1]]
+    levels, h_t, rows_t, cols_t, part_t = _triangle_guards(p_i, pj, pk, mem_kind, mem_old, grads3, shared, par)
+    P = pk_idx.size
+    ps = np.empty((P, 4))
+    for q in range(P):
+        ps[q] = nbr[pk_idx[q]]
+    gap, band = _pocket_gaps_nb(p_i, ps, par)
+    chosen = np.zeros(P, dtype=np.bool_)
+    for q in range(P):
+        kept = pk_mem[q] and gap[q] < 2.0 * band[q]
+        chosen[q] = kept or (0.0 <= gap[q] and gap[q] < band[q])
+    Gt = rows_t.shape[0]
+    G = Gt + int(chosen.sum())
+    g_A = np.empty((G, 4))
+    cols = np.empty((G, 6))  # lo, value, barrier, kind, tier, price
+    part = np.zeros((G, 2, 4))
+    g_A[:Gt] = rows_t
+    cols[:Gt] = cols_t
+    part[:Gt] = part_t
+    r, dt = par[P_R], par[P_DT]
+    d2 = r / p_i[3]  # dDelta_i / dp_i = (0, 0, d2, d3)
+    d3 = -r * p_i[2] / math.pow(p_i[3], par[P_TWO])
+    g = Gt
+    for q in range(P):
+        if not chosen[q]:
+            continue
+        dx, dy = p_i[0] - ps[q, 0], p_i[1] - ps[q, 1]
+        dist = math.hypot(dx, dy)
+        g_A[g, 0], g_A[g, 1] = dx / dist - 0.0, dy / dist - 0.0
+        g_A[g, 2], g_A[g, 3] = 0.0 - d2, 0.0 - d3
+        gm = gap[q] - POCKET_GAP  # the barrier: the two fields of view stay POCKET_GAP apart
+        alpha = gm / (2.0 * dt) if gm >= 0 else gm / dt
+        cols[g, 0], cols[g, 1], cols[g, 2] = -alpha / 2.0, gm, gap[q]
+        cols[g, 3], cols[g, 4], cols[g, 5] = 1.0, TIER_HOLE, 0.0
+        part[g, 0] = ps[q]
+        g += 1
+    nl, nsep = lim_lo.size, sep_lo.size
+    if not enabled:
+        G = 0
+    room = max_soft - nsep
+    keep = np.arange(G)
+    if G > room:  # the guards closest to their boundary (least value; ties: higher tier first, in order)
+        by_tier = np.argsort(-cols[:, 4], kind="mergesort")
+        keep = by_tier[np.argsort(cols[by_tier, 1], kind="mergesort")][:room]
+        G = room
+    K = nl + nsep + G
+    A = np.empty((K, 4))
+    lo = np.empty(K)
+    hi = np.empty(K)
+    tiers = np.zeros(K)
+    prices = np.zeros(K)
+    A[:nl] = lim_A
+    lo[:nl], hi[:nl] = lim_lo, lim_hi
+    A[nl:nl + nsep] = sep_A
+    lo[nl:nl + nsep] = sep_lo
+    hi[nl:nl + nsep] = np.inf
+    tiers[nl:nl + nsep] = TIER_SEPARATION
+    first = nl + nsep
+    g_lo = np.empty(G)
+    kinds = np.empty(G, dtype=np.int64)
+    partners = np.empty((G, 2, 4))
+    values = np.empty(G)
+    owed = np.empty(G, dtype=np.bool_)
+    for e in range(G):
+        src = keep[e]
+        A[first + e] = g_A[src]
+        lo[first + e], hi[first + e] = cols[src, 0], np.inf
+        tiers[first + e], prices[first + e] = cols[src, 4], cols[src, 5]
+        g_lo[e], kinds[e], values[e] = cols[src, 0], np.int64(cols[src, 3]), cols[src, 2]
+        partners[e] = part[src]
+        owed[e] = cols[src, 4] != TIER_TRADE
+    hold_ok = True
+    for e in range(K):
+        hold_ok = hold_ok and lo[e] <= 0.0 and hi[e] >= 0.0
+    return (u_nom, levels, h_t, chosen, gap, A, lo, hi, tiers, prices, g_lo, kinds, partners, values, owed,
+            hold_ok)
+
+
+@njit(cache=True)
+def _secant_rows(p_i: np.ndarray, u: np.ndarray, A: np.ndarray, first: int, g_lo: np.ndarray, kinds: np.ndarray,
+                 partners: np.ndarray, values: np.ndarray, par: np.ndarray) -> tuple[bool, np.ndarray]:
+    """Sampled data: each guard row is the first-order change of its barrier over the step. Where the
+    exact change at u (`_guard_changes`, partners where they are) would take a row below its bound, the
+    row is replaced by the secant through u = 0 and u (exact at both, so holding still stays allowed):
+    (any replaced, the rows A with those replaced)."""
+    uu = u @ u
+    pred = _matvec(np.ascontiguousarray(A[first:]), u)
+    G = g_lo.size
+    err = np.zeros(G)
+    if uu > 1e-18:
+        err = _guard_changes(p_i, u, kinds, partners, values, par) - pred
+    A2 = A
+    replaced = False
+    for g in range(G):
+        if (math.isfinite(err[g]) and err[g] < -1e-9 * (1.0 + abs(g_lo[g]))
+                and pred[g] + err[g] < g_lo[g] + 1e-9):
+            if not replaced:
+                A2 = A.copy()
+                replaced = True
+            f = err[g] / uu
+            for c in range(4):
+                A2[first + g, c] += f * u[c]
+    return replaced, A2
+
+
+@njit(cache=True)
+def _held_back(p_i: np.ndarray, u: np.ndarray, safe: np.ndarray, kinds: np.ndarray, partners: np.ndarray,
+               values: np.ndarray, g_lo: np.ndarray, owed: np.ndarray, par: np.ndarray) -> tuple[bool, np.ndarray]:
+    """If some owed guard would still fall by more than its share at u (exactly, `_guard_changes`), u
+    backed off towards `safe` (u = 0 inside the envelope, where the change is exactly 0): (moved, u)."""
+    G = g_lo.size
+    floor = np.empty(G)
+    for g in range(G):
+        floor[g] = min(g_lo[g], 0.0) - 1e-9 * (1.0 + abs(g_lo[g]))
+    for tau in (1.0, 0.5, 0.25, 0.125, 0.0):
+        cand = u if tau == 1.0 else safe + tau * (u - safe)
+        if tau == 0.0:
+            return True, cand
+        ch = _guard_changes(p_i, cand, kinds, partners, values, par)
+        holds = True
+        for g in range(G):
+            holds = holds and (not owed[g] or not math.isfinite(ch[g]) or ch[g] >= floor[g])
+        if holds:
+            return tau != 1.0, cand
+    return True, safe
+
+
 def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.ndarray,
            nbr_states: np.ndarray, nbr_edges: Mapping[int, frozenset[int]], cfg: ControllerConfig,
            qp: FilterQP, memory: GuardMemory | None = None,
@@ -865,138 +1016,75 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
     without them (None, or a member missing) each member takes a third.
     """
     del nbr_edges
-    p_i = np.asarray(p_i, float)
+    p_i = np.ascontiguousarray(p_i, dtype=float).reshape(4)
     nbr_ids = np.asarray(nbr_ids, dtype=int).reshape(-1)
-    nbr_states = np.asarray(nbr_states, float).reshape(-1, 4)
+    nbr_states = np.ascontiguousarray(nbr_states, dtype=float).reshape(-1, 4)
     where = {j: k for k, j in enumerate(nbr_ids.tolist())}
-    r = cfg.model.r
-    u_nom = cfg.nominal(perception.grad)
-    d_delta = np.array([0.0, 0.0, r / p_i[3], -r * p_i[2] / p_i[3] ** 2])  # dDelta_i / dp_i
-    barriers: list[tuple[int, int, float]] = []
-    barrier_levels: list[float] = []
-    mem_tris: dict[frozenset[int], float] = {}
-    # The guards, in order (each triangle's request before its own row, then the pockets), as arrays:
-    # row, lower bound, value (barrier minus its level, >= 0 kept), barrier now, partners (2, 4) and
-    # their number (2 triangle, 1 pocket), tier, price (> 0: a request, see FilterQP.solve).
-    g_rows: list[np.ndarray] = []
-    g_cols: list[np.ndarray] = []  # lo, value, barrier, kind, tier, price (G, 6)
-    g_part: list[np.ndarray] = []
+    # The guards' inputs as arrays (the triangles and pockets this agent can see, what it remembers of
+    # them, the members' gradients), then the QP's problem from them in one compiled call.
     tris = [(j, k) for j, k in perception.triangles if j in where and k in where]
-    if tris:
-        T = len(tris)
-        pj = nbr_states[[where[j] for j, _ in tris]]
-        pk = nbr_states[[where[k] for _, k in tris]]
-        keys = [frozenset((own_id, j, k)) for j, k in tris]
-        if memory is None:
-            mem_kind, mem_old = np.zeros(T, dtype=np.int64), np.zeros(T)
-        else:
-            olds = [memory.triangles.get(key) for key in keys]
-            mem_kind = np.array([2 if o is None else 1 for o in olds], dtype=np.int64)
-            mem_old = np.array([0.0 if o is None else o for o in olds])
-        shared = np.zeros(T, dtype=np.bool_)
-        grads3 = np.zeros((T, 3, 4))
-        if nbr_grads is not None:
-            for t, (j, k) in enumerate(tris):
-                if j in nbr_grads and k in nbr_grads:
-                    shared[t] = True
-                    grads3[t, 0], grads3[t, 1], grads3[t, 2] = perception.grad, nbr_grads[j], nbr_grads[k]
-        pj, pk = np.ascontiguousarray(pj), np.ascontiguousarray(pk)
-        levels_t, h_t, rows_g, cols_g, part_g = _triangle_guards(p_i, pj, pk, mem_kind, mem_old, grads3, shared,
-                                                                 cfg.kernel_params)
-        for t in np.flatnonzero(~np.isnan(levels_t)).tolist():
-            mem_tris[keys[t]] = float(levels_t[t])
-            barriers.append((tris[t][0], tris[t][1], float(h_t[t])))
-            barrier_levels.append(float(levels_t[t]))
-        if len(rows_g):
-            g_rows.append(rows_g)
-            g_cols.append(cols_g)
-            g_part.append(part_g)
-    pockets: list[tuple[int, float]] = []
-    mem_pairs: set[frozenset[int]] = set()
+    T = len(tris)
+    tri_idx = np.array([(where[j], where[k]) for j, k in tris], dtype=np.int64).reshape(T, 2)
+    keys = [frozenset((own_id, j, k)) for j, k in tris]
+    mem_kind, mem_old = np.zeros(T, dtype=np.int64), np.zeros(T)
+    if memory is not None:
+        for t, key in enumerate(keys):
+            old = memory.triangles.get(key)
+            if old is None:
+                mem_kind[t] = 2
+            else:
+                mem_kind[t], mem_old[t] = 1, old
+    shared = np.zeros(T, dtype=np.bool_)
+    grads3 = np.zeros((T, 3, 4))
+    if nbr_grads is not None:
+        for t, (j, k) in enumerate(tris):
+            if j in nbr_grads and k in nbr_grads:
+                shared[t] = True
+                grads3[t, 0], grads3[t, 1], grads3[t, 2] = perception.grad, nbr_grads[j], nbr_grads[k]
     pk_ids = [k for k in perception.pockets if k in where]
-    if pk_ids:
-        ps = nbr_states[[where[k] for k in pk_ids]]
-        g_all, band = _pocket_gaps_nb(p_i, np.ascontiguousarray(ps), cfg.kernel_params)
-        for k, q, g, b in zip(pk_ids, ps, g_all, band, strict=True):
-            key = frozenset((own_id, k))
-            kept = memory is not None and key in memory.pairs and g < 2.0 * b
-            if not (kept or 0.0 <= g < b):
-                continue
-            mem_pairs.add(key)
-            pockets.append((k, float(g)))
-            dist = float(np.hypot(p_i[0] - q[0], p_i[1] - q[1]))
-            row = np.array([(p_i[0] - q[0]) / dist, (p_i[1] - q[1]) / dist, 0.0, 0.0]) - d_delta
-            gm = float(g) - POCKET_GAP  # the barrier: the two fields of view stay POCKET_GAP apart
-            g_rows.append(row[None, :])
-            g_cols.append(np.array([[-cfg.alpha_gap(gm) / 2.0, gm, float(g), 1.0, TIER_HOLE, 0.0]]))
-            g_part.append(np.stack([q, np.zeros(4)])[None])
+    pk_idx = np.array([where[k] for k in pk_ids], dtype=np.int64)
+    pk_mem = np.array([memory is not None and frozenset((own_id, k)) in memory.pairs for k in pk_ids],
+                      dtype=np.bool_)
     lim_A, lim_lo, lim_hi, safe = _limit_rows_fast(p_i, cfg)
     sep_A, sep_lo = _separation_rows(p_i, nbr_states, cfg)
-    slack = 0.0
-    if cfg.cbf.enabled and g_rows:
-        g_A = np.concatenate(g_rows) if len(g_rows) > 1 else g_rows[0]
-        cols = np.concatenate(g_cols) if len(g_cols) > 1 else g_cols[0]
-        g_partners = np.concatenate(g_part) if len(g_part) > 1 else g_part[0]
-        room = MAX_SOFT_ROWS - len(sep_lo)
-        if len(g_A) > room:  # keep the guards closest to their boundary (stable: ties keep their order)
-            keep = np.lexsort((-cols[:, 4], cols[:, 1]))[:room]
-            g_A, cols, g_partners = g_A[keep], cols[keep], g_partners[keep]
-        g_lo, g_tier, g_price = cols[:, 0].copy(), cols[:, 4].copy(), cols[:, 5].copy()
-    else:
-        g_A, g_lo = np.zeros((0, 4)), np.zeros(0)
-        cols, g_partners = np.zeros((0, 6)), np.zeros((0, 2, 4))
-        g_tier, g_price = np.zeros(0), np.zeros(0)
-    nl, nsep = len(lim_lo), len(sep_lo)
-    A = np.vstack([lim_A, sep_A, g_A]) if nsep else np.vstack([lim_A, g_A])
-    lo = np.concatenate([lim_lo, sep_lo, g_lo])
-    hi = np.concatenate([lim_hi, np.full(nsep + len(g_lo), math.inf)])
-    tiers = np.concatenate([np.zeros(nl), np.full(nsep, TIER_SEPARATION), g_tier])
-    prices = np.concatenate([np.zeros(nl + nsep), g_price])
+    par = cfg.kernel_params
+    (u_nom, levels, h_t, chosen, gap, A, lo, hi, tiers, prices, g_lo, kinds, partners, values, owed,
+     hold_ok) = _decide_rows(p_i, np.ascontiguousarray(perception.grad, dtype=float), nbr_states, tri_idx,
+                             mem_kind, mem_old, grads3, shared, pk_idx, pk_mem, lim_A, lim_lo, lim_hi,
+                             np.ascontiguousarray(sep_A, dtype=float), np.ascontiguousarray(sep_lo, dtype=float),
+                             par, cfg.cbf.enabled, MAX_SOFT_ROWS)
     result = qp.solve(u_nom, A, lo, hi, safe, soft=tiers, price=prices)
     # Sampled data: a row is the first-order change of its barrier over the step. Evaluate the barrier
     # exactly where this agent's answer u takes it (partners where they are). Where the first order
-    # overestimated it, replace the row by the secant through u = 0 and u (exact at both, so holding
-    # still stays allowed) and solve once more; then, if some guard would still fall by more than its
-    # share, back u off towards `safe` (u = 0 inside the envelope, where the change is exactly 0).
-    first = nl + nsep
-    owed = g_tier != TIER_TRADE
-    if len(g_lo) and result.status == "solved" and cfg.cbf.enabled:
-        kinds = cols[:, 3].astype(np.int64)
-        partners = np.ascontiguousarray(g_partners)
-        values = np.ascontiguousarray(cols[:, 2])
-        par = cfg.kernel_params
-        floor = np.minimum(g_lo, 0.0) - 1e-9 * (1.0 + np.abs(g_lo))
-
-        def changes(u: np.ndarray) -> np.ndarray:
-            return _guard_changes(p_i, np.ascontiguousarray(u, dtype=float), kinds, partners, values, par)
-
-        u = result.u
-        uu = float(u @ u)
-        pred = A[first:] @ u
-        err = changes(u) - pred if uu > 1e-18 else np.zeros(len(g_lo))
-        # Only rows the exact change would take below their bound need the secant.
-        bad = np.isfinite(err) & (err < -1e-9 * (1.0 + np.abs(g_lo))) & (pred + err < g_lo + 1e-9)
-        if bad.any():
-            A2 = A.copy()
-            A2[first:][bad] += (err[bad] / uu)[:, None] * u[None, :]
+    # overestimated it, replace the row by the secant through u = 0 and u and solve once more; then, if
+    # some guard would still fall by more than its share, back u off towards `safe`.
+    first = len(lim_lo) + len(sep_lo)
+    if len(g_lo) and result.status == "solved":
+        replaced, A2 = _secant_rows(p_i, result.u, A, first, g_lo, kinds, partners, values, par)
+        if replaced:
             again = qp.solve(u_nom, A2, lo, hi, safe, soft=tiers, price=prices)
             if again.status == "solved":
                 result = again
-
-        def holds(u: np.ndarray) -> bool:
-            ch = changes(u)
-            return bool(np.all(~owed | ~np.isfinite(ch) | (ch >= floor)))
-
-        if not holds(result.u):
-            for tau in (0.5, 0.25, 0.125, 0.0):
-                cand = safe + tau * (result.u - safe)
-                if tau == 0.0 or holds(cand):
-                    result = result._replace(u=cand)
-                    break
-    hold_ok = bool(np.all(lo <= 0.0) and np.all(hi >= 0.0))
+        moved, u = _held_back(p_i, result.u, safe, kinds, partners, values, g_lo, owed, par)
+        if moved:
+            result = result._replace(u=u)
+    slack = 0.0
     if result.slack is not None and len(g_lo):
         slack = float(np.max(result.slack[first:][owed], initial=0.0))
-    h_min = min((h for (_, _, h), lv in zip(barriers, barrier_levels, strict=True) if lv == 0.0), default=None)
-    entering = tuple((j, k, h, lv) for (j, k, h), lv in zip(barriers, barrier_levels, strict=True) if lv < 0.0)
+    barriers: list[tuple[int, int, float]] = []
+    mem_tris: dict[frozenset[int], float] = {}
+    h_min: float | None = None
+    entering: list[tuple[int, int, float, float]] = []
+    for t in np.flatnonzero(~np.isnan(levels)).tolist():
+        j, k = tris[t]
+        lv, h = float(levels[t]), float(h_t[t])
+        mem_tris[keys[t]] = lv
+        barriers.append((j, k, h))
+        if lv == 0.0:
+            h_min = h if h_min is None else min(h_min, h)
+        elif lv < 0.0:
+            entering.append((j, k, h, lv))
+    pockets = tuple((k, float(gap[q])) for q, k in enumerate(pk_ids) if chosen[q])
+    mem_pairs = frozenset(frozenset((own_id, k)) for k, _ in pockets)
     return Decision(u_nom, result.u, tuple(barriers), result.status, h_min, slack,
-                    GuardMemory(mem_tris, frozenset(mem_pairs)), tuple(pockets), entering, hold_ok)
+                    GuardMemory(mem_tris, mem_pairs), pockets, entering=tuple(entering), hold_ok=bool(hold_ok))

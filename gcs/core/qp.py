@@ -292,38 +292,38 @@ class FilterQP:
         tiers = np.zeros(k) if soft is None else np.ascontiguousarray(soft, dtype=float).reshape(k)
         prices = np.zeros(k) if price is None else np.ascontiguousarray(price, dtype=float).reshape(k)
         safe = np.asarray(safe, float)
-        # The rows in v = sqrt(W) u with unit norm, the split into hard rows, soft rows and requests
-        # (soft rows with a price: not part of the all-hard problem of step 1), compiled.
-        Av = A / self.scale  # rows in v = sqrt(W) u (numpy's sums: the answer's rounding as before)
-        norm = np.sqrt(np.einsum("ij,ij->i", Av, Av))
-        norm[norm == 0] = 1.0
-        An = Av / norm[:, None]
-        lo_n, hi_n = lo / norm, hi / norm
-        code, v0, scale, hard_idx, soft_idx, first_idx, req_idx = _prepare(A, An, lo, hi, lo_n, hi_n, self.scale,
-                                                                           u_nom, tiers, prices)
-        nh, ns = hard_idx.size, soft_idx.size
-        if nh > self.rows:
-            raise ValueError(f"{nh} hard constraint rows, the filter was built for {self.rows}")
-        if ns > self.soft_rows:
-            raise ValueError(f"{ns} soft constraint rows, the filter was built for {self.soft_rows}")
+        # The answers found without OSQP (u_nom itself; the relaxed problem when a request fails at the
+        # all-hard answer) in one compiled call: per agent, the set-up cost more than the solve.
+        code, u_fast, slack_fast = _front(A, lo, hi, u_nom, tiers, prices, self.scale, self.rows, self.soft_rows)
+        if code == _F_DONE:
+            return QPResult(u_fast, "solved", 0.0, True, slack_fast)
+        if code == _F_TOO_MANY_HARD or code == _F_TOO_MANY_SOFT:
+            n_rows = int(slack_fast[0])
+            if code == _F_TOO_MANY_HARD:
+                raise ValueError(f"{n_rows} hard constraint rows, the filter was built for {self.rows}")
+            raise ValueError(f"{n_rows} soft constraint rows, the filter was built for {self.soft_rows}")
         if code == _NON_FINITE:
             return QPResult(safe, "fallback: non-finite input", INF, slack=np.zeros(k))
         if code == _SOFT_BOUNDED:
             raise ValueError("a soft row must have no upper bound")
         if code == _CONTRADICTORY:
             return QPResult(safe, "fallback: contradictory bounds", INF, slack=np.zeros(k))
+        return self._solve_osqp(u_nom, A, lo, hi, safe, tiers, prices)
+
+    def _solve_osqp(self, u_nom: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, safe: np.ndarray,
+                    tiers: np.ndarray, prices: np.ndarray) -> QPResult:
+        """`solve` from step 1 on, for the problems `_front` left (valid input that u_nom does not
+        satisfy and the relaxed problem did not settle beforehand): the same compiled pieces."""
+        k = A.shape[0]
+        An, lo_n, hi_n, norm = _scaled(A, lo, hi, self.scale)
+        _, v0, scale, hard_idx, soft_idx, first_idx, req_idx = _prepare(A, An, lo, hi, lo_n, hi_n, self.scale,
+                                                                        u_nom, tiers, prices)
+        nh, ns = hard_idx.size, soft_idx.size
 
         def result(u_v: np.ndarray, violation: float, exact: bool) -> QPResult:
-            # The slack reported is how far the answer leaves each soft row, in the row's units.
             u = u_v / self.scale
-            slack = np.zeros(k)
-            slack[soft_idx] = np.maximum(lo[soft_idx] - A[soft_idx] @ u, 0.0)
-            return QPResult(u, "solved", violation, exact, slack)
+            return QPResult(u, "solved", violation, exact, _slack(A, lo, soft_idx, u))
 
-        # 0. u_nom itself satisfies every row (the requests too): it is the answer, exactly (what the
-        #    refinement of OSQP's answer gives then, without the solve).
-        if code == _NOMINAL:
-            return result(v0.copy(), 0.0, True)
         # 1. Every row hard but the requests: OSQP (well scaled, fast), its active set solved exactly and
         #    KKT-checked. When the soft rows can all hold this is the answer (the exact penalty's, for any
         #    large rho), provided the requests hold there too (then they cost nothing). If OSQP does not
@@ -344,14 +344,9 @@ class FilterQP:
                 return result(ans, violation, True)
         else:
             status_text = "not run (a request fails at the all-hard answer)"
-        # 2. The soft rows relaxed, x = (v, s): min |v - v0|^2 / 2 + rho . s + |s|^2 / 2, a projection of
-        #    (v0, -rho); solved exactly by the dual active-set method and checked by its own certificate.
-        #    A request's slack enters as PRICED_SLACK sigma, so that its |sigma|^2 / 2 is negligible
-        #    beside the price (the request is met exactly as far as the price says).
-        x0, Ak, lk, hk, rho, coef = _soft_rows(v0, An, lo_n, hi_n, norm, hard_idx, soft_idx, tiers, prices, scale)
-        rn = np.sqrt(np.einsum("ij,ij->i", Ak, Ak))  # unit rows: a request's row [a, PRICED_SLACK]
-        Akc, lkc, hkc = np.ascontiguousarray(Ak / rn[:, None]), lk / rn, hk / rn  # would dominate the Gram
-        stage, ans = _soft_solve(x0, Ak, lk, hk, Akc, lkc, hkc, scale)
+        # 2. The soft rows relaxed (`_relaxed`), by the dual active-set method.
+        stage, ans, x0, Ak, lk, hk, rho, coef = _relaxed(v0, An, lo_n, hi_n, norm, hard_idx, soft_idx, tiers,
+                                                         prices, scale)
         if stage == 1:
             return result(ans[:4], 0.0, True)
         feasible = ans if stage == 2 else None  # feasible but not certified optimal: kept in case OSQP fails
@@ -377,6 +372,140 @@ class FilterQP:
         if x is None:
             return QPResult(safe, f"fallback: OSQP {status_text}", INF, slack=np.zeros(k))
         return QPResult(safe, f"fallback: answer violates a row by {violation:.2e}", violation, slack=np.zeros(k))
+
+
+# `_front`'s codes beyond `_prepare`'s: answered; too many hard or soft rows (their number returned).
+_F_DONE, _F_TOO_MANY_HARD, _F_TOO_MANY_SOFT = 10, 11, 12
+
+
+@njit(cache=True)
+def _einsum_sq(row: np.ndarray) -> float:
+    """sum(row**2) summed as numpy's einsum("ij,ij->i") sums one contiguous row (numpy 2.x, baseline
+    two-lane SIMD: four vectors per step, each multiplied and added onto the accumulator, then the
+    remainder two at a time, then the two lanes), so that the compiled set-up scales rows to the last
+    bit as the numpy it replaced (tests/test_core_qp.py holds it to numpy)."""
+    n = row.size
+    a0 = 0.0
+    a1 = 0.0
+    j = 0
+    while n - j >= 8:
+        a0 = row[j] * row[j] + (row[j + 2] * row[j + 2] + (row[j + 4] * row[j + 4] + (row[j + 6] * row[j + 6] + a0)))
+        a1 = row[j + 1] * row[j + 1] + (row[j + 3] * row[j + 3] + (row[j + 5] * row[j + 5]
+                                                                   + (row[j + 7] * row[j + 7] + a1)))
+        j += 8
+    while j < n:
+        a0 = row[j] * row[j] + a0
+        if j + 1 < n:
+            a1 = row[j + 1] * row[j + 1] + a1
+        j += 2
+    return a0 + a1
+
+
+@njit(cache=True)
+def _scaled(A: np.ndarray, lo: np.ndarray, hi: np.ndarray, sqrtw: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The rows A (k, 4) in v = sqrt(W) u scaled to unit norm, their bounds, and the norms (k,) (1 for a
+    zero row)."""
+    k = A.shape[0]
+    An = np.empty((k, 4))
+    lo_n = np.empty(k)
+    hi_n = np.empty(k)
+    norm = np.empty(k)
+    av = np.empty(4)
+    for r in range(k):
+        for c in range(4):
+            av[c] = A[r, c] / sqrtw[c]
+        nr = math.sqrt(_einsum_sq(av))
+        if nr == 0.0:
+            nr = 1.0
+        norm[r] = nr
+        for c in range(4):
+            An[r, c] = av[c] / nr
+        lo_n[r] = lo[r] / nr
+        hi_n[r] = hi[r] / nr
+    return An, lo_n, hi_n, norm
+
+
+@njit(cache=True)
+def _matvec(A: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """numpy's A @ u for A (k, 4), u (4,), to the last bit: BLAS's ddot for one row, else its gemv's
+    two-lane sums (a0 u0 + a2 u2) + (a1 u1 + a3 u3) (tests/test_core_exact.py holds it to numpy)."""
+    k = A.shape[0]
+    out = np.empty(k)
+    if k == 1:
+        out[0] = np.ascontiguousarray(A[0]) @ u
+        return out
+    for r in range(k):
+        out[r] = (A[r, 0] * u[0] + A[r, 2] * u[2]) + (A[r, 1] * u[1] + A[r, 3] * u[3])
+    return out
+
+
+@njit(cache=True)
+def _slack(A: np.ndarray, lo: np.ndarray, soft_idx: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(k,) how far u (4,) leaves each soft row of A (k, 4) u >= lo, in the row's units (0 elsewhere)."""
+    out = np.zeros(A.shape[0])
+    Au = _matvec(A[soft_idx], u)
+    for t in range(soft_idx.size):
+        d = lo[soft_idx[t]] - Au[t]
+        out[soft_idx[t]] = d if d > 0.0 else 0.0
+    return out
+
+
+@njit(cache=True)
+def _relaxed(v0: np.ndarray, An: np.ndarray, lo_n: np.ndarray, hi_n: np.ndarray, norm: np.ndarray,
+             hard_idx: np.ndarray, soft_idx: np.ndarray, tiers: np.ndarray, prices: np.ndarray, scale: float
+             ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Step 2 of `FilterQP.solve`: the soft rows relaxed, x = (v, s): min |v - v0|^2 / 2 + rho . s +
+    |s|^2 / 2, a projection of (v0, -rho), solved exactly by the dual active-set method on unit rows and
+    checked by its own certificate (`_soft_solve`). A request's slack enters as PRICED_SLACK sigma, so that
+    its |sigma|^2 / 2 is negligible beside the price (the request is met exactly as far as the price says).
+    (stage, x, and the problem: x0, Ak, lk, hk, rho, coef)."""
+    x0, Ak, lk, hk, rho, coef = _soft_rows(v0, An, lo_n, hi_n, norm, hard_idx, soft_idx, tiers, prices, scale)
+    m, nv = Ak.shape
+    # Unit rows for the method: a request's row [a, PRICED_SLACK] would dominate the Gram matrix.
+    Akc = np.empty((m, nv))
+    lkc = np.empty(m)
+    hkc = np.empty(m)
+    for r in range(m):
+        rn = math.sqrt(_einsum_sq(Ak[r]))
+        for c in range(nv):
+            Akc[r, c] = Ak[r, c] / rn
+        lkc[r] = lk[r] / rn
+        hkc[r] = hk[r] / rn
+    stage, ans = _soft_solve(x0, Ak, lk, hk, Akc, lkc, hkc, scale)
+    return stage, ans, x0, Ak, lk, hk, rho, coef
+
+
+@njit(cache=True)
+def _front(A: np.ndarray, lo: np.ndarray, hi: np.ndarray, u_nom: np.ndarray, tiers: np.ndarray, prices: np.ndarray,
+           sqrtw: np.ndarray, max_hard: int, max_soft: int) -> tuple[int, np.ndarray, np.ndarray]:
+    """`FilterQP.solve` as far as it goes without OSQP, compiled: (_F_DONE, u, slack) when u_nom satisfies
+    every row (step 0) or when a request fails at the all-hard answer and the relaxed problem settles it
+    (step 2); otherwise `_prepare`'s code (or _F_TOO_MANY_*, the count in slack[0]) and the rest is
+    `FilterQP._solve_osqp`'s."""
+    An, lo_n, hi_n, norm = _scaled(A, lo, hi, sqrtw)
+    code, v0, scale, hard_idx, soft_idx, first_idx, req_idx = _prepare(A, An, lo, hi, lo_n, hi_n, sqrtw, u_nom,
+                                                                       tiers, prices)
+    count = np.zeros(1)
+    if hard_idx.size > max_hard:
+        count[0] = hard_idx.size
+        return _F_TOO_MANY_HARD, v0, count
+    if soft_idx.size > max_soft:
+        count[0] = soft_idx.size
+        return _F_TOO_MANY_SOFT, v0, count
+    if code == _NOMINAL:
+        u = v0 / sqrtw
+        return _F_DONE, u, _slack(A, lo, soft_idx, u)
+    if code != _SOLVE or req_idx.size == 0:
+        return code, v0, count
+    if not _misses_requests(v0, An[first_idx], lo_n[first_idx], hi_n[first_idx], An[req_idx], lo_n[req_idx],
+                            REQUEST_MISS * scale):
+        return code, v0, count
+    stage, ans, _, _, _, _, _, _ = _relaxed(v0, An, lo_n, hi_n, norm, hard_idx, soft_idx, tiers, prices, scale)
+    if stage != 1:
+        return code, v0, count
+    u = ans[:4] / sqrtw
+    return _F_DONE, u, _slack(A, lo, soft_idx, u)
 
 
 _NON_FINITE, _SOFT_BOUNDED, _CONTRADICTORY, _NOMINAL, _SOLVE = 0, 1, 2, 3, 4
