@@ -48,7 +48,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -381,6 +381,19 @@ def _perceive_nb(p_i: np.ndarray, nbr: np.ndarray, tie_own: float, tie: np.ndarr
     return reach, near, edge0, overlap0, crit0, tris
 
 
+@lru_cache(maxsize=1024)
+def _ties_of(key: bytes) -> np.ndarray:
+    out: np.ndarray = tie_break(np.frombuffer(key, dtype=np.int64))
+    out.flags.writeable = False
+    return out
+
+
+def _ties(own_id: int, nbr_ids: np.ndarray) -> np.ndarray:
+    """`tie_break` of (own_id, *nbr_ids): an agent hears the same ids step after step (elementwise, so
+    the same values as computed afresh)."""
+    return _ties_of(np.concatenate([[own_id], nbr_ids]).astype(np.int64).tobytes())
+
+
 def perceive(own_id: int, p_i: np.ndarray, nbr_ids: np.ndarray, nbr_states: np.ndarray, grid: Grid,
              cfg: ControllerConfig, cache: FieldCache | None = None,
              coverage: LocalCoverage | None = None) -> Perception:
@@ -394,7 +407,7 @@ def perceive(own_id: int, p_i: np.ndarray, nbr_ids: np.ndarray, nbr_states: np.n
     p_i = np.ascontiguousarray(p_i, dtype=float)
     nbr_ids = np.asarray(nbr_ids, dtype=int).reshape(-1)
     nbr_states = np.ascontiguousarray(nbr_states, dtype=float).reshape(-1, 4)
-    ties = tie_break(np.concatenate([[own_id], nbr_ids]))
+    ties = _ties(own_id, nbr_ids)
     reach, near, edge0, overlap0, crit0, tri_bc = _perceive_nb(p_i, nbr_states, float(ties[0]), ties[1:],
                                                                cfg.kernel_params)
     lc = coverage if coverage is not None else local_coverage(p_i, nbr_states[reach], grid, cfg.model, cache)
@@ -1070,7 +1083,8 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
             result = result._replace(u=u)
     slack = 0.0
     if result.slack is not None and len(g_lo):
-        slack = float(np.max(result.slack[first:][owed], initial=0.0))
+        owed_slack = result.slack[first:][owed]  # >= 0 each
+        slack = float(owed_slack.max()) if owed_slack.size else 0.0
     barriers: list[tuple[int, int, float]] = []
     mem_tris: dict[frozenset[int], float] = {}
     h_min: float | None = None

@@ -102,8 +102,8 @@ def _touching(mine: np.ndarray, owner: np.ndarray, inside: np.ndarray, count: in
     for j in range(ny):
         for i in range(nx):
             k = owner[j, i]
-            if k < 0 or mine[j, i] or not inside[j, i]:
-                continue
+            if k < 0 or mine[j, i] or out[k] or not inside[j, i]:
+                continue  # (a neighbour found touching once needs no more of its cells)
             for dj in range(-1, 2):
                 jj = j + dj
                 if jj < 0 or jj >= ny:

@@ -66,9 +66,11 @@ class Team:
         reach = np.sqrt(dx * dx + dy * dy) < fov[None, :] + fov[:, None]
         np.fill_diagonal(reach, False)
         local = team_local_coverage(s, [np.flatnonzero(row) for row in reach], self.grid, self.cfg.model)
+        nbr_ids = {a: self.ids[h] for a, h in heard.items()}
+        nbr_states = {a: np.ascontiguousarray(states[h], dtype=float) for a, h in heard.items()}
         for a, lc in zip(idx.tolist(), local, strict=True):
-            perceptions[a] = perceive(int(self.ids[a]), states[a], self.ids[heard[a]], states[heard[a]],
-                                      self.grid, self.cfg, coverage=lc)
+            perceptions[a] = perceive(int(self.ids[a]), states[a], nbr_ids[a], nbr_states[a], self.grid, self.cfg,
+                                      coverage=lc)
         edges = {int(self.ids[a]): perceptions[a].edges for a in idx.tolist()}
         grad, u_nom, u = np.zeros((n, 4)), np.zeros((n, 4)), np.zeros((n, 4))
         slacks = np.zeros(n)
@@ -79,8 +81,8 @@ class Team:
         grads = {int(self.ids[a]): perceptions[a].grad for a in idx.tolist()}
         for a in idx.tolist():
             i = int(self.ids[a])
-            d: Decision = decide(i, states[a], perceptions[a], self.ids[heard[a]], states[heard[a]], edges,
-                                 self.cfg, self.qps[i], self.memory[i], grads)
+            d: Decision = decide(i, states[a], perceptions[a], nbr_ids[a], nbr_states[a], edges, self.cfg,
+                                 self.qps[i], self.memory[i], grads)
             if d.memory is not None:
                 self.memory[i] = d.memory
             grad[a], u_nom[a], u[a] = perceptions[a].grad, d.u_nom, d.u
