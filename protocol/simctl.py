@@ -137,6 +137,58 @@ def decode_reply(data: bytes) -> dict[str, Any]:
     return obj
 
 
+class PendingRequest:
+    """A request `SimControlClient.send` has sent, whose reply `reply()` waits for."""
+
+    def __init__(self, client: SimControlClient, op: str, req_id: int, data: bytes):
+        self.client, self.op, self.req_id, self.data = client, op, req_id, data
+        self.deadline = time.monotonic() + client.timeout * (client.retries + 1)
+        self.refused = 0
+        self._unsent = not self._send()
+
+    def _send(self) -> bool:
+        try:
+            self.client._sock.send(self.data)
+        except ConnectionRefusedError:  # ICMP port unreachable from an earlier datagram: no socket on the port
+            self.refused += 1
+            return False
+        return True
+
+    def reply(self) -> dict[str, Any]:
+        """The reply (raises SimControlError: refused, an error reply, or none before the deadline)."""
+        c, op = self.client, self.op
+        sock = c._sock
+        while True:
+            now = time.monotonic()
+            if now >= self.deadline:
+                break
+            if self.refused >= REFUSED_LIMIT:
+                raise SimControlError(f"{op}: connection refused: nothing listens on the control port "
+                                      f"{c.address[0]}:{c.address[1]} (the simulator is gone)") from None
+            if self._unsent:  # re-sent (same id) after a timeout or a refusal
+                if not self._send():
+                    time.sleep(0.02)
+                    continue
+            self._unsent = True
+            try:
+                sock.settimeout(max(1e-3, min(PROBE, c.timeout, self.deadline - now)))
+                while True:
+                    rep = decode_reply(sock.recv(MAX_DATAGRAM))
+                    if rep["id"] == self.req_id:
+                        break  # a late reply to an earlier request (or a re-sent one) is dropped
+            except TimeoutError:
+                continue
+            except ConnectionRefusedError:
+                self.refused += 1
+                time.sleep(0.02)
+                continue
+            if not rep["ok"]:
+                raise SimControlError(f"{op}: {rep.get('error')}")
+            return rep
+        raise SimControlError(f"{op}: no reply from the simulator at {c.address} "
+                              f"within {c.timeout * (c.retries + 1):g} s")
+
+
 class SimControlClient:
     """Client of the control port. Blocking; one request at a time; safe to re-send after a timeout.
 
@@ -166,36 +218,13 @@ class SimControlClient:
         SimControlError. The request is re-sent every PROBE seconds without a reply (the server answers a
         re-sent id from its memory, never executing it twice): a simulator that dies while it holds the
         request is then seen within PROBE plus milliseconds (connection refused), not after the timeout."""
+        return self.send(op, **args).reply()
+
+    def send(self, op: str, **args: Any) -> PendingRequest:
+        """Send one request now; its `reply()` waits for the answer later, with `request`'s rules (the
+        deadline counts from now). One pending request at a time: a reply to any other id is dropped."""
         req_id = next(self._ids)
-        data = encode_request(req_id, op, self.token, **args)
-        deadline = time.monotonic() + self.timeout * (self.retries + 1)
-        refused = 0
-        while True:
-            now = time.monotonic()
-            if now >= deadline:
-                break
-            try:
-                self._sock.send(data)
-                self._sock.settimeout(max(1e-3, min(PROBE, self.timeout, deadline - now)))
-                while True:
-                    raw = self._sock.recv(MAX_DATAGRAM)
-                    rep = decode_reply(raw)
-                    if rep["id"] == req_id:
-                        break  # a late reply to an earlier request (or a re-sent one) is dropped
-            except TimeoutError:
-                continue
-            except ConnectionRefusedError:  # ICMP port unreachable: no socket on the port
-                refused += 1
-                if refused >= REFUSED_LIMIT:
-                    raise SimControlError(f"{op}: connection refused: nothing listens on the control port "
-                                          f"{self.address[0]}:{self.address[1]} (the simulator is gone)") from None
-                time.sleep(0.02)
-                continue
-            if not rep["ok"]:
-                raise SimControlError(f"{op}: {rep.get('error')}")
-            return rep
-        raise SimControlError(f"{op}: no reply from the simulator at {self.address} "
-                              f"within {self.timeout * (self.retries + 1):g} s")
+        return PendingRequest(self, op, req_id, encode_request(req_id, op, self.token, **args))
 
     def ping(self) -> dict[str, Any]:
         return self.request("ping")
