@@ -50,7 +50,11 @@ class MissionLogWriter:
     def _write(self, record: dict[str, Any]) -> None:
         if self._fh is None:
             raise ValueError("mission log is closed")
-        self._fh.write(json.dumps(_clean(record), allow_nan=False, separators=(",", ":")) + "\n")
+        try:  # plain JSON types and finite numbers (a step line): what _clean would give, without the walk
+            line = json.dumps(record, allow_nan=False, separators=(",", ":"))
+        except (TypeError, ValueError):  # numpy scalars, NaN or inf somewhere
+            line = json.dumps(_clean(record), allow_nan=False, separators=(",", ":"))
+        self._fh.write(line + "\n")
         self._fh.flush()
 
     def step(self, t: float, ids: np.ndarray, states: np.ndarray, active: np.ndarray, grad: np.ndarray,
@@ -59,7 +63,9 @@ class MissionLogWriter:
         """One control step. states, grad, u_nom, u: (n, 4) in the order of ids (n,)."""
         agents = [{"id": int(i), "x": float(s[0]), "y": float(s[1]), "z": float(s[2]),
                    "focal_length": float(s[3]), "active": bool(a)}
-                  for i, s, a in zip(ids, states, active, strict=True)]
+                  for i, s, a in zip(np.asarray(ids).tolist(), np.asarray(states).tolist(), np.asarray(active).tolist(),
+                                     strict=True)]
+        grad, u_nom, u = (x.tolist() if isinstance(x, np.ndarray) else x for x in (grad, u_nom, u))
         self._write({"type": "step", "t": float(t), "agents": agents, "grad": grad, "u_nom": u_nom, "u": u,
                      "H": float(H), "H_C": float(H_C), "H_O": float(H_O), "holes": int(holes),
                      "h_min": None if h_min is None else float(h_min), **extra})

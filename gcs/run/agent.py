@@ -41,7 +41,7 @@ from gcs.core.coverage import FieldCache, LocalCoverage
 from gcs.core.grid import Grid
 from gcs.core.team import Team
 from gcs.mission import Mission
-from protocol.exchange import AgentCommand, AgentEdges, decode_agent_edges, encode_exchange
+from protocol.exchange import AgentCommand, AgentEdges, decode_agent_command, decode_agent_edges, encode_exchange
 from protocol.payloads import AgentState, decode_agent_state
 from protocol.zenoh_config import TlsFiles, UserPassword, agent_user
 from protocol.zenoh_keys import agent_command_key, agent_edges_key, agent_state_key, alive_key, id_from_key
@@ -258,8 +258,17 @@ class AgentController:
         perception = perceive(self.id, p, nbr_ids, nbr_states, self.grid, self.cfg, cache, coverage)
         self._pending = _Pending(t, p, perception, nbr_ids, nbr_states)
         grad = tuple(float(g) for g in perception.grad)
-        self.bus.put(self._edges_key, encode_exchange(AgentEdges(self.id, t, tuple(perception.edges), grad)))
+        edges = AgentEdges(self.id, float(t), tuple(sorted(int(j) for j in perception.edges)), grad)
+        self._put(self._edges_key, encode_exchange(edges), decode_agent_edges, edges)
         return True
+
+    def _put(self, key: str, data: bytes, decode: Callable[[bytes], object], obj: object) -> None:
+        """data (just encoded from obj, whose fields are plain ints, floats, tuples and strings as `decode`
+        returns them) on the bus; the run's zenoh bus hands obj itself to the in-process subscribers."""
+        if isinstance(self.bus, Bus):
+            self.bus.put(key, data, known=(decode, obj))
+        else:  # another bus (gcs replay's loopback) decodes what it is given
+            self.bus.put(key, data)
 
     def decide_step(self, t: float) -> AgentCommand | None:
         """Phase 2 of step t: wait for the neighbours' edges, decide, publish the command."""
@@ -297,7 +306,11 @@ class AgentController:
             self.events("qp_fallback", d.status, agent=self.id)
         cmd = AgentCommand(self.id, t, tuple(map(float, d.u)), tuple(map(float, d.u_nom)),  # type: ignore[arg-type]
                            tuple(map(float, pend.perception.grad)), d.h_min, d.status)  # type: ignore[arg-type]
-        self.bus.put(self._command_key, encode_exchange(cmd))
+        data = encode_exchange(cmd)
+        # as decode_agent_command returns it (plain floats, the status as encoded)
+        sent = AgentCommand(cmd.id, float(t), cmd.u, cmd.u_nom, cmd.grad, None if d.h_min is None else float(d.h_min),
+                            str(d.status)[:200])
+        self._put(self._command_key, data, decode_agent_command, sent)
         self.last_command = cmd
         self._pending = None
         return cmd

@@ -133,9 +133,14 @@ class Bus:
         self._local: list[tuple[zenoh.KeyExpr, Callable[[str, bytes, dict], None]]] = []
         self._routes: dict[str, list[Callable[[str, bytes, dict], None]]] = {}  # key -> the handlers it reaches
 
-    def put(self, key: str, data: bytes) -> None:
+    def put(self, key: str, data: bytes, known: tuple[Callable[[bytes], Any], Any] | None = None) -> None:
         """`data` on `key`: to the network (every other session), and to this session's own subscribers
-        now, in this thread (see the module docstring)."""
+        now, in this thread (see the module docstring). known: (decode, obj) where obj is what decode(data)
+        returns, from the in-process code that has just encoded obj into data (the encoders decode their own
+        output as a check, so data is known to decode, and to obj when obj holds plain ints, floats, tuples
+        and strings as the decoders return them): this session's subscribers with that decode get obj
+        without decoding data once more; the key checks (an agent of the mission, the payload's id that of
+        its key) apply as to any sample."""
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self.session.declare_publisher(key, allowed_destination=zenoh.Locality.REMOTE)
@@ -144,7 +149,8 @@ class Bus:
         if routes is None:
             ke = zenoh.KeyExpr(key)
             routes = self._routes[key] = [h for sub_ke, h in self._local if sub_ke.intersects(ke)]
-        decoded: dict = {}  # decode function -> its result (or the PayloadError), shared by the handlers
+        # decode function -> its result (or the PayloadError), shared by the handlers
+        decoded: dict = {} if known is None else {known[0]: known[1]}
         for h in routes:
             h(key, data, decoded)
 

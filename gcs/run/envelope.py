@@ -42,6 +42,15 @@ class Envelope:
     margin: float
     dt: float
 
+    def __post_init__(self) -> None:
+        # The polygon's edge lines as plain floats (a0, a1, n0, n1: a point on the line and the outward unit
+        # normal), for the quick tests that skip the exact computations when nothing is near a boundary:
+        # as given (what `_brake` walks), and counter-clockwise (what `fence_distance` walks).
+        poly = np.asarray(self.polygon, dtype=float).reshape(-1, 2)
+        ccw = poly[::-1] if _signed_area(poly) < 0 else poly
+        object.__setattr__(self, "_lines", _lines(poly))
+        object.__setattr__(self, "_fence_lines", _lines(ccw))
+
     @classmethod
     def of(cls, limits: Limits, polygon: np.ndarray, margin: float, dt: float) -> Envelope:
         poly = np.asarray(polygon, dtype=float).reshape(-1, 2)
@@ -81,6 +90,24 @@ def _edges(poly: np.ndarray):
         yield a, d, np.array([d[1], -d[0]]), n
 
 
+def _lines(poly: np.ndarray) -> tuple[tuple[float, float, float, float], ...]:
+    return tuple((float(a[0]), float(a[1]), float(nrm[0]), float(nrm[1])) for a, _d, nrm, _n in _edges(poly))
+
+
+# How far inside (or below) a threshold a quick test in plain floats must be to stand for the exact test
+# in numpy (which may round differently in the last bits): far more than any rounding, far less than any
+# distance that matters.
+_QUICK_MARGIN = 1e-9
+
+
+def _surely_inside(x: float, y: float, lines: tuple[tuple[float, float, float, float], ...]) -> bool:
+    """Whether (x, y) is inside every edge line by more than _QUICK_MARGIN (then `fence_distance` > 0)."""
+    for a0, a1, n0, n1 in lines:
+        if (x - a0) * n0 + (y - a1) * n1 >= -_QUICK_MARGIN:
+            return False
+    return True
+
+
 def fence_distance(xy, polygon: np.ndarray) -> float:
     """Signed distance [m] from a point to the boundary of a convex polygon: > 0 inside, < 0 outside."""
     p = np.asarray(xy, dtype=float)[:2]
@@ -102,17 +129,38 @@ def check_state(position, env: Envelope) -> str | None:
     """None if the vehicle's world position (x, y, z) is inside the envelope widened by env.margin, else
     the reason (altitude or geofence, with the numbers)."""
     p = np.asarray(position, dtype=float)
-    if p.shape != (3,) or not np.all(np.isfinite(p)):
+    if p.shape != (3,):
         return f"position {p.tolist()} is not 3 finite numbers"
-    z, m = float(p[2]), env.margin
+    x, y, z = p.tolist()
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        return f"position {p.tolist()} is not 3 finite numbers"
+    m = env.margin
     if z < env.limits.z_min - m:
         return f"altitude {z:.2f} m below z_min {env.limits.z_min:g} m - margin {m:g} m"
     if z > env.limits.z_max + m:
         return f"altitude {z:.2f} m above z_max {env.limits.z_max:g} m + margin {m:g} m"
+    if m >= 0 and _surely_inside(x, y, env._fence_lines):  # type: ignore[attr-defined]
+        return None  # inside the geofence itself: fence_distance > 0 >= -margin
     d = fence_distance(p[:2], env.polygon)
     if d < -m:
         return f"({p[0]:.2f}, {p[1]:.2f}) is {-d:.2f} m outside the geofence (margin {m:g} m)"
     return None
+
+
+def _brake_idle(v: np.ndarray, position: np.ndarray, env: Envelope) -> bool:
+    """Whether `_brake` would surely change nothing: the vertical velocity within its room and, at every
+    edge, the outward velocity below what the room there allows by more than _QUICK_MARGIN (the exact
+    test is `out > allowed + 1e-12`)."""
+    vx, vy, vz = v.tolist()
+    x, y, z = position.tolist()
+    lim = env.limits
+    if vz > BRAKE_GAIN * max(lim.z_max - z, 0.0) or -vz > BRAKE_GAIN * max(z - lim.z_min, 0.0):
+        return False
+    for a0, a1, n0, n1 in env._lines:  # type: ignore[attr-defined]
+        room = -((x - a0) * n0 + (y - a1) * n1)
+        if vx * n0 + vy * n1 > BRAKE_GAIN * max(room, 0.0) - _QUICK_MARGIN:
+            return False
+    return True
 
 
 def _brake(v: np.ndarray, position: np.ndarray, env: Envelope, notes: list[str]) -> np.ndarray:
@@ -153,7 +201,7 @@ def clamp_command(u, focal: float, env: Envelope, position=None) -> Clamped | No
     commanded (where the zoom target starts); position: the vehicle's world (x, y, z) for the brake, or
     None. None (refused) if u or focal are not finite."""
     uu = np.asarray(u, dtype=float)
-    if uu.shape != (4,) or not np.all(np.isfinite(uu)) or not math.isfinite(focal):
+    if uu.shape != (4,) or not all(map(math.isfinite, uu.tolist())) or not math.isfinite(focal):
         return None
     notes: list[str] = []
     v = uu[:3].copy()
@@ -173,7 +221,7 @@ def clamp_command(u, focal: float, env: Envelope, position=None) -> Clamped | No
         rate = math.copysign(env.limits.zoom_rate, rate)
     if position is not None:
         p = np.asarray(position, dtype=float)
-        if p.shape == (3,) and np.all(np.isfinite(p)):
+        if p.shape == (3,) and all(map(math.isfinite, p.tolist())) and not _brake_idle(v, p, env):
             v = _brake(v, p, env, notes)
     target = focal + rate * env.dt
     lo, hi = env.limits.focal_min, env.limits.focal_max

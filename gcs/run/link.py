@@ -42,6 +42,7 @@ import secrets
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -269,8 +270,10 @@ class Vehicle:
         self.acks: dict[tuple[int, int], tuple[int, int]] = {}  # (compid, command) -> (result, serial)
         self._ack_serial = 0
         self.offset: np.ndarray | None = None  # world ENU of the local NED origin [m]
+        self._world: tuple | None = None  # (local_ned, offset, world()) of the last world() computed
         self.active = True  # part of the formation
         self.listen_only = False  # shadow mode: every send raises (`Links(listen_only=True)`)
+        self.tlog_held: Callable[[], AbstractContextManager[Any]] = nullcontext  # the run's TlogWriter.held
 
     # --- receiving ---------------------------------------------------------------------------------
     def _reject(self, kind: str, why: str) -> None:
@@ -334,10 +337,18 @@ class Vehicle:
         return True
 
     def world(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(position, velocity) in world ENU [m, m/s], or None before the first valid telemetry."""
-        if self.tel.local_ned is None or self.offset is None:
+        """(position, velocity) in world ENU [m, m/s], or None before the first valid telemetry. Read-only
+        arrays, computed once per LOCAL_POSITION_NED (a step asks several times)."""
+        ned, offset = self.tel.local_ned, self.offset
+        if ned is None or offset is None:
             return None
-        return self.offset + ned_to_enu(self.tel.local_ned[:3]), ned_to_enu(self.tel.local_ned[3:])
+        memo = self._world
+        if memo is not None and memo[0] is ned and memo[1] is offset:
+            return memo[2]
+        pos, vel = offset + ned_to_enu(ned[:3]), ned_to_enu(ned[3:])
+        pos.flags.writeable = vel.flags.writeable = False
+        self._world = (ned, offset, (pos, vel))
+        return pos, vel
 
     def heartbeat_age(self, t: float) -> float:
         return math.inf if self.tel.heartbeat_t is None else t - self.tel.heartbeat_t
@@ -368,6 +379,41 @@ class Vehicle:
         """MAV_CMD_SET_CAMERA_ZOOM with a focal length [mm] (zoom type 3) to the camera component."""
         p1, p2 = encode_zoom(ZoomType.FOCAL_LENGTH, self.lens.clamp(float(focal)))
         self.send_command(MavCmd.SET_CAMERA_ZOOM, (p1, p2), compid=self.camera)
+
+    def send_setpoint(self, v_enu: np.ndarray, time_boot_ms: int, focal: float) -> None:
+        """A control step's two messages, `send_velocity` then `send_zoom`, in one datagram on a UDP link
+        (a datagram may hold several whole frames; PX4, agent-sim and pymavlink parse them all): one system
+        call and one wake-up of the receiver instead of two. On other links (serial: each frame written or
+        dropped whole; TCP) they go out one by one as before. Each frame is signed and goes to the tlog as
+        when sent alone."""
+        self._refuse_in_shadow("setpoint")
+        conn = self.conn
+        if not isinstance(conn, mavutil.mavudp):
+            self.send_velocity(v_enu, time_boot_ms)
+            self.send_zoom(focal)
+            return
+        mav_ = conn.mav
+        out, corked = mav_.file, _Corked()
+        mav_.file = corked  # pymavlink's MAVLink.send writes each packed frame to .file (the connection)
+        try:
+            with self.tlog_held():
+                self.send_velocity(v_enu, time_boot_ms)
+                self.send_zoom(focal)
+        finally:
+            mav_.file = out
+        out.write(b"".join(corked.frames))
+
+
+class _Corked:
+    """Collects the frames pymavlink writes, to send them in one datagram."""
+
+    __slots__ = ("frames",)
+
+    def __init__(self) -> None:
+        self.frames: list[bytes] = []
+
+    def write(self, buf: Any) -> None:
+        self.frames.append(bytes(buf))
 
 
 class Links:
@@ -412,6 +458,8 @@ class Links:
                 v = Vehicle(k, agent_id, sysid, given, self.conns[url], autopilot=autopilot, camera=camera, lens=lens,
                             origin=origin, events=events)
                 v.listen_only = listen_only
+                if tlog is not None:
+                    v.tlog_held = tlog.held
                 self.by_conn[url][sysid] = v
                 self.vehicles.append(v)
         except BaseException:
@@ -434,6 +482,12 @@ class Links:
 
     def poll(self, t: float) -> int:
         """Read everything waiting on every connection; returns the number of messages."""
+        if self.tlog is None:
+            return self._poll(t)
+        with self.tlog.held():  # the poll's frames reach the tlog in one write
+            return self._poll(t)
+
+    def _poll(self, t: float) -> int:
         n = 0
         now_ts = signing_timestamp() if self.signed else 0
         for url, conn in self.conns.items():

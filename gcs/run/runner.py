@@ -345,8 +345,11 @@ class MissionRunner:
             if self.stop.reason is not None:
                 ev("interrupted", f"{self.stop.reason} at t = {t:.2f} s")
                 raise Interrupted(self.stop.reason)
-            if not step(k, t, self.clock.now()):
+            if not step.control(k, t, self.clock.now()):
                 break
+            if k + 1 < steps:  # lockstep: the simulator steps while this step's cost and log line are computed
+                self.clock.begin_until(ev.t0 + (k + 1) * m.dt)
+            step.finish()
             sm.loop_ms.append((time.monotonic() - loop_start) * 1e3)
             if o.progress:
                 o.progress(k + 1, steps)

@@ -44,7 +44,7 @@ from gcs.log import MissionLogWriter
 from gcs.mission import Mission
 from protocol.exchange import AgentCommand, decode_agent_command
 from protocol.mavlink import MavCmd
-from protocol.payloads import AgentState, ZoomState, encode
+from protocol.payloads import AgentState, ZoomState, decode_agent_state, encode
 from protocol.px4 import Px4Mode, set_mode_params
 from protocol.zenoh_keys import agent_command_key, agent_state_key, alive_key, camera_zoom_key, id_from_key
 
@@ -164,7 +164,7 @@ class Watch:
     window: int
     lag: int = 1
     last_setpoint: float | None = None  # run clock [s]
-    sent: deque = field(default_factory=deque)  # the velocities sent over the last TRACKING_LAG (world ENU)
+    sent: deque = field(default_factory=deque)  # (vx, vy, vz) sent over the last TRACKING_LAG (world ENU)
     errors: deque = field(default_factory=deque)
     hold: bool = False
     hold_tries: int = 0
@@ -215,10 +215,22 @@ class ControlStep:
         lag = max(2, int(round(TRACKING_LAG / m.dt)))
         self.watch = {v.agent_id: Watch(window, lag) for v in vehicles}
         self.H0: float | None = None
+        self._unfinished: tuple | None = None  # what `finish` logs of the step `control` flew last
 
     def __call__(self, k: int, t: float, now: float) -> bool:
         """Step k at mission time t; `now` is the run's clock after this step's poll. False when no
         vehicle is active any more (nothing was sent)."""
+        if not self.control(k, t, now):
+            return False
+        self.finish()
+        return True
+
+    def control(self, k: int, t: float, now: float) -> bool:
+        """The part of step k that the vehicles wait for: the watch, the controllers, the setpoints sent.
+        `finish()` then adds the step's cost, holes and log line (what needs nothing from the vehicles, so
+        the run may have the simulator step meanwhile). False when no vehicle is active any more (nothing
+        was sent, nothing to finish)."""
+        self.finish()  # a step not finished yet is finished first: the log lines stay in order
         vs = self.vehicles
         if self.operator is not None:
             for cmd in self.operator.take():
@@ -245,9 +257,15 @@ class ControlStep:
             c.decide_step(t)
         cmds = self.inbox.collect({v.agent_id for v in vs if v.active}, t, self.wait)
         grad, u_nom, u, h_all = self._send(t, now, cmds)
-        self._evaluate(k, t, active, grad, u_nom, u, h_all)
         self.summary.commands_refused = self.inbox.refused
+        self._unfinished = (k, t, active, grad, u_nom, u, h_all)
         return True
+
+    def finish(self) -> None:
+        """The cost, holes and log line of the step `control` flew last (nothing if it is done already)."""
+        done, self._unfinished = self._unfinished, None
+        if done is not None:
+            self._evaluate(*done)
 
     # --- watching the vehicles ---------------------------------------------------------------------------
     def _verdict(self, v: Vehicle, w: Watch, now: float) -> tuple[str, str] | None:
@@ -298,9 +316,10 @@ class ControlStep:
         if why is not None:
             return "envelope", f"outside the envelope: {why}"
         if len(w.sent) == w.sent.maxlen and s.tracking_tolerance > 0:  # after TRACKING_LAG of the mission
-            w.errors.append(min(float(np.linalg.norm(vel - v_cmd)) for v_cmd in w.sent))
+            vx, vy, vz = vel.tolist()
+            w.errors.append(min(math.sqrt((vx - cx) ** 2 + (vy - cy) ** 2 + (vz - cz) ** 2) for cx, cy, cz in w.sent))
             if len(w.errors) == w.errors.maxlen:
-                mean = float(np.mean(w.errors))
+                mean = sum(w.errors) / len(w.errors)
                 self.summary.tracking_max = max(self.summary.tracking_max, mean)
                 if mean > s.tracking_tolerance:
                     return "not_following", (f"not following its setpoints: velocity off by {mean:.2f} m/s on "
@@ -483,8 +502,11 @@ class ControlStep:
                 continue
             pos, vel = v.world()
             self.states[a] = [*pos, self.focal[v.agent_id]]
-            self.bus.put(agent_state_key(m.name, v.agent_id), encode(AgentState(
-                v.agent_id, t, tuple(map(float, pos)), tuple(map(float, vel)), self.focal[v.agent_id])))
+            px, py, pz = pos.tolist()
+            vx, vy, vz = vel.tolist()
+            # plain ints and floats, as decode_agent_state returns them: the in-process controllers get it as is
+            state = AgentState(int(v.agent_id), float(t), (px, py, pz), (vx, vy, vz), float(self.focal[v.agent_id]))
+            self.bus.put(agent_state_key(m.name, v.agent_id), encode(state), known=(decode_agent_state, state))
             if v.tel.camera_t is not None:
                 self.bus.put(camera_zoom_key(m.name, v.agent_id), encode(ZoomState(
                     v.agent_id, v.tel.camera_t - t0, v.tel.camera_focal, self.focal[v.agent_id],
@@ -549,11 +571,10 @@ class ControlStep:
                             + "; ".join(out.notes) + f" ({sm.setpoints_clamped} so far)", agent=aid,
                             u=list(c.u), sent=out.u.tolist())
             if not self.shadow:
-                v.send_velocity(out.velocity, int(now * 1000))
-                v.send_zoom(out.focal)
+                v.send_setpoint(out.velocity, int(now * 1000), out.focal)
                 watch = self.watch[aid]
                 watch.last_setpoint = now
-                watch.sent.append(out.velocity)
+                watch.sent.append(tuple(out.velocity.tolist()))
                 self.focal[aid] = out.focal
             sm.latency_ms.append((time.monotonic() - v.tel.local_wall) * 1e3)
             grad[a], u_nom[a], u[a] = c.grad, c.u_nom, out.u

@@ -3,7 +3,8 @@ write it: for each message an 8-byte big-endian timestamp [microseconds since th
 the raw MAVLink frame. pymavlink's `mavlogdump.py` and `mavutil.mavlink_connection(path)` read it.
 
 The file is unbuffered: every record reaches the operating system as it is written, so a crash loses
-nothing that was sent or received.
+nothing that was sent or received; inside `held()` (one poll of the links, one step's setpoints to a
+vehicle) the records are kept in order and reach it in one write when the block ends, however it ends.
 
 Stamps come from the wall clock, or from the run's mission clock: in lockstep (agent-sim stepped by the
 supervisor, faster than real time) a wall-clock stamp would squeeze a 12.5 s flight into the 2 s it took
@@ -20,7 +21,8 @@ from __future__ import annotations
 import struct
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -51,6 +53,8 @@ class TlogWriter:
         self.epoch = time.time()  # [s] the wall time the mission clock's stamps count from
         self._last_us = 0
         self._sim_t: float | None = None
+        self._held = 0  # depth of held() blocks: records wait in _pending until the outermost ends
+        self._pending: list[bytes] = []
 
     def stamp(self) -> int:
         """The stamp of a record written now [us since the epoch] (`write` calls it under its lock)."""
@@ -82,13 +86,37 @@ class TlogWriter:
             if self._fh is None:
                 return
             us = self.stamp() if stamp_us is None else int(stamp_us)
-            self._fh.write(_STAMP.pack(us) + bytes(frame))
+            record = _STAMP.pack(us) + bytes(frame)
+            if self._held:
+                self._pending.append(record)
+            else:
+                self._fh.write(record)
             self.records += 1
+
+    @contextmanager
+    def held(self) -> Iterator[None]:
+        """The records written inside the block reach the file in one write at its end (one system call for
+        a poll's dozens of frames), in the order they were written."""
+        with self._lock:
+            self._held += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._held -= 1
+                if not self._held:
+                    self._flush()
+
+    def _flush(self) -> None:
+        if self._pending and self._fh is not None:
+            self._fh.write(b"".join(self._pending))
+        self._pending.clear()
 
     def close(self) -> None:
         with self._lock:
             if self._fh is None:
                 return
+            self._flush()
             self._fh.close()
             self._fh = None
         if self._sim_t is not None:
