@@ -12,6 +12,18 @@ def _no_constants(name: str) -> Any:
     raise ValueError(f"non-finite number {name} is not allowed")
 
 
+# One decoder and one compact encoder for every payload: json.loads and json.dumps given any option build a
+# new (de)coder object per call, which cost more than the small payloads themselves.
+_DECODER = json.JSONDecoder(parse_constant=_no_constants)
+_COMPACT = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+_NUMBER = (int, float)
+
+
+def dumps_compact(obj: Any) -> bytes:
+    """`json.dumps(obj, separators=(",", ":"), allow_nan=False)` as UTF-8 bytes (ValueError on NaN or inf)."""
+    return _COMPACT.encode(obj).encode("utf-8")
+
+
 def load_json_object(data: bytes | bytearray | memoryview | str, max_bytes: int,
                      err: type[Exception]) -> dict[str, Any]:
     """Bytes -> dict, or raise `err` with the reason. Never returns a partly read object."""
@@ -21,7 +33,7 @@ def load_json_object(data: bytes | bytearray | memoryview | str, max_bytes: int,
     if len(data) > max_bytes:
         raise err(f"payload of {len(data)} bytes exceeds the limit of {max_bytes}")
     try:
-        obj = json.loads(data.decode("utf-8"), parse_constant=_no_constants)
+        obj = _DECODER.decode(data.decode("utf-8"))
     except UnicodeDecodeError as e:
         raise err(f"payload is not UTF-8: {e}") from None
     except ValueError as e:  # JSONDecodeError is a ValueError, and so is _no_constants'
@@ -43,7 +55,7 @@ def exact_keys(obj: dict[str, Any], required: set[str], optional: set[str], err:
 def finite(obj: dict[str, Any], key: str, err: type[Exception], what: str, *, lo: float | None = None,
            hi: float | None = None, positive: bool = False) -> float:
     v = obj[key]
-    if isinstance(v, bool) or not isinstance(v, int | float):
+    if isinstance(v, bool) or not isinstance(v, _NUMBER):
         raise err(f"{what}.{key} must be a number, got {v!r}")
     v = float(v)
     if not math.isfinite(v):
@@ -63,7 +75,7 @@ def vector(obj: dict[str, Any], key: str, n: int, err: type[Exception], what: st
         raise err(f"{what}.{key} must be a list of {n} numbers, got {v!r}")
     out = []
     for k, x in enumerate(v):
-        if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(float(x)):
+        if isinstance(x, bool) or not isinstance(x, _NUMBER) or not math.isfinite(float(x)):
             raise err(f"{what}.{key}[{k}] must be a finite number, got {x!r}")
         out.append(float(x))
     return tuple(out)
@@ -88,6 +100,6 @@ def boolean(obj: dict[str, Any], key: str, err: type[Exception], what: str) -> b
 
 def check_finite_out(value: float, name: str, err: type[Exception]) -> float:
     """For encoders: refuse to send what the decoder would refuse."""
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+    if isinstance(value, bool) or not isinstance(value, _NUMBER) or not math.isfinite(value):
         raise err(f"{name} must be a finite number, got {value!r}")
     return float(value)

@@ -15,7 +15,6 @@ Decoding is all or nothing, as in `protocol.payloads`: PayloadError with the rea
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -79,7 +78,7 @@ class AgentCommand:
 
 def encode_exchange(obj: AgentEdges | AgentCommand) -> bytes:
     """Payload -> compact UTF-8 JSON bytes; refuses (PayloadError) what the decoder would refuse."""
-    data = json.dumps(obj.to_json(), separators=(",", ":"), allow_nan=False).encode("utf-8")
+    data = c.dumps_compact(obj.to_json())
     (decode_agent_edges if isinstance(obj, AgentEdges) else decode_agent_command)(data)
     return data
 

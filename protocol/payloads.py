@@ -17,7 +17,6 @@ wrong type, or a NaN/inf anywhere raises PayloadError with the reason; nothing i
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from typing import Any
 
@@ -93,7 +92,7 @@ class ZoomState:
 def encode(state: AgentState | ZoomState) -> bytes:
     """Payload -> compact UTF-8 JSON bytes. Refuses (PayloadError) what decode would refuse."""
     obj = state.to_json()
-    data = json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    data = c.dumps_compact(obj)
     # Round-trip check keeps the encoder and decoder from drifting apart (cheap: payloads are small).
     (decode_agent_state if isinstance(state, AgentState) else decode_zoom_state)(data)
     return data
