@@ -21,6 +21,8 @@ class CameraBank:
         self.focal = np.clip(np.asarray(focal0, dtype=np.float64), lens.focal_min, lens.focal_max)
         self.target = self.focal.copy()
         self.direction = np.zeros(len(self.focal))  # continuous zoom: -1 out, 0 none, +1 in
+        self._still = np.zeros(len(self.focal), dtype=bool)
+        self._still.flags.writeable = False
 
     def command(self, i: int, kind: ZoomType, value: float) -> None:
         """Apply a decoded MAV_CMD_SET_CAMERA_ZOOM to camera i (value already validated as finite)."""
@@ -42,7 +44,10 @@ class CameraBank:
 
     def step(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Move every focal length by at most zoom_rate * dt. Returns (changed, settled) masks: the
-        focal length moved in this step / it reached its target in this step."""
+        focal length moved in this step / it reached its target in this step (the same two arrays, all
+        False, whenever no camera moves: do not modify them)."""
+        if self.target.tolist() == self.focal.tolist():  # (cheaper than numpy on a handful of cameras)
+            return self._still, self._still
         delta = np.clip(self.target - self.focal, -self.zoom_rate * dt, self.zoom_rate * dt)
         changed = delta != 0.0
         self.focal = self.focal + delta

@@ -161,6 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--serial", type=_serial_device, action="append", default=[], metavar="SYSID=DEVICE[:BAUD]",
                     help="vehicle SYSID's MAVLink link on an existing serial device (a USB-serial cable to a "
                     "ground station), at BAUD (default 57600); repeatable")
+    ap.add_argument("--coalesce", action=argparse.BooleanOptionalAction, default=None,
+                    help="several MAVLink frames per UDP datagram (at most 1472 bytes): a step's (a tick's in real "
+                    "time) frames to one destination together (default: in lockstep only; PX4 sends one frame per "
+                    "datagram)")
     ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return ap
 
@@ -214,7 +218,8 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
                      local_base_port=args.local_base_port, speed_up=args.speed_up, lockstep=args.lockstep,
                      tick_hz=args.tick_hz, control_port=args.control_port, zenoh_port=args.zenoh_port,
                      zenoh_connect=args.zenoh_connect, origin=args.home, faults=faults, watch_fd=args.watch_fd,
-                     signing_keys=signing_keys(args), usb_base_port=args.usb_base_port, control_token=token)
+                     signing_keys=signing_keys(args), usb_base_port=args.usb_base_port, control_token=token,
+                     coalesce=args.coalesce)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -242,7 +247,8 @@ def main(argv: list[str] | None = None) -> int:
              "zenoh": f"tcp/127.0.0.1:{cfg.zenoh_port}" if cfg.zenoh_port else None,
              "mission": cfg.mission.name, "lockstep": cfg.lockstep, "speed_up": cfg.speed_up,
              "signing": bool(cfg.signing_keys), "usb_ports": [lk.local_port for lk in sim.usb] or None,
-             "control_token": cfg.control_token is not None, "serial": serial or None}
+             "control_token": cfg.control_token is not None, "serial": serial or None,
+             "coalesce": sim.coalesce}
     # One machine-readable line on stdout tells scripts and tests that every socket is bound.
     try:
         print("agent-sim ready " + json.dumps(ready), flush=True)

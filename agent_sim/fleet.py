@@ -46,6 +46,9 @@ NO_DATA_LINK = "No connection to the ground control station"  # PX4's preflight 
 HOLD_LUT = np.zeros(len(MODES), dtype=bool)  # mode index -> holds position
 HOLD_LUT[[M[Px4Mode.POSCTL], M[Px4Mode.ALTCTL], M[Px4Mode.MANUAL], M[Px4Mode.AUTO_LOITER]]] = True
 
+_M_TAKEOFF, _M_LAND, _M_RTL, _M_OFFBOARD = (M[Px4Mode.AUTO_TAKEOFF], M[Px4Mode.AUTO_LAND], M[Px4Mode.AUTO_RTL],
+                                            M[Px4Mode.OFFBOARD])
+
 KP_POS = 1.0  # [1/s] position hold gain
 KP_YAW = 2.0  # [1/s]
 LANDED_Z = 0.02  # [m] below this a vehicle counts as on the ground
@@ -186,9 +189,10 @@ class Fleet:
             p = [c * p[0] - sn * p[1], sn * p[0] + c * p[1], p[2]]
             v = [c * v[0] - sn * v[1], sn * v[0] + c * v[1], v[2]]
         # NED (north, east, down) -> world ENU (east, north, up): NED axis k is world axis (1, 0, 2)[k].
-        origin = self.spawn[i] if frame == MAV_FRAME_LOCAL_NED else self.pos[i]  # local vs offset frames
-        pw = np.full(3, np.nan)
-        vw = np.full(3, np.nan)
+        origin = (self.spawn if frame == MAV_FRAME_LOCAL_NED else self.pos)[i].tolist()  # local vs offset frames
+        nan = math.nan
+        pw = [nan, nan, nan]
+        vw = [nan, nan, nan]
         for k, (wk, sign) in enumerate(((1, 1.0), (0, 1.0), (2, -1.0))):
             if use_pos[k]:
                 pw[wk] = sign * p[k] + origin[wk]
@@ -306,9 +310,15 @@ class Fleet:
             f(P["MPC_YAWRAUTO_MAX"], dtype=float))
 
     def warm_up(self) -> None:
-        """Compile (or load from numba's cache) the per-tick loops now, not during the first tick."""
+        """Compile (or load from numba's cache) the per-tick loops now, not during the first tick: a tick of
+        a copy of the fleet (this one's state is left as it is)."""
         self.velocity_command(0.0)
         dynamics.warm_up()
+        twin = Fleet(self.spawn[:1], ParamTable(1))
+        twin.step(0.0, 0.01)
+        from .messages import _local_ned  # (messages imports this module)
+
+        _local_ned(twin.pos, twin.spawn, twin.vel)
 
     def limits(self) -> dynamics.Limits:
         P = self.params
@@ -316,14 +326,30 @@ class Fleet:
                                P["MPC_ACC_HOR"], P["MPC_ACC_UP_MAX"], P["MPC_ACC_DOWN_MAX"], P["SIM_VEL_TAU"])
 
     def step(self, t: float, dt: float) -> list[ModeEvent]:
-        """One physics tick for everyone: mode logic, velocity command, motion. Returns mode events."""
-        ev = self.update_modes(t)
-        v_cmd, yaw_rate = self.velocity_command(t)
-        self.pos, self.vel, self.acc = dynamics.step(self.pos, self.vel, v_cmd, self.armed, self.frozen,
-                                                     self.limits(), dt)
-        self._landed = None
-        self.yaw_rate = np.where(self.frozen | self.landed(), 0.0, yaw_rate)
-        self.yaw = (self.yaw + self.yaw_rate * dt + math.pi) % (2 * math.pi) - math.pi
+        """One physics tick for everyone: mode logic, velocity command, motion. Returns mode events.
+
+        Most ticks change no mode: one compiled call (`_quiet_step`) finds that, does update_modes'
+        bookkeeping and the motion; only when some transition is due does update_modes itself run, then the
+        motion (`_advance`). The motion is the arithmetic of velocity_command, dynamics.step and the yaw
+        update; pos, vel, acc, yaw and yaw_rate are updated in place."""
+        P = self.params.values  # (the arrays themselves: ParamTable changes them in place)
+        landed = self.landed()
+        motion = (self.mode, HOLD_LUT, _M_TAKEOFF, _M_LAND, _M_RTL, _M_OFFBOARD, self.pos, self.vel, self.acc,
+                  self.yaw, self.yaw_rate, self.hold, self.spawn, self.takeoff_z, self.armed, self.frozen, self.sp_vel,
+                  self.sp_pos, self.sp_yaw, self.sp_yaw_rate, P["MPC_TKO_SPEED"], P["MPC_LAND_SPEED"],
+                  P["MPC_YAWRAUTO_MAX"], P["MPC_XY_VEL_MAX"], P["MPC_Z_VEL_MAX_UP"], P["MPC_Z_VEL_MAX_DN"],
+                  P["MPC_ACC_HOR"], P["MPC_ACC_UP_MAX"], P["MPC_ACC_DOWN_MAX"], P["SIM_VEL_TAU"], float(dt))
+        new_landed = _quiet_step(t, landed, self._was_landed, self.sp_time, self.dl_lost, self.gcs_seen, self.flown,
+                                 self.landed_since, self.arm_time, self.fence_breached, P["COM_OF_LOSS_T"],
+                                 P["COM_DL_LOSS_T"], P["GF_MAX_HOR_DIST"], P["GF_MAX_VER_DIST"], P["GF_ACTION"],
+                                 P["COM_DISARM_LAND"], P["COM_DISARM_PRFLT"], *motion)
+        if new_landed.shape[0] == self.n:
+            ev: list[ModeEvent] = []
+            self._was_landed = landed
+        else:  # a transition is due: update_modes, then the motion
+            ev = self.update_modes(t)
+            new_landed = _advance(*motion)
+        self._landed = new_landed
         return ev
 
 
@@ -367,3 +393,79 @@ def _velocity_command(mode, hold_lut, m_tko, m_land, m_rtl, m_off, pos, hold, sp
             ymax = math.radians(yaw_rate_max_deg[i])
             yr[i] = min(max(rate, -ymax), ymax)
     return v, yr
+
+
+# update_modes' transitions, checked all at once: True when none is due at time t (no offboard or data link
+# loss, no new geofence breach, no takeoff done, no auto-disarm), after doing what update_modes does on such
+# a tick (flown, landed_since, fence_breached); False, changing nothing, when update_modes must run. The
+# conditions are update_modes' own, evaluated on the same state (nothing changes before the first event).
+@njit(cache=True)
+def _quiet_modes(t, landed, was_landed, armed, mode, frozen, pos, spawn, sp_time, dl_lost, gcs_seen, takeoff_z, flown,
+                 landed_since, arm_time, fence_breached, of_loss_t, dl_loss_t, gf_hor, gf_ver, gf_action, disarm_land,
+                 disarm_prflt, m_off, m_tko):
+    n = pos.shape[0]
+    for i in range(n):
+        if armed[i] and mode[i] == m_off and t - sp_time[i] > of_loss_t[i]:
+            return False
+        if not dl_lost[i] and t - gcs_seen[i] > dl_loss_t[i]:
+            return False
+        dx, dy, dz = pos[i, 0] - spawn[i, 0], pos[i, 1] - spawn[i, 1], pos[i, 2] - spawn[i, 2]
+        over = (gf_hor[i] > 0 and math.hypot(dx, dy) > gf_hor[i]) or (gf_ver[i] > 0 and dz > gf_ver[i])
+        if over and armed[i] and not landed[i] and not fence_breached[i] and gf_action[i] > 0:
+            return False
+        if mode[i] == m_tko and armed[i] and pos[i, 2] >= takeoff_z[i] - 0.05:
+            return False
+        fl = flown[i] or (armed[i] and not landed[i] and pos[i, 2] > 0.3)
+        ls = t if landed[i] and not was_landed[i] else landed_since[i]
+        limit = disarm_land[i] if fl else disarm_prflt[i]
+        if (armed[i] and landed[i] and mode[i] != m_tko and limit > 0 and t - max(ls, arm_time[i]) > limit
+                and not frozen[i]):
+            return False
+    for i in range(n):
+        if armed[i] and not landed[i] and pos[i, 2] > 0.3:
+            flown[i] = True
+        if landed[i] and not was_landed[i]:
+            landed_since[i] = t
+        dx, dy, dz = pos[i, 0] - spawn[i, 0], pos[i, 1] - spawn[i, 1], pos[i, 2] - spawn[i, 2]
+        over = (gf_hor[i] > 0 and math.hypot(dx, dy) > gf_hor[i]) or (gf_ver[i] > 0 and dz > gf_ver[i])
+        fence_breached[i] = over and armed[i] and not landed[i]
+    return True
+
+
+# A tick of Fleet.step in one compiled call when no mode transition is due: _quiet_modes, then _advance.
+# Returns the new landed array; an empty one (nothing changed) when update_modes must run first.
+@njit(cache=True)
+def _quiet_step(t, landed, was_landed, sp_time, dl_lost, gcs_seen, flown, landed_since, arm_time, fence_breached,
+                of_loss_t, dl_loss_t, gf_hor, gf_ver, gf_action, disarm_land, disarm_prflt, mode, hold_lut, m_tko,
+                m_land, m_rtl, m_off, pos, vel, acc, yaw, yaw_rate, hold, spawn, takeoff_z, armed, frozen, sp_vel,
+                sp_pos, sp_yaw, sp_yaw_rate, tko_speed, land_speed, yaw_rate_max_deg, v_xy, v_up, v_dn, a_hor, a_up,
+                a_dn, tau, dt):
+    if not _quiet_modes(t, landed, was_landed, armed, mode, frozen, pos, spawn, sp_time, dl_lost, gcs_seen, takeoff_z,
+                        flown, landed_since, arm_time, fence_breached, of_loss_t, dl_loss_t, gf_hor, gf_ver, gf_action,
+                        disarm_land, disarm_prflt, m_off, m_tko):
+        return np.empty(0, dtype=np.bool_)
+    return _advance(mode, hold_lut, m_tko, m_land, m_rtl, m_off, pos, vel, acc, yaw, yaw_rate, hold, spawn, takeoff_z,
+                    armed, frozen, sp_vel, sp_pos, sp_yaw, sp_yaw_rate, tko_speed, land_speed, yaw_rate_max_deg, v_xy,
+                    v_up, v_dn, a_hor, a_up, a_dn, tau, dt)
+
+
+# velocity_command, dynamics.step and the yaw update of Fleet.step in one compiled call: pos, vel, acc, yaw
+# and yaw_rate updated in place; returns the new landed (Fleet.landed of the new state).
+@njit(cache=True)
+def _advance(mode, hold_lut, m_tko, m_land, m_rtl, m_off, pos, vel, acc, yaw, yaw_rate, hold, spawn, takeoff_z, armed,
+             frozen, sp_vel, sp_pos, sp_yaw, sp_yaw_rate, tko_speed, land_speed, yaw_rate_max_deg, v_xy, v_up, v_dn,
+             a_hor, a_up, a_dn, tau, dt):
+    v_cmd, yr = _velocity_command(mode, hold_lut, m_tko, m_land, m_rtl, m_off, pos, hold, spawn, takeoff_z, armed,
+                                  sp_vel, sp_pos, sp_yaw, sp_yaw_rate, yaw, tko_speed, land_speed, yaw_rate_max_deg)
+    new_pos, new_vel, new_acc = dynamics._step(pos, vel, v_cmd, armed, frozen, v_xy, v_up, v_dn, a_hor, a_up, a_dn,
+                                               tau, dt)
+    n = pos.shape[0]
+    landed = np.empty(n, dtype=np.bool_)
+    two_pi = 2 * math.pi
+    for i in range(n):
+        for c in range(3):
+            pos[i, c], vel[i, c], acc[i, c] = new_pos[i, c], new_vel[i, c], new_acc[i, c]
+        landed[i] = pos[i, 2] <= LANDED_Z and vel[i, 2] <= 0.05
+        yaw_rate[i] = 0.0 if frozen[i] or landed[i] else yr[i]
+        yaw[i] = (yaw[i] + yaw_rate[i] * dt + math.pi) % two_pi - math.pi
+    return landed

@@ -36,14 +36,27 @@ counted; of what arrives, whole parsed frames beyond it are dropped and counted,
 them. Signing, the reply budget and the handlers above it are those of the UDP link. Reads and writes
 never block: a frame that the other end has not read (the device's buffer full and SERIAL_PENDING_MAX
 bytes queued here) is dropped whole and counted as unread.
+
+Datagrams (`Link(coalesce=True)`, what the simulator does in lockstep): the frames a vehicle sends between
+two `flush()` calls (the simulator flushes at the end of every step, tick in real time, and after answering
+what it read) go out together, as few datagrams as DATAGRAM_MAX allows, whole frames only, in the order they
+were sent. Without it (real time, by default) every frame is its own datagram, as PX4 and ArduPilot send
+them. Receivers that parse a datagram as a byte stream (pymavlink, MAVSDK, QGroundControl, MAVProxy, the
+supervisor) read every frame either way.
+
+Encoding: `encode` builds the MAVLink 2 frame (header, CRC, signature) itself from the payload pymavlink's
+own generated `pack` code produces, byte for byte what pymavlink's `msg.pack(mav)` would send, at a third of
+its cost; sequence numbers and the signing clock are those of the link's pymavlink encoders.
 """
 
 from __future__ import annotations
 
 import errno
+import hashlib
 import logging
 import os
 import socket
+import struct
 import termios
 import time
 import tty
@@ -63,7 +76,8 @@ from protocol.mavlink import (
     signing_timestamp,
 )
 
-__all__ = ["Link", "LinkBase", "RateLimitedLog", "SerialLink", "TokenBucket", "VehicleSigning"]
+__all__ = ["DATAGRAM_MAX", "Link", "LinkBase", "RateLimitedLog", "SerialLink", "TokenBucket", "VehicleSigning",
+           "encode", "frame", "payload_of"]
 
 MAX_PEERS = 4  # heartbeat peers answered besides the configured destinations
 PEER_TIMEOUT = 10.0  # [s sim] a peer without a valid HEARTBEAT for this long is answered no more
@@ -78,6 +92,12 @@ MAX_FRAME = 280  # [bytes] the largest MAVLink 2 frame: 10 header + 255 payload 
 SERIAL_PENDING_MAX = 4096  # [bytes] queued here while the device's own buffer is full (the other end not reading)
 SERIAL_READ = 4096  # [bytes] per read of a serial device
 SERIAL_READS_PER_POLL = 16  # reads per poll: a flood cannot hold the simulator in one link
+# [bytes] The most a coalesced datagram carries: an Ethernet MTU (1500) less the IPv4 (20) and UDP (8)
+# headers, so that a datagram is never fragmented on any path. (PX4's mavlink module sends one frame per
+# datagram: Mavlink::send_finish() sends its _buf[MAVLINK_MAX_PACKET_LEN] once per message; ArduPilot's
+# mavlink_packetise() sends "just 1 packet at a time (so MAVLink packets are aligned on UDP boundaries)".
+# Neither has a bigger network buffer to copy: coalescing is agent-sim's own, for lockstep speed.)
+DATAGRAM_MAX = 1472
 STRANGERS = ("strangers", 0)  # the shared input budget of addresses that are neither configured nor peers
 log = logging.getLogger("agent_sim")
 
@@ -149,6 +169,119 @@ class VehicleSigning:
         return f"VehicleSigning(active={self.active}, rejected={dict(self.rejected)})"
 
 
+_HEADER = struct.Struct("<BBBBBBHB")  # a MAVLink 2 header after its start byte (0xFD)
+_SIGNATURE_HEAD = struct.Struct("<BQ")  # link id, then the 48-bit timestamp: the first 7 bytes of this
+_CRC_EXTRA = [bytes((k,)) for k in range(256)]
+_mcrf4xx = getattr(mavlink2, "mcrf4xx", None)  # fastcrc's CRC-16/MCRF4XX (a pymavlink dependency), or None
+
+
+def _crc(data: bytes) -> int:
+    if _mcrf4xx is not None:
+        return int(_mcrf4xx(data, 0xFFFF))
+    return int(mavlink2.x25crc(data).crc)  # pymavlink's pure-Python CRC when fastcrc is missing
+
+
+def _payload_only(mav, crc_extra, payload, force_mavlink1=False):
+    """Stands in for MAVLink_message._pack during `encode`: pymavlink's generated `pack` hands it the payload."""
+    return payload
+
+
+def payload_of(msg) -> bytes:
+    """The full payload of `msg` (a pymavlink message object), made by pymavlink's own generated `pack` code
+    (its struct, its field order), before the trailing zeros are cut."""
+    msg._pack = _payload_only
+    try:
+        return bytes(msg.pack(None))
+    finally:
+        del msg._pack
+
+
+def encode(msg, mav) -> bytes:
+    """`msg` (a pymavlink message object) as the MAVLink 2 frame pymavlink's `msg.pack(mav)` makes, byte for
+    byte (see `frame`)."""
+    return frame(type(msg), payload_of(msg), mav)
+
+
+def frame(cls, payload: bytes, mav) -> bytes:
+    """The MAVLink 2 frame of a message of class `cls` (pymavlink's) with this full payload, from `mav` (a
+    pymavlink MAVLink encoder), byte for byte what pymavlink's pack makes: mav's sequence number (not
+    advanced, as pack), system and component ids, trailing zero bytes of the payload cut (keeping one), CRC
+    with the message's CRC_EXTRA, and when `mav.signing.sign_outgoing` the 13-byte signature (link id,
+    timestamp, the first 6 bytes of SHA-256(key + frame)), the timestamp then advanced by 1."""
+    body = payload.rstrip(b"\0") or payload[:1]
+    mid = cls.id
+    sg = mav.signing
+    sign = sg.sign_outgoing
+    head = _HEADER.pack(len(body), 1 if sign else 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF,
+                        mid >> 16) + body
+    out = b"\xfd" + head + _crc(head + _CRC_EXTRA[cls.crc_extra]).to_bytes(2, "little")
+    if sign:
+        out += _SIGNATURE_HEAD.pack(sg.link_id, sg.timestamp)[:7]
+        out += hashlib.sha256(sg.secret_key + out).digest()[:6]
+        sg.timestamp += 1
+    return out
+
+
+_HEAD_IN = _HEADER  # after the start byte: len, incompat, compat, seq, sysid, compid, id (low 16 bits, high 8)
+
+
+def _plain(cls) -> bool:
+    """A message class without arrays or strings: its fields are its struct's values, in its own order."""
+    return not any(cls.array_lengths) and "char" not in cls.fieldtypes
+
+
+_PLAIN = {mid: cls for mid, cls in mavlink2.mavlink_map.items() if _plain(cls)}
+
+
+def _decode_plain(parser, data: bytes):
+    """What `parser.decode(bytearray(data))` returns for one whole MAVLink 2 frame of a plain message (no
+    arrays, no strings) when the parser has no signing key, as agent-sim's parsers (signatures are checked by
+    VehicleSigning): the same message object with the same header, buffer and CRC. None when the frame is not
+    such a message or its CRC is wrong (decode then says why)."""
+    mlen, incompat, compat, seq, sysid, compid, lo, hi = _HEAD_IN.unpack_from(data, 1)
+    mid = lo | hi << 16
+    cls = _PLAIN.get(mid)
+    if cls is None or parser.signing.secret_key is not None:
+        return None
+    end = 10 + mlen
+    if data[end] | data[end + 1] << 8 != _crc(data[1:end] + _CRC_EXTRA[cls.crc_extra]):
+        return None
+    size = cls.unpacker.size
+    payload = data[10:end]
+    payload = payload[:size] if len(payload) >= size else payload + bytes(size - len(payload))
+    t = cls.unpacker.unpack(payload)
+    msg = cls(*[t[k] for k in cls.orders])
+    signature = 13 if incompat & 1 else 0
+    if signature:
+        parser.signing.sig_count += 1
+    msg._signed = False  # (decode: verified, which only a parser with a key does)
+    buf = bytearray(data)
+    msg._msgbuf = buf
+    msg._payload = buf[6:-(2 + signature)]  # (what decode stores, offset and all)
+    msg._crc = data[end] | data[end + 1] << 8
+    msg._header = mavlink2.MAVLink_header(mid, incompat, compat, mlen, seq, sysid, compid)
+    return msg
+
+
+def parse_datagram(parser, data: bytes) -> list:
+    """`parser.parse_buffer(data) or []`, with a shortcut for the usual datagram: exactly one whole MAVLink 2
+    frame, nothing left in the parser from an earlier one. That frame is decoded at once (`_decode_plain`, or
+    the parser's own `decode`: what parse_buffer would call on it, the same message out) instead of going
+    through the parser's byte buffer; a frame they refuse takes the long way, which turns it into BAD_DATA as
+    before (robust parsing)."""
+    n = len(data)
+    if (n >= 12 and data[0] == 0xFD and not data[2] & ~1 and n == 12 + data[1] + (13 if data[2] & 1 else 0)
+            and len(parser.buf) == parser.buf_index):
+        msg = _decode_plain(parser, data)
+        if msg is not None:
+            return [msg]
+        try:
+            return [parser.decode(bytearray(data))]
+        except mavlink2.MAVError:
+            pass
+    return parser.parse_buffer(data) or []
+
+
 class LinkBase:
     """What every vehicle link has, whatever carries it: encoders for the autopilot (compid 1) and the camera
     (compid 100), the vehicle's signing, the reply budget and the counters. `send` and `receive` are the
@@ -197,9 +330,9 @@ class LinkBase:
     def end_reply(self) -> None:
         self._replying = False
 
-    def _pack(self, msg, camera: bool) -> bytes | None:
-        """`msg` (a pymavlink message object) packed from the autopilot or the camera, signed when the vehicle
-        has a key; None when a reply is over the reply budget (counted)."""
+    def _pack(self, cls, payload: bytes, camera: bool) -> bytes | None:
+        """A message (pymavlink class `cls`, its full payload) framed from the autopilot or the camera, signed
+        when the vehicle has a key; None when a reply is over the reply budget (counted)."""
         if self._replying and not self.replies.take(self._reply_t):
             self.replies_dropped += 1
             return None
@@ -210,12 +343,30 @@ class LinkBase:
             # The signing clock follows the wall clock (pymavlink adds only 1 per frame): a receiver that
             # starts listening later must not find the stream more than a minute old.
             mav.signing.timestamp = max(int(mav.signing.timestamp), signing_timestamp())
-        buf = msg.pack(mav)
-        mav.seq = (mav.seq + 1) % 256  # pack() alone does not advance the sequence number
-        return bytes(buf)
+        buf = frame(cls, payload, mav)
+        mav.seq = (mav.seq + 1) % 256  # (pymavlink's pack() does not advance the sequence number either)
+        return buf
 
     def send(self, msg, camera: bool = False) -> None:
+        """Send `msg` (a pymavlink message object) from the autopilot or the camera (signed when the vehicle
+        has a key). During a reply, only within the reply budget."""
+        if self._open():
+            self._send(type(msg), payload_of(msg), camera)
+
+    def send_payload(self, cls, payload: bytes, camera: bool = False) -> None:
+        """send() of a message given as its pymavlink class and full payload (cls.unpacker.pack of its fields in
+        wire order): the periodic telemetry, without building a message object."""
+        if self._open():
+            self._send(cls, payload, camera)
+
+    def _open(self) -> bool:
         raise NotImplementedError
+
+    def _send(self, cls, payload: bytes, camera: bool) -> None:
+        raise NotImplementedError
+
+    def flush(self) -> None:
+        """Send what is held back for coalescing (nothing on links that do not coalesce)."""
 
     def receive(self, warn: RateLimitedLog, t: float = 0.0) -> list:
         raise NotImplementedError
@@ -264,8 +415,12 @@ class Link(LinkBase):
 
     def __init__(self, sysid: int, dests: list[tuple[str, int]], local_port: int = 0,
                  host: str = "127.0.0.1", *, signing: VehicleSigning | None = None, link_id: int = 0,
-                 usb: bool = False):
+                 usb: bool = False, coalesce: bool = False):
         super().__init__(sysid, signing=signing, link_id=link_id, usb=usb)
+        self.coalesce = coalesce
+        self._held: list[bytes] = []  # frames waiting for flush() (coalesce)
+        self._held_bytes = 0
+        self.datagrams = 0  # datagrams sent (one per destination)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.sock.bind((host, local_port))
@@ -284,19 +439,38 @@ class Link(LinkBase):
         return self.sock.fileno()
 
     # ----- sending --------------------------------------------------------------------------------------
-    def send(self, msg, camera: bool = False) -> None:
-        """Pack `msg` (a pymavlink message object) from the autopilot or the camera and send it to every
-        target (signed when the vehicle has a key). During a reply, only within the reply budget."""
-        if not self.enabled or not self.targets:
-            return
-        buf = self._pack(msg, camera)
+    def _open(self) -> bool:
+        return self.enabled and bool(self.targets)
+
+    def _send(self, cls, payload: bytes, camera: bool) -> None:
+        """Frame the message and send it to every target. With `coalesce`, the frame waits for flush() (or
+        goes out with those before it once DATAGRAM_MAX would be exceeded)."""
+        buf = self._pack(cls, payload, camera)
         if buf is None:
             return
+        if self.coalesce:
+            if self._held_bytes + len(buf) > DATAGRAM_MAX:
+                self.flush()
+            self._held.append(buf)
+            self._held_bytes += len(buf)
+            return
+        self._sendto(buf, 1)
+
+    def flush(self) -> None:
+        """Send the frames held back (coalesce), in one datagram per target."""
+        if not self._held:
+            return
+        held = self._held
+        self._held, self._held_bytes = [], 0
+        self._sendto(held[0] if len(held) == 1 else b"".join(held), len(held))
+
+    def _sendto(self, data: bytes, frames: int) -> None:
         for dest in self.targets:
             try:
-                self.sock.sendto(buf, dest)
-                self.sent += 1
-                self.sent_bytes += len(buf)
+                self.sock.sendto(data, dest)
+                self.sent += frames
+                self.sent_bytes += len(data)
+                self.datagrams += 1
             except OSError:
                 # Nobody listening yet (ICMP port unreachable) or a full buffer: UDP semantics, drop it.
                 pass
@@ -316,6 +490,7 @@ class Link(LinkBase):
         return p
 
     def _retarget(self) -> None:
+        self.flush()  # what was sent before the change goes to those it was sent to
         self.targets = list(dict.fromkeys(self.default_dests + list(self.talkers)))
 
     def expire_peers(self, t: float) -> None:
@@ -372,7 +547,7 @@ class Link(LinkBase):
                 continue
             parser = self._parser_for(addr)
             try:
-                msgs = parser.parse_buffer(data) or []
+                msgs = parse_datagram(parser, data)
             except Exception as e:  # pymavlink raises a variety of errors on hostile input
                 self.bad += 1
                 warn.warning((self.sysid, "parse"), "vehicle %d: unparseable datagram from %s: %s",
@@ -398,6 +573,7 @@ class Link(LinkBase):
         return out
 
     def close(self) -> None:
+        self._held.clear()
         self.sock.close()
 
 
@@ -491,19 +667,20 @@ class SerialLink(LinkBase):
         return self.fd
 
     # ----- sending --------------------------------------------------------------------------------------
-    def send(self, msg, camera: bool = False) -> None:
-        """Pack `msg` and write it to the device if it fits the outgoing byte budget at the current sim time;
-        beyond it the frame is dropped whole and counted (a radio has no more air time)."""
-        if not self.enabled or self.broken:
-            return
-        buf = self._pack(msg, camera)
+    def _open(self) -> bool:
+        return self.enabled and not self.broken
+
+    def _send(self, cls, payload: bytes, camera: bool) -> None:
+        """Frame the message and write it to the device if it fits the outgoing byte budget at the current sim
+        time; beyond it the frame is dropped whole and counted (a radio has no more air time)."""
+        buf = self._pack(cls, payload, camera)
         if buf is None:
             return
         n = len(buf)
         if not self.tx_budget.take(self._clock(), n):
             self.tx_dropped += 1
             self.tx_dropped_bytes += n
-            self.tx_dropped_types[msg.get_type()] += 1
+            self.tx_dropped_types[cls.msgname] += 1
             self._warn.warning((self.sysid, "serial budget"), "vehicle %d: %s carries %d bytes/s: frames beyond it "
                                "dropped (%d frames, %d bytes so far)", self.sysid, self.url, int(self.capacity),
                                self.tx_dropped, self.tx_dropped_bytes)

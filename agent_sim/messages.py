@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 from pymavlink.dialects.v20 import common as m
 
 from protocol.geodesy import GeoOrigin, enu_to_geodetic
@@ -18,8 +19,8 @@ from .camera import CameraBank
 from .fleet import MODES, Fleet
 from .telemetry import PREARM, SENSORS, heartbeat
 
-__all__ = ["CAMERA_FLAGS", "Snapshot", "build_stream", "autopilot_version", "camera_information", "camera_settings",
-           "camera_fov_status", "camera_capture_status", "statustext"]
+__all__ = ["CAMERA_FLAGS", "FAST_STREAMS", "Snapshot", "build_stream", "stream_payload", "autopilot_version",
+           "camera_information", "camera_settings", "camera_fov_status", "camera_capture_status", "statustext"]
 
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0 release
 CAPABILITIES = (m.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | m.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -36,18 +37,44 @@ class Snapshot:
         self.fleet, self.origin, self.t = fleet, origin, t
         self.ms = int(t * 1000.0) & 0xFFFFFFFF
         self.home_lla = home_lla  # (N, 3) spawn points, lat, lon [deg], alt [m AMSL]: fixed
-        self.mode = [MODES[k] for k in fleet.mode.tolist()]
-        self.armed = fleet.armed.tolist()
-        self.in_air = (~fleet.landed()).tolist()
-        self._lpos = self._lla = self._att = self._armable = None
+        self._lpos: list | None = None
+        self._lvel: list = []
+        self._lla: list | None = None
+        self._att: list | None = None
+        self._armable: list | None = None
+        self._mode: list | None = None
+        self._armed: list | None = None
+        self._in_air: list | None = None
 
     @classmethod
     def take(cls, fleet: Fleet, origin: GeoOrigin, t: float, home_lla: list | None = None) -> Snapshot:
         return cls(fleet, origin, t, home_lla or enu_to_geodetic(fleet.spawn, origin).tolist())
 
+    @property
+    def mode(self) -> list:  # (N,) Px4Mode
+        if self._mode is None:
+            self._mode = [MODES[k] for k in self.fleet.mode.tolist()]
+        assert self._mode is not None
+        return self._mode
+
+    @property
+    def armed(self) -> list:  # (N,) bool
+        if self._armed is None:
+            self._armed = self.fleet.armed.tolist()
+        assert self._armed is not None
+        return self._armed
+
+    @property
+    def in_air(self) -> list:  # (N,) bool: not landed
+        if self._in_air is None:
+            self._in_air = (~self.fleet.landed()).tolist()
+        assert self._in_air is not None
+        return self._in_air
+
     def _local(self):
         if self._lpos is None:
-            lp, lv = self.fleet.local_ned()
+            f = self.fleet
+            lp, lv = _local_ned(f.pos, f.spawn, f.vel)  # Fleet.local_ned's numbers
             self._lpos, self._lvel = lp.tolist(), lv.tolist()
         return self._lpos, self._lvel
 
@@ -89,8 +116,62 @@ class Snapshot:
         return self._yaw_rate
 
 
+# Fleet.local_ned in one compiled loop: world ENU -> each vehicle's local NED (origin at its spawn point, as
+# PX4's EKF origin), (north, east, down) = (y, x, -z) of position and velocity.
+@njit(cache=True)
+def _local_ned(pos, spawn, vel):
+    n = pos.shape[0]
+    lp = np.empty((n, 3))
+    lv = np.empty((n, 3))
+    for i in range(n):
+        lp[i, 0], lp[i, 1], lp[i, 2] = pos[i, 1] - spawn[i, 1], pos[i, 0] - spawn[i, 0], -(pos[i, 2] - spawn[i, 2])
+        lv[i, 0], lv[i, 1], lv[i, 2] = vel[i, 1], vel[i, 0], -vel[i, 2]
+    return lp, lv
+
+
 def _i32(x: float) -> int:
     return int(max(min(x, 2**31 - 1), -(2**31)))
+
+
+def _wire_packer(cls, names: list[str]):
+    """cls.unpacker.pack, which takes the fields in wire order: checked here to be `names` (so that a
+    pymavlink that orders them otherwise fails at import, not on the wire)."""
+    if list(cls.ordered_fieldnames) != names or any(cls.array_lengths):
+        raise ImportError(f"pymavlink's {cls.msgname} fields are {cls.ordered_fieldnames}, expected {names}")
+    return cls.unpacker.pack
+
+
+_LPOS = m.MAVLink_local_position_ned_message
+_ATT = m.MAVLink_attitude_message
+_GPI = m.MAVLink_global_position_int_message
+_pack_lpos = _wire_packer(_LPOS, ["time_boot_ms", "x", "y", "z", "vx", "vy", "vz"])
+_pack_att = _wire_packer(_ATT, ["time_boot_ms", "roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"])
+_pack_gpi = _wire_packer(_GPI, ["time_boot_ms", "lat", "lon", "alt", "relative_alt", "vx", "vy", "vz", "hdg"])
+FAST_STREAMS = frozenset({m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, m.MAVLINK_MSG_ID_ATTITUDE,
+                          m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT})
+
+
+def stream_payload(msg_id: int, s: Snapshot, i: int) -> tuple[type, bytes]:
+    """The most frequent streams (msg_id in FAST_STREAMS) as (pymavlink class, full payload), without a message
+    object: the same fields as build_stream, packed by the class's own struct (for LinkBase.send_payload)."""
+    if msg_id == m.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+        lp, lv = s._local()
+        p, v = lp[i], lv[i]
+        return _LPOS, _pack_lpos(s.ms, p[0], p[1], p[2], v[0], v[1], v[2])
+    if msg_id == m.MAVLINK_MSG_ID_ATTITUDE:
+        a = s.att[i]
+        return _ATT, _pack_att(s.ms, a[0], a[1], a[2], 0.0, 0.0, s.yaw_rate[i])
+    if msg_id == m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+        return _GPI, _pack_gpi(*_gpi_fields(s, i))
+    raise KeyError(msg_id)
+
+
+def _gpi_fields(s: Snapshot, i: int) -> tuple:
+    g, v, home = s.lla[i], s.lvel[i], s.home_lla[i]
+    hdg = round(math.degrees(s.att[i][2]) % 360.0 * 100) % 36000
+    return (s.ms, _i32(g[0] * 1e7), _i32(g[1] * 1e7), _i32(g[2] * 1e3), _i32((g[2] - home[2]) * 1e3),
+            int(max(min(v[0] * 100, 32767), -32768)), int(max(min(v[1] * 100, 32767), -32768)),
+            int(max(min(v[2] * 100, 32767), -32768)), hdg)
 
 
 def build_stream(msg_id: int, s: Snapshot, i: int):
@@ -99,12 +180,7 @@ def build_stream(msg_id: int, s: Snapshot, i: int):
         p, v = s.lpos[i], s.lvel[i]
         return m.MAVLink_local_position_ned_message(s.ms, p[0], p[1], p[2], v[0], v[1], v[2])
     if msg_id == m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-        g, v, home = s.lla[i], s.lvel[i], s.home_lla[i]
-        hdg = round(math.degrees(s.att[i][2]) % 360.0 * 100) % 36000
-        return m.MAVLink_global_position_int_message(
-            s.ms, _i32(g[0] * 1e7), _i32(g[1] * 1e7), _i32(g[2] * 1e3), _i32((g[2] - home[2]) * 1e3),
-            int(max(min(v[0] * 100, 32767), -32768)), int(max(min(v[1] * 100, 32767), -32768)),
-            int(max(min(v[2] * 100, 32767), -32768)), hdg)
+        return m.MAVLink_global_position_int_message(*_gpi_fields(s, i))
     if msg_id == m.MAVLINK_MSG_ID_ATTITUDE:
         a = s.att[i]
         return m.MAVLink_attitude_message(s.ms, a[0], a[1], a[2], 0.0, 0.0, s.yaw_rate[i])

@@ -8,6 +8,10 @@ lockstep a setpoint sent before a `step` request is always in force during that 
 Signing (`SimConfig.signing_keys`, or SETUP_SIGNING on a vehicle's USB link) and the bounds on what the
 vehicles read and send are in `agent_sim.link`; the control port's token in `agent_sim.control`.
 
+Datagrams: in lockstep (or with `SimConfig.coalesce`) a vehicle's UDP links hold back what they send and the
+simulator flushes them at the end of every step (real time: every tick) and after answering what it read, so
+a step's frames to one destination travel in one datagram or a few (`link.DATAGRAM_MAX`), not one each.
+
 A vehicle in `SimConfig.serial` has its MAVLink link on a serial device instead of UDP (`link.SerialLink`:
 a pseudo-terminal made here, or an existing device), with the radio's byte budget in sim time; its file
 descriptor is waited on with the sockets and read without blocking, in lockstep too.
@@ -95,6 +99,9 @@ class SimConfig:
     usb_base_port: int = 0  # vehicle i's USB link (SETUP_SIGNING) on 127.0.0.1:(P+i); 0: none
     control_token: str | None = field(default=None, repr=False)  # required in every control request
     serial: dict[int, SerialSpec] = field(default_factory=dict)  # sysid -> its link on a serial device
+    # Several frames per UDP datagram (link.DATAGRAM_MAX): True, False, or None = in lockstep only (in real
+    # time every frame is its own datagram, as PX4 sends them).
+    coalesce: bool | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed_up) and 0 < self.speed_up <= 1000):
@@ -160,10 +167,14 @@ class Simulator:
         self.cam_moving_due = np.zeros(n)
         self.links: list[LinkBase] = []
         self.usb: list[Link] = []
+        self.coalesce = cfg.lockstep if cfg.coalesce is None else bool(cfg.coalesce)
+        self._held: list[Link] = []  # the links that coalesce (flushed by flush_links)
         keys = cfg.signing_keys * n if len(cfg.signing_keys) == 1 else list(cfg.signing_keys)
         self.signing = [VehicleSigning(keys[i] if keys else None) for i in range(n)]
         self.param_next = np.full(n, -1, dtype=np.int64)  # next index of a parameter list being streamed
         self.param_credit = np.zeros(n)
+        self._params_streaming = False  # some vehicle's parameter list is being streamed
+        self._cam_hb_earliest = 0.0  # the earliest of cam_hb_due
         self.peers_due = 0.0
         self.sel = selectors.DefaultSelector()
         self.stop_requested = False
@@ -191,13 +202,17 @@ class Simulator:
                              "pseudo-terminal" if spec.device is None else "serial device", link.device, spec.baud,
                              spec.baud // 10, f": a client opens {link.url}" if spec.device is None else "")
                 else:
-                    link = Link(i + 1, dests, local, signing=self.signing[i])
+                    link = Link(i + 1, dests, local, signing=self.signing[i], coalesce=self.coalesce)
+                    if self.coalesce:
+                        self._held.append(link)
                 self.links.append(link)
                 self.sel.register(link, selectors.EVENT_READ, i)
                 if cfg.usb_base_port:
                     usb = Link(i + 1, [], cfg.usb_base_port + i, signing=self.signing[i], link_id=USB_LINK_ID,
-                               usb=True)
+                               usb=True, coalesce=self.coalesce)
                     self.usb.append(usb)
+                    if self.coalesce:
+                        self._held.append(usb)
                     self.sel.register(usb.sock, selectors.EVENT_READ, ("usb", i))
             if self.control:
                 self.sel.register(self.control.sock, selectors.EVENT_READ, "control")
@@ -219,6 +234,12 @@ class Simulator:
 
     def _now(self) -> float:
         return self.t
+
+    def flush_links(self) -> None:
+        """Send what the coalescing links hold (end of a step or tick, after answering what was read)."""
+        for lk in self._held:
+            if lk._held:
+                lk.flush()
 
     @property
     def serial_links(self) -> list[SerialLink]:
@@ -288,6 +309,7 @@ class Simulator:
         log.warning("fault at t=%.3f s: vehicle %d %s", self.t, f.sysid,
                     "removed" if f.kind == "remove" else "silenced")
         self.silenced[i] = True
+        self.links[i].flush()  # what it sent before the fault goes out
         self.links[i].enabled = False
         if f.kind == "remove":
             self.fleet.frozen[i] = True
@@ -311,6 +333,21 @@ class Simulator:
         for i, link in enumerate(self.links):
             self._read_link(i, link)
 
+    def _read_ready(self) -> None:
+        """Before each tick of a step: read_links, but only the links that have something waiting (one
+        system call to learn which, not one read per link). USB links first, as in read_links; with serial
+        links, read_links itself (their receive also writes what waits for the device)."""
+        if self.cfg.serial:
+            self.read_links()
+            return
+        ready = [key.data for key, _ in self.sel.select(0)]
+        for tag in ready:
+            if isinstance(tag, tuple):
+                self._read_usb(tag[1], self.usb[tag[1]])
+        for tag in ready:
+            if isinstance(tag, int):
+                self._read_link(tag, self.links[tag])
+
     def _read_link(self, i: int, link: LinkBase) -> None:
         msgs = link.receive(self.warn, self.t)
         if isinstance(link, SerialLink) and link.broken and link.fd >= 0:
@@ -318,6 +355,8 @@ class Simulator:
                 self.sel.unregister(link)
             except (KeyError, ValueError):
                 pass
+        if not msgs:
+            return
         for msg in msgs:
             link.begin_reply(self.t)  # what the handler sends answers msg: within the reply budget
             try:
@@ -361,42 +400,55 @@ class Simulator:
         while self.faults and self.faults[0].at <= self.t + 1e-9:
             self.apply_fault(self.faults.pop(0))
         dt = self.dt
-        events = self.fleet.step(self.t, dt)
-        self.t = (self.ticks + 1) * dt
+        fleet = self.fleet
+        events = fleet.step(self.t, dt)
+        self.t = t = (self.ticks + 1) * dt
         self.ticks += 1
-        notices, self.fleet.notices = self.fleet.notices, []
-        for k, severity, text in notices:
-            log.info("t=%.2f s vehicle %d: %s", self.t, k + 1, text)
-            self.send_statustext(k, severity, text)
+        if fleet.notices:
+            notices, fleet.notices = fleet.notices, []
+            for k, severity, text in notices:
+                log.info("t=%.2f s vehicle %d: %s", t, k + 1, text)
+                self.send_statustext(k, severity, text)
         for ev in events:
-            log.info("t=%.2f s vehicle %d -> %s (%s)", self.t, ev.i + 1, ev.mode.label, ev.reason)
+            log.info("t=%.2f s vehicle %d -> %s (%s)", t, ev.i + 1, ev.mode.label, ev.reason)
             if not self.silenced[ev.i]:
                 self.send_heartbeat(ev.i)
         changed, settled = self.cams.step(dt)
+        zooming = changed is not self.cams._still
         live = ~self.silenced
-        due = self.streams.due(self.t, live)
-        snap = self.snapshot() if len(due) or changed.any() else None
-        for i, k in due.tolist():
+        due = self.streams.due(t, live)
+        snap = self.snapshot() if len(due) or zooming else None
+        if len(due):
             assert snap is not None
-            msg = messages.build_stream(STREAM_IDS[k], snap, i)
-            self.links[i].send(msg)
-            if self.usb and STREAM_IDS[k] == m.MAVLINK_MSG_ID_HEARTBEAT:
-                self.usb[i].send(msg)
-        self._stream_params()
-        if self.t >= self.peers_due:
-            self.peers_due = self.t + PEER_CHECK_PERIOD
+            links, usb, fast = self.links, self.usb, messages.FAST_STREAMS
+            for i, k in due.tolist():
+                mid = STREAM_IDS[k]
+                if mid in fast:
+                    links[i].send_payload(*messages.stream_payload(mid, snap, i))
+                    continue
+                msg = messages.build_stream(mid, snap, i)
+                links[i].send(msg)
+                if usb and mid == m.MAVLINK_MSG_ID_HEARTBEAT:
+                    usb[i].send(msg)
+        if self._params_streaming:
+            self._stream_params()
+        if t >= self.peers_due:
+            self.peers_due = t + PEER_CHECK_PERIOD
             for lk in self.links + self.usb:
-                lk.expire_peers(self.t)
+                lk.expire_peers(t)
         # Camera: heartbeat at 1 Hz, state while zooming (5 Hz) and once when the zoom settles.
-        for i in np.flatnonzero(live & (self.cam_hb_due <= self.t + 1e-9)):
-            self.links[i].send(camera_heartbeat(), camera=True)
-            self.cam_hb_due[i] = self.t + 1.0
-        moving_due = changed & (self.cam_moving_due <= self.t + 1e-9)
-        for i in np.flatnonzero(live & (settled | moving_due)):
-            self.send_camera_state(int(i), snap)
-            self.cam_moving_due[i] = self.t + CAMERA_MOVING_PERIOD
+        if t + 1e-9 >= self._cam_hb_earliest:
+            for i in np.flatnonzero(live & (self.cam_hb_due <= t + 1e-9)):
+                self.links[i].send(camera_heartbeat(), camera=True)
+                self.cam_hb_due[i] = t + 1.0
+            self._cam_hb_earliest = float(self.cam_hb_due.min())
+        if zooming:
+            moving_due = changed & (self.cam_moving_due <= t + 1e-9)
+            for i in np.flatnonzero(live & (settled | moving_due)):
+                self.send_camera_state(int(i), snap)
+                self.cam_moving_due[i] = t + CAMERA_MOVING_PERIOD
         if self.zenoh is not None:
-            for i in np.flatnonzero(live & (self.cam_pub_due <= self.t + 1e-9)):
+            for i in np.flatnonzero(live & (self.cam_pub_due <= t + 1e-9)):
                 self.publish_zoom(int(i))
         self.tick_cost.append(time.perf_counter() - t0)
 
@@ -407,9 +459,11 @@ class Simulator:
         if self.param_next[i] < 0:
             self.param_next[i] = 0
             self.param_credit[i] = 0.0
+            self._params_streaming = True
 
     def _stream_params(self) -> None:
         if not (self.param_next >= 0).any():
+            self._params_streaming = False
             return
         names = self.params.names
         for i in np.flatnonzero(self.param_next >= 0).tolist():
@@ -433,8 +487,9 @@ class Simulator:
             end = self.t + req["dt"] - 1e-9
             n0 = self.ticks
             while self.t < end:
-                self.read_links()
+                self._read_ready()  # everything received before the request is in force from the first tick
                 self.tick()
+            self.flush_links()  # the reply follows the telemetry of the last tick
             return {"t": self.t, "ticks": self.ticks - n0}
         if op == "status":
             return {"t": self.t, "lockstep": self.cfg.lockstep, "vehicles": self.n,
@@ -480,6 +535,7 @@ class Simulator:
                 "tick_ms": {"median": 1e3 * statistics.median(cost) if cost else None,
                             "p99": 1e3 * pct(cost, 0.99) if cost else None},
                 "sent": sum(lk.sent for lk in self.links), "sent_bytes": sum(lk.sent_bytes for lk in self.links),
+                "datagrams": sum(getattr(lk, "datagrams", 0) for lk in self.links), "coalesce": self.coalesce,
                 "received": sum(lk.received for lk in self.links), "bad": sum(lk.bad for lk in self.links),
                 "dropped": sum(lk.dropped for lk in self.links + self.usb),
                 "replies_dropped": sum(lk.replies_dropped for lk in self.links),
@@ -516,6 +572,8 @@ class Simulator:
                 self._read_usb(tag[1], self.usb[tag[1]])
             else:
                 self._read_link(tag, self.links[tag])
+        if self._held:
+            self.flush_links()  # the answers to what was read go out now
 
     def _read_watch(self, fd: int) -> None:
         try:
@@ -554,6 +612,8 @@ class Simulator:
             self._dispatch(0)
             self.lateness.append(now - deadline)
             self.tick()
+            if self._held:
+                self.flush_links()
             k += 1
             if time.monotonic() - (start + k * period) > 1.0:
                 # More than a second behind: resynchronise instead of bursting through the backlog.

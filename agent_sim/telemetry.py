@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 from pymavlink.dialects.v20 import common as m
 
 from protocol.px4 import MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAV_MODE_FLAG_SAFETY_ARMED, Px4Mode
@@ -70,6 +71,9 @@ class Streams:
         self.interval = np.tile(self.default_interval, (n, 1))
         # Stagger the first sends so N vehicles do not burst in the same tick.
         self.next_due = np.tile(np.zeros(len(STREAM_IDS)), (n, 1)) + (np.arange(n)[:, None] % 10) * 1e-3
+        self._earliest = 0.0  # at most the earliest of next_due: before it nothing is due (a tick's shortcut)
+        self._none = np.empty((0, 2), dtype=np.intp)
+        _due(np.zeros((1, 1)), np.ones((1, 1)), np.zeros(1, dtype=np.bool_), 0.0)  # compiled (or loaded) now
 
     def set_interval_us(self, i: int, msg_id: int, interval_us: float, now: float) -> bool:
         """MAV_CMD_SET_MESSAGE_INTERVAL semantics: -1 off, 0 default, > 0 interval [us]. False if unknown."""
@@ -85,6 +89,7 @@ class Streams:
         else:
             self.interval[i, k] = interval_us * 1e-6
         self.next_due[i, k] = now
+        self._earliest = min(self._earliest, now)
         return True
 
     def interval_us(self, i: int, msg_id: int) -> int | None:
@@ -95,12 +100,33 @@ class Streams:
         return -1 if math.isinf(iv) else round(iv * 1e6)
 
     def due(self, t: float, live: np.ndarray) -> np.ndarray:
-        """(vehicle, column) pairs due at sim time t among live vehicles, shape=(K, 2); advances the clock."""
-        due = (self.next_due <= t + 1e-9) & live[:, None]
-        if not due.any():
-            return np.empty((0, 2), dtype=np.intp)
-        nxt = self.next_due + self.interval
-        # After a stall, do not burst to catch up: the next one is one interval from now.
-        nxt = np.where(nxt <= t, t + self.interval, nxt)
-        self.next_due = np.where(due, nxt, self.next_due)
-        return np.argwhere(due)
+        """(vehicle, column) pairs due at sim time t among live vehicles, shape=(K, 2); advances the clock.
+        (Whoever changes next_due other than through set_interval_us must lower `_earliest` with it.)"""
+        if t + 1e-9 < self._earliest:
+            return self._none
+        pairs, self._earliest = _due(self.next_due, self.interval, live, t)
+        return pairs
+
+
+# Streams.due in one compiled loop: the due (vehicle, column) pairs in row-major order (np.argwhere's),
+# next_due advanced in place by one interval (after a stall: one interval from t, no burst), and the
+# earliest next_due left.
+@njit(cache=True)
+def _due(next_due, interval, live, t):
+    n, k = next_due.shape
+    pairs = np.empty((n * k, 2), dtype=np.intp)
+    m = 0
+    for i in range(n):
+        if not live[i]:
+            continue
+        for j in range(k):
+            if next_due[i, j] <= t + 1e-9:
+                nxt = next_due[i, j] + interval[i, j]
+                next_due[i, j] = t + interval[i, j] if nxt <= t else nxt
+                pairs[m, 0], pairs[m, 1] = i, j
+                m += 1
+    earliest = np.inf
+    for i in range(n):
+        for j in range(k):
+            earliest = min(earliest, next_due[i, j])
+    return pairs[:m], earliest

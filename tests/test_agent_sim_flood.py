@@ -42,9 +42,13 @@ def drain():
             d = s.recv(65535)
         except BlockingIOError:
             return
-        got["frames"] += 1; got["bytes"] += len(d)
-        if len(d) > 9 and d[0] == 0xFD and (d[7] | d[8] << 8) == 22:
-            got["param_frames"] += 1; got["param_bytes"] += len(d)
+        k = 0
+        while k + 12 <= len(d) and d[k] == 0xFD:  # every frame of the datagram (agent-sim may coalesce them)
+            size = 12 + d[k + 1] + (13 if d[k + 2] & 1 else 0)
+            got["frames"] += 1; got["bytes"] += size
+            if (d[k + 7] | d[k + 8] << 8) == 22:
+                got["param_frames"] += 1; got["param_bytes"] += size
+            k += size
 # A GCS heartbeat first: the flooder is a peer the vehicle answers (the worst case).
 s.sendto(frame(p.heartbeat_encode(6, 8, 0, 0, 4)), dest)
 time.sleep(0.3)
@@ -165,7 +169,7 @@ def test_telemetry_goes_only_to_configured_and_heartbeat_peers_at_most_four():
             g.send(_frame(P, P.heartbeat_encode(6, 8, 0, 0, 4)))
         for _ in range(12):
             step()
-        heard = [len(g.received()) for g in gcs]
+        heard = [len(g.received_frames()) for g in gcs]
         assert all(h > 10 for h in heard[:4]) and heard[4:] == [0, 0], heard
         assert sim.ctl.status()["stats"]["peers_refused"] >= 2
         # Peers whose heartbeats stop are dropped after 10 s; then a waiting one is answered.
@@ -177,7 +181,7 @@ def test_telemetry_goes_only_to_configured_and_heartbeat_peers_at_most_four():
         gcs[5].send(_frame(P, P.heartbeat_encode(6, 8, 0, 0, 4)))
         for _ in range(12):
             step()
-        heard = [len(g.received()) for g in gcs]
+        heard = [len(g.received_frames()) for g in gcs]
         assert heard[0] > 10 and heard[1:4] == [0, 0, 0] and heard[5] > 10, heard
         for s in gcs + [quiet]:
             s.close()

@@ -171,7 +171,7 @@ def test_setup_signing_only_over_the_usb_link():
         # MAVProxy and pymavlink's wait_heartbeat need), and the key is set.
         usb.send(_frame(P, P.heartbeat_encode(6, 8, 0, 0, 4)))
         sim.ctl.advance(1.1, 0.1)
-        heard = usb.received()
+        heard = usb.received_frames()
         assert heard and all(f[0] == 0xFD and f[7] == 0 for f in heard)  # heartbeats only
         usb.send(_setup(P, KEY))
         step()

@@ -8,7 +8,8 @@
    median rate >= 49 Hz, no resynchronisation.
 2. Lockstep: 4 vehicles, 50 Hz LOCAL_POSITION_NED, stepped by 0.02, 0.05 or 0.1 s with a setpoint to
    each vehicle per step, physics at 100 or 50 Hz; reported: simulated seconds per wall second (target >= 50;
-   issue 12: >= 100 at 0.05 s steps on 100 Hz physics).
+   issue 12: >= 100 at 0.05 s steps on 100 Hz physics) and the datagrams one vehicle's client receives per
+   step (agent-sim coalesces a step's frames in lockstep; the LPOS count reads every frame of a datagram).
 3. A `gcs simulate` step (gcs.simulate.simulate, in this process) with and without its hole counting and
    logging, for the paper mission and lattice teams of 64 and 100 (bench_core.team_mission) at 0.05 m:
    'bare' = the team step and the integration (`step_metrics` replaced by a stub returning zeros, no log),
@@ -18,7 +19,7 @@
    Target (issue 12): full within 10 % of bare.
 
     python tools/bench_sim.py [--sizes 25,50,100,150] [--seconds 8] [--only realtime lockstep simulate]
-                              [--sim-agents 4 64 100] [--sim-seconds 1.0] [--json FILE]
+                              [--lockstep-same-core] [--sim-agents 4 64 100] [--sim-seconds 1.0] [--json FILE]
 """
 
 from __future__ import annotations
@@ -52,15 +53,18 @@ LPOS = m.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 TOKEN = secrets.token_hex(16)  # the simulator's control token (given in its environment)
 
 
-def _start(n: int, lockstep: bool, tick_hz: float = 100.0) -> tuple[subprocess.Popen, int, dict]:
+def _start(n: int, lockstep: bool, tick_hz: float = 100.0, same_core: bool = False) -> tuple[subprocess.Popen, int,
+                                                                                                dict]:
     base, ctl = free_udp_block(n), free_port()
     args = [sys.executable, "-m", "agent_sim", "-n", str(n), "--base-port", str(base), "--gcs-port", "0",
             "--control-port", str(ctl), "--log-level", "WARNING", "--tick-hz", str(tick_hz)]
     args += ["--lockstep"] if lockstep else []
     cpus = sorted(os.sched_getaffinity(0))
     # Real time: the simulator gets one core, this client the other. Lockstep alternates between the two
-    # processes, so pinning would only add cross-core wake-ups.
-    pin = len(cpus) > 1 and not lockstep
+    # processes: by default neither is pinned (as `gcs run --sim` runs); `same_core` puts both on one core,
+    # which spares every request and reply a wake-up of the other core (on a 2-vCPU VM, idle, a control round
+    # trip took 150 us unpinned and 55 us on one core).
+    pin = len(cpus) > 1 and (not lockstep or same_core)
     pre = (lambda: os.sched_setaffinity(0, {cpus[0]})) if pin else None
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
                             preexec_fn=pre, env=dict(os.environ, **{TOKEN_ENV: TOKEN}))
@@ -69,7 +73,7 @@ def _start(n: int, lockstep: bool, tick_hz: float = 100.0) -> tuple[subprocess.P
         proc.kill()
         raise RuntimeError(f"simulator did not start: {line!r}")
     if pin:
-        os.sched_setaffinity(0, set(cpus[1:]))
+        os.sched_setaffinity(0, {cpus[0]} if lockstep else set(cpus[1:]))
     return proc, ctl, json.loads(line[len("agent-sim ready "):])
 
 
@@ -93,8 +97,20 @@ def _frames(ready: dict):
     return rate, sp
 
 
-def _msgid(d: bytes) -> int:
-    return d[7] | d[8] << 8 | d[9] << 16 if d[0] == 0xFD and len(d) >= 12 else (d[5] if len(d) > 6 else -1)
+def _msgids(d: bytes) -> list[int]:
+    """The message ids of the frames in datagram d, read from their headers (a datagram may hold several:
+    agent-sim coalesces a step's frames in lockstep). Not a parser: no CRC or signature check."""
+    ids, k, n = [], 0, len(d)
+    while k < n:
+        if d[k] == 0xFD and k + 12 <= n:  # MAVLink 2: 10-byte header, payload, CRC, signature if flagged
+            ids.append(d[k + 7] | d[k + 8] << 8 | d[k + 9] << 16)
+            k += 12 + d[k + 1] + (13 if d[k + 2] & 1 else 0)
+        elif d[k] == 0xFE and k + 8 <= n:  # MAVLink 1
+            ids.append(d[k + 5])
+            k += 8 + d[k + 1]
+        else:
+            break
+    return ids
 
 
 def real_time(n: int, seconds: float) -> dict:
@@ -132,11 +148,12 @@ def real_time(n: int, seconds: float) -> dict:
                 s = key.fileobj
                 while True:
                     try:
-                        d = s.recv(2048)
+                        d = s.recv(65535)
                     except BlockingIOError:
                         break
-                    if _msgid(d) == LPOS:
-                        counts[key.data] += 1
+                    lpos = _msgids(d).count(LPOS)
+                    if lpos:
+                        counts[key.data] += lpos
                         if key.data == 0 and started:
                             t = time.monotonic()
                             if last0 is not None:
@@ -164,8 +181,8 @@ def real_time(n: int, seconds: float) -> dict:
         os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
 
 
-def lockstep(n: int, sim_seconds: float, dt: float = 0.02, tick_hz: float = 100.0) -> dict:
-    proc, ctl_port, ready = _start(n, lockstep=True, tick_hz=tick_hz)
+def lockstep(n: int, sim_seconds: float, dt: float = 0.02, tick_hz: float = 100.0, same_core: bool = False) -> dict:
+    proc, ctl_port, ready = _start(n, lockstep=True, tick_hz=tick_hz, same_core=same_core)
     try:
         socks = _sockets(ready)
         dests = [("127.0.0.1", p) for p in ready["local_ports"]]
@@ -173,7 +190,7 @@ def lockstep(n: int, sim_seconds: float, dt: float = 0.02, tick_hz: float = 100.
         for k, s in enumerate(socks):
             s.sendto(rate[k], dests[k])
         ctl = SimControlClient(ctl_port, timeout=5.0, token=TOKEN)
-        received = 0
+        received = datagrams = 0
         steps = round(sim_seconds / dt)
         w0 = time.perf_counter()
         t = 0.0
@@ -184,15 +201,17 @@ def lockstep(n: int, sim_seconds: float, dt: float = 0.02, tick_hz: float = 100.
             for s in socks:
                 while True:
                     try:
-                        d = s.recv(2048)
+                        d = s.recv(65535)
                     except BlockingIOError:
                         break
-                    received += _msgid(d) == LPOS
+                    received += _msgids(d).count(LPOS)
+                    datagrams += 1
         wall = time.perf_counter() - w0
         ctl.close()
         return {"vehicles": n, "sim_seconds": t, "wall_seconds": wall, "speed_up": t / wall, "step_dt": dt,
-                "tick_hz": tick_hz,
-                "lpos_per_vehicle_hz": received / n / t}
+                "same_core": same_core,
+                "tick_hz": tick_hz, "lpos_per_vehicle_hz": received / n / t,
+                "datagrams_per_vehicle_step": datagrams / n / steps}
     finally:
         proc.terminate()
         proc.wait(timeout=10)
@@ -256,6 +275,8 @@ def main() -> int:
                     default=["realtime", "lockstep", "simulate"])
     ap.add_argument("--sim-agents", type=int, nargs="+", default=[4, 64, 100])
     ap.add_argument("--sim-seconds", type=float, default=1.0, help="simulated seconds per gcs simulate run")
+    ap.add_argument("--lockstep-same-core", action="store_true",
+                    help="lockstep: run the simulator and this client on one core (default: unpinned)")
     ap.add_argument("--json", help="write the results to this file")
     a = ap.parse_args()
     console = Console(width=160)
@@ -279,16 +300,20 @@ def main() -> int:
         # Step sizes: 0.02 s (50 Hz control), 0.05 s (the paper mission's 20 Hz, what `gcs run --sim` steps),
         # 0.1 s; physics ticks at the default 100 Hz and at 50 Hz.
         # Each: the median of three runs of 30 s of sim time (one run is under a second of wall time).
-        ls = [sorted((lockstep(4, 30.0, dt, hz) for _ in range(3)), key=lambda r: r["speed_up"])[1]
+        one = a.lockstep_same_core
+        ls = [sorted((lockstep(4, 30.0, dt, hz, one) for _ in range(3)), key=lambda r: r["speed_up"])[1]
               for hz in (100.0, 50.0) for dt in (0.02, 0.05, 0.1)]
         out["lockstep"] = ls
-        t = Table(title="Lockstep, 4 vehicles, 50 Hz LOCAL_POSITION_NED, one setpoint per vehicle per step")
-        for col in ("tick Hz", "step dt s", "sim s", "wall s", "x real time", "LPOS Hz", "target", "status"):
+        t = Table(title="Lockstep, 4 vehicles, 50 Hz LOCAL_POSITION_NED, one setpoint per vehicle per step"
+                  + (", simulator and client on one core" if one else ""))
+        for col in ("tick Hz", "step dt s", "sim s", "wall s", "x real time", "LPOS Hz", "dgrams/step", "target",
+                    "status"):
             t.add_column(col, justify="right")
         for r in ls:
             target = TARGET_LOCKSTEP_12 if (r["tick_hz"], r["step_dt"]) == (100.0, 0.05) else TARGET_LOCKSTEP
             t.add_row(f"{r['tick_hz']:.0f}", f"{r['step_dt']:.2f}", f"{r['sim_seconds']:.1f}",
                       f"{r['wall_seconds']:.2f}", f"{r['speed_up']:.1f}", f"{r['lpos_per_vehicle_hz']:.1f}",
+                      f"{r['datagrams_per_vehicle_step']:.2f}",
                       f">= {target:g}", "met" if r["speed_up"] >= target else "not met")
         console.print(t)
     if "simulate" in a.only:

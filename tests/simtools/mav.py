@@ -160,7 +160,12 @@ class Attacker:
             except ConnectionRefusedError:  # an ICMP port unreachable for an earlier datagram: nobody there
                 pass
 
+    def received_frames(self) -> list[bytes]:
+        """The MAVLink frames in what has arrived (a datagram may hold several: agent-sim coalesces in lockstep)."""
+        return [f for d in self.received() for f in split_frames(d)]
+
     def received(self) -> list[bytes]:
+        """The datagrams that have arrived."""
         got = []
         while True:
             try:
@@ -172,6 +177,23 @@ class Attacker:
 
     def close(self) -> None:
         self.sock.close()
+
+
+def split_frames(datagram: bytes) -> list[bytes]:
+    """The MAVLink frames of one datagram, cut by their headers' lengths (no CRC check: parse them for that);
+    what is left after the last whole frame, if anything, comes last as it is."""
+    out, k, n = [], 0, len(datagram)
+    while k < n:
+        b = datagram[k]
+        if b == 0xFD and k + 3 <= n:
+            size = 12 + datagram[k + 1] + (13 if datagram[k + 2] & 1 else 0)
+        elif b == 0xFE and k + 2 <= n:
+            size = 8 + datagram[k + 1]
+        else:
+            size = n - k
+        out.append(datagram[k:k + size])
+        k += size
+    return out
 
 
 def frame(p, msg) -> bytes:
