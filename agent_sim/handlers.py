@@ -326,7 +326,7 @@ def _camera_command(sim: Simulator, i: int, cmd: int, p: list[float], r: _Reply)
             cams.command(i, kind, value)
         except ValueError as e:
             return r.refuse(MavResult.DENIED, f"Zoom denied: {e}")
-        sim.after_ack(lambda: sim.send_camera_state(i))
+        sim.after_ack(lambda: sim.report_camera(i))
         return MavResult.ACCEPTED
     mid: int | None = {int(MavCmd.REQUEST_CAMERA_INFORMATION): m.MAVLINK_MSG_ID_CAMERA_INFORMATION,
                        int(MavCmd.REQUEST_CAMERA_SETTINGS): m.MAVLINK_MSG_ID_CAMERA_SETTINGS,

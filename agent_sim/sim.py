@@ -164,7 +164,8 @@ class Simulator:
         self.faults = sorted(cfg.faults, key=lambda f: f.at)
         self.cam_hb_due = np.zeros(n)
         self.cam_pub_due = np.zeros(n)
-        self.cam_moving_due = np.zeros(n)
+        self.cam_moving_due = np.zeros(n)  # [s sim] camera i's state goes out no earlier than this
+        self.cam_pending = np.zeros(n, dtype=bool)  # a report asked for before cam_moving_due: sent then
         self.links: list[LinkBase] = []
         self.usb: list[Link] = []
         self.coalesce = cfg.lockstep if cfg.coalesce is None else bool(cfg.coalesce)
@@ -283,6 +284,18 @@ class Simulator:
             m.MAVLINK_MSG_ID_CAMERA_CAPTURE_STATUS: lambda: messages.camera_capture_status(ms),
             m.MAVLINK_MSG_ID_HEARTBEAT: camera_heartbeat,
         }.get(mid)
+
+    def report_camera(self, i: int, snap: messages.Snapshot | None = None) -> None:
+        """Camera i's state (`send_camera_state`) now, or at the end of its CAMERA_MOVING_PERIOD if it was
+        sent less than that ago: at most 5 Hz however often it is commanded, and the last change always
+        reported (a zoom command every control step, 20 Hz, would otherwise make the camera answer each
+        command and each settling, about 35 Hz, half of what a vehicle sends in a mission)."""
+        if self.cam_moving_due[i] <= self.t + 1e-9:
+            self.send_camera_state(i, snap)
+            self.cam_moving_due[i] = self.t + CAMERA_MOVING_PERIOD
+            self.cam_pending[i] = False
+        else:
+            self.cam_pending[i] = True
 
     def send_camera_state(self, i: int, snap: messages.Snapshot | None = None) -> None:
         """CAMERA_SETTINGS and CAMERA_FOV_STATUS of camera i, and its zoom state on zenoh."""
@@ -436,17 +449,19 @@ class Simulator:
             self.peers_due = t + PEER_CHECK_PERIOD
             for lk in self.links + self.usb:
                 lk.expire_peers(t)
-        # Camera: heartbeat at 1 Hz, state while zooming (5 Hz) and once when the zoom settles.
+        # Camera: heartbeat at 1 Hz; its state when a zoom is commanded, while it moves and when it settles,
+        # at most every CAMERA_MOVING_PERIOD (`report_camera`: what comes sooner waits for the period's end).
         if t + 1e-9 >= self._cam_hb_earliest:
             for i in np.flatnonzero(live & (self.cam_hb_due <= t + 1e-9)):
                 self.links[i].send(camera_heartbeat(), camera=True)
                 self.cam_hb_due[i] = t + 1.0
             self._cam_hb_earliest = float(self.cam_hb_due.min())
         if zooming:
-            moving_due = changed & (self.cam_moving_due <= t + 1e-9)
-            for i in np.flatnonzero(live & (settled | moving_due)):
-                self.send_camera_state(int(i), snap)
-                self.cam_moving_due[i] = t + CAMERA_MOVING_PERIOD
+            for i in np.flatnonzero(live & (settled | changed)):
+                self.report_camera(int(i), snap)
+        if self.cam_pending.any():
+            for i in np.flatnonzero(live & self.cam_pending & (self.cam_moving_due <= t + 1e-9)):
+                self.report_camera(int(i), snap)
         if self.zenoh is not None:
             for i in np.flatnonzero(live & (self.cam_pub_due <= t + 1e-9)):
                 self.publish_zoom(int(i))

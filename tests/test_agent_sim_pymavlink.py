@@ -273,6 +273,32 @@ def test_zoom_focal_length_settings_and_hfov(sim2):
     assert v[0]["position"] == [10.0, -5.0, 0.0] and v[1]["id"] == 8  # on the ground below the agent
 
 
+def test_camera_state_at_most_5_hz_under_a_zoom_command_every_step(sim2):
+    """A supervisor commands the zoom every control step (20 Hz), each a small move that settles within the
+    step: every command is acknowledged, the camera's state comes at most every 0.2 s (not an answer per
+    command and per settling), and the last change is reported."""
+    sim, cli, _ = sim2
+    cli.drain()
+    t0 = sim.ctl.ping()["t"]
+    for k in range(1, 41):  # 4 -> 6 mm in 0.05 mm steps at 20 Hz (1 mm/s, the lens moves 2 mm/s)
+        cli.conn.mav.command_long_send(1, 100, 531, 0, 3, 4.0 + 0.05 * k, 0, 0, 0, 0, 0)
+        sim.ctl.step(0.05)
+        cli.drain()
+    sim.ctl.advance(1.0, 0.05)
+    cli.drain()
+    ours = [m for m in cli.log if m.get_srcSystem() == 1 and m.get_srcComponent() == 100]
+    acks = [m for m in ours if m.get_type() == "COMMAND_ACK" and m.command == 531]
+    settings = [m for m in ours if m.get_type() == "CAMERA_SETTINGS"]
+    fovs = [m for m in ours if m.get_type() == "CAMERA_FOV_STATUS"]
+    assert len(acks) == 40 and all(a.result == 0 for a in acks)
+    span = sim.ctl.ping()["t"] - t0  # 3 s, of which 2 s commanded
+    assert 8 <= len(settings) <= 2.0 / 0.2 + 2 and len(fovs) == len(settings)
+    stamps = [m.time_boot_ms / 1000 for m in settings]
+    assert min(b - a for a, b in zip(stamps, stamps[1:], strict=False)) >= 0.2 - 1e-6 and span == pytest.approx(3.0)
+    assert settings[-1].zoomLevel == pytest.approx(25.0, abs=1e-3)  # 6 mm of 4..12: the final state reported
+    assert sim.ctl.truth()["vehicles"][0]["focal_length"] == pytest.approx(6.0)
+
+
 def test_two_vehicles_each_obey_only_their_target_system(sim2):
     sim, cli, step = sim2
     ports = sim.ready["local_ports"]

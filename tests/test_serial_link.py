@@ -332,10 +332,10 @@ def test_gcs_run_flies_a_team_over_serial_links(tmp_path, signed):
     mission's `[[agents]] mavlink = "serial:/dev/pts/N:57600"` from agent-sim's ready line, and `gcs run` (no
     --sim: external vehicles) flies it: exit 0, every agent landed, every step in the mission log, the
     traffic within the radios' budget, whole frames only. What the vehicles send during the mission
-    (LOCAL_POSITION_NED at 40 Hz, the camera's answers to every step's zoom command: COMMAND_ACK, and
-    CAMERA_SETTINGS and CAMERA_FOV_STATUS, again when the zoom settles) is about 96 % of the budget unsigned:
-    a few frames may go in bursts. Signed (13 more bytes a frame) it is more than the radio carries: agent-sim
-    drops what does not fit, whole frames, and the flight still completes; the figures say how much."""
+    (LOCAL_POSITION_NED at 40 Hz, the COMMAND_ACK of every step's zoom command, the camera's CAMERA_SETTINGS
+    and CAMERA_FOV_STATUS at 5 Hz) is about half of the budget unsigned, two thirds signed (13 more bytes a
+    frame); a late step answered at once may still burst past it: agent-sim drops what does not fit, whole
+    frames, and the flight still completes; the figures say how much."""
     baud = 57600
     key = secrets.token_bytes(32) if signed else None
     key_file = write_signing_key(tmp_path / "fleet.key", key) if key else None
@@ -412,8 +412,8 @@ def test_gcs_run_flies_a_team_over_serial_links(tmp_path, signed):
         assert st["baud"] == baud and st["rx_dropped_frames"] == 0 and st["bad"] == 0 and st["broken"] is None, st
         assert st["sent_bytes"] <= budget * sim_t + burst_bytes(baud), st
         assert sent_peak[k] <= budget + burst_bytes(baud) and received_peak[k] <= budget + burst_bytes(baud)
-        if not signed:  # about 96 % of the budget: a few frames may go in bursts (a late step answered at once)
-            assert st["dropped_frames"] <= 0.10 * (st["sent_frames"] + st["dropped_frames"]), json.dumps(st)
+        # about half of the budget (two thirds signed): only a burst (a late step answered at once) drops
+        assert st["dropped_frames"] <= 0.02 * (st["sent_frames"] + st["dropped_frames"]), json.dumps(st)
     rates = _mission_rates(log / "mission.tlog", [1, 2, 3, 4])
     for down, up in zip(rates["down_bytes_per_s"], rates["up_bytes_per_s"], strict=True):
         # the supervisor's stamps are wall-clock receipt times: a late poll reads in the window what was sent

@@ -16,7 +16,8 @@ What is counted, per vehicle (rates in Hz; dt = [mission] dt):
       SYS_STATUS             1               sent by PX4 on every link (rates vary with MAV_x_MODE: 1 Hz assumed)
       EXTENDED_SYS_STATE     1               same (the landing detection reads it)
       COMMAND_ACK, CAMERA_SETTINGS, CAMERA_FOV_STATUS   1/dt each: the camera's answers to the zoom command
-                                             of every step (what agent-sim's camera sends; a real one may send less)
+                                             of every step, the worst case (a camera that reports its state
+                                             after each command; agent-sim's reports it at most at 5 Hz)
     supervisor -> vehicle (up)
       SET_POSITION_TARGET_LOCAL_NED   1/dt   the velocity setpoint of every step
       COMMAND_LONG                    1/dt   MAV_CMD_SET_CAMERA_ZOOM of every step
