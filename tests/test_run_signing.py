@@ -300,7 +300,7 @@ class UnsignedAttacker:
             time.sleep(0.003)
 
     def heard(self) -> int:
-        return sum(len(a.received()) for a in self.vehicles + self.supervisor)
+        return sum(len(a.received_frames()) for a in self.vehicles + self.supervisor)
 
     def close(self) -> None:
         self.stop.set()
