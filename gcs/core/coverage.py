@@ -180,25 +180,47 @@ class Cost(NamedTuple):
 
 
 @njit(cache=True)
-def _cost_grids(ny: int, nx: int, win: np.ndarray, off: np.ndarray, flat: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """The best and the summed field over the grid from a team's fields on their windows (agents in
-    order): what `coverage_cost` accumulates, cell by cell in the same order."""
-    best = np.zeros((ny, nx))
-    total = np.zeros((ny, nx))
-    for a in range(win.shape[0]):
-        j0, j1, i0, i1 = win[a, 0], win[a, 1], win[a, 2], win[a, 3]
-        w = i1 - i0
-        if j1 <= j0 or w <= 0:
+def _cost_sums(weight: np.ndarray, win: np.ndarray, off: np.ndarray, flat: np.ndarray) -> tuple[float, float]:
+    """`_weighted_sums` of the best and the summed field of a team's fields on their windows (win[a] =
+    (j0, j1, i0, i1), stored flat at off[a]), row by row without the two grids: each row's best and sum
+    over the columns the windows covering it span (agents in order, as `coverage_cost` accumulates them
+    from scratch), then that row's sums in column order, then the rows'. The cells no window covers add
+    exactly 0 there, so skipping them gives the same sums to the last bit."""
+    ny, nx = weight.shape
+    n = win.shape[0]
+    best = np.empty(nx)
+    total = np.empty(nx)
+    h_c = 0.0
+    h_o = 0.0
+    for j in range(ny):
+        lo, hi = nx, 0
+        for a in range(n):
+            if win[a, 0] <= j < win[a, 1] and win[a, 2] < win[a, 3]:
+                lo = min(lo, win[a, 2])
+                hi = max(hi, win[a, 3])
+        if hi <= lo:
             continue
-        base = off[a]
-        for j in range(j0, j1):
+        best[lo:hi] = 0.0
+        total[lo:hi] = 0.0
+        for a in range(n):
+            j0, j1, i0, i1 = win[a, 0], win[a, 1], win[a, 2], win[a, 3]
+            if not (j0 <= j < j1) or i1 <= i0:
+                continue
+            base = off[a] + (j - j0) * (i1 - i0)
             for i in range(i0, i1):
-                v = flat[base + (j - j0) * w + (i - i0)]
-                if v > best[j, i]:
-                    best[j, i] = v
-                total[j, i] += v
-    return best, total
+                v = flat[base + (i - i0)]
+                if v > best[i]:
+                    best[i] = v
+                total[i] += v
+        r_c = 0.0
+        r_o = 0.0
+        for i in range(lo, hi):
+            w = weight[j, i]
+            r_c += w * best[i]
+            r_o += w * (total[i] - best[i])
+        h_c += r_c
+        h_o += r_o
+    return h_c, h_o
 
 
 @njit(cache=True)
@@ -242,8 +264,7 @@ def coverage_cost(states: np.ndarray, grid: Grid, model: SensingModel) -> Cost:
     if (memo is not None and memo.grid is grid and memo.model == model and memo.states.shape == states.shape
             and np.array_equal(memo.states, states)):
         # The same fields (from `field`, on windows that only add cells where f is 0), the same order.
-        best, total = _cost_grids(grid.shape[0], grid.shape[1], memo.win, memo.off, memo.flat)
-        h_c, h_o = _weighted_sums(grid.weight, best, total)
+        h_c, h_o = _cost_sums(grid.weight, memo.win, memo.off, memo.flat)
         return Cost(h_c - h_o, h_c, h_o)
     best = np.zeros(grid.shape)
     total = np.zeros(grid.shape)
