@@ -223,8 +223,9 @@ class AgentController:
         self._wait_for(ready, deadline)
         with self.cond:
             own = states.exact(self.id, t)
-            picked = {j: (states.pick(j, t, self.stale_age), states.newest_before(j, t)) for j in states.ids()
-                      if j != self.id}
+            # (the newest sample at all is only needed, for the staleness event, where none is fresh)
+            picked = {j: (s, None if s is not None else states.newest_before(j, t))
+                      for j in states.ids() if j != self.id for s in (states.pick(j, t, self.stale_age),)}
         if own is None or not own.active:
             return None
         ids, rows = [], []
@@ -283,8 +284,8 @@ class AgentController:
 
         self._wait_for(ready, time.monotonic() + self.wait)
         with self.cond:
-            picked = {int(j): (edges.pick(int(j), t, self.stale_age), edges.newest_before(int(j), t))
-                      for j in pend.nbr_ids}
+            picked = {j: (e, None if e is not None else edges.newest_before(j, t))
+                      for j in map(int, pend.nbr_ids) for e in (edges.pick(j, t, self.stale_age),)}
         nbr_edges = {}
         # The neighbours' gradients of this step (published with their edges) let the members of a guarded
         # triangle share its budget as the in-process team does; a missing one falls back to equal shares.

@@ -525,19 +525,20 @@ class ControlStep:
         for _, (_, nbr_ids, nbr_states) in gathered:
             for j, row in zip(nbr_ids.tolist(), nbr_states, strict=True):
                 rows.setdefault(j, row)
-        same = all(np.array_equal(rows[j], row) for _, (_, nbr_ids, nbr_states) in gathered
-                   for j, row in zip(nbr_ids.tolist(), nbr_states, strict=True))
+        order = {j: k for k, j in enumerate(rows)}
+        table = np.array(list(rows.values())).reshape(-1, 4)  # the first state heard of each agent
+        same = all(np.array_equal(table[[order[j] for j in nbr_ids.tolist()]], nbr_states)
+                   for _, (_, nbr_ids, nbr_states) in gathered)
         if not same:  # the controllers heard different states: each computes its own
             cache = FieldCache(grid, model)
             for c, g in gathered:
                 c.perceive_step(t, cache, gathered=g)
             return
-        order = {j: k for k, j in enumerate(rows)}
         lists = [np.zeros(0, dtype=np.int64) for _ in rows]
         for c, (p, nbr_ids, nbr_states) in gathered:
             near = reaching(p, nbr_states, model.r)
             lists[order[c.id]] = np.array([order[j] for j in nbr_ids[near].tolist()], dtype=np.int64)
-        local = team_local_coverage(np.array(list(rows.values())), lists, grid, model)
+        local = team_local_coverage(table, lists, grid, model)
         for c, g in gathered:
             c.perceive_step(t, gathered=g, coverage=local[order[c.id]])
 
