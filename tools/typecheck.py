@@ -16,7 +16,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 STRICT = ("gcs/core/", "protocol/")
-BUDGET = 23
+BUDGET = 21
 _ERROR = re.compile(r"^(?P<path>[^:]+):\d+: error:")
 
 
