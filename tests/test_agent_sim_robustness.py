@@ -137,7 +137,12 @@ def test_zoom_state_on_zenoh():
             assert cli.command(1, 100, 531, 3, 9.0, step=step).result == 0
             sim.ctl.advance(1.0, 0.1)  # 4 -> 9 mm at 10 mm/s takes 0.5 s
             states = []
-            while (s := sub.try_recv()) is not None:
+            deadline = time.monotonic() + 10.0  # zenoh delivers asynchronously: wait for the settled state
+            while time.monotonic() < deadline and not (states and states[-1].focal_length == pytest.approx(9.0)):
+                s = sub.try_recv()
+                if s is None:
+                    time.sleep(0.01)
+                    continue
                 assert str(s.key_expr) == "coverage/default/camera/1/zoom"
                 states.append(decode_zoom_state(s.payload.to_bytes()))
             assert states and states[0].target_focal_length == 9.0
