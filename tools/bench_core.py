@@ -49,6 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from gcs.core import coverage as core_coverage
 from gcs.core import qp as core_qp
 from gcs.core import team as core_team
+from gcs.core.coverage import cell_terms, lens_terms
 from gcs.core.grid import Grid
 from gcs.core.holes import exact_holes
 from gcs.core.sensing import SensingModel, field, fov_radius
@@ -216,16 +217,7 @@ def ceiling_gradients(states: np.ndarray, r: float, kappa: float, R: float, sigm
                     best[rb + ii] = v if gt else b
                     owner[rb + ii] = k if gt else owner[rb + ii]
         x, y, z, lam = states[a, 0], states[a, 1], states[a, 2], states[a, 3]
-        s = math.sqrt(lam * lam + r * r)
-        B = lam / s
-        inv_one_b = 1.0 / (1.0 - B)
-        Bk = B**kappa
-        Bk1 = B ** (kappa - 1.0)
-        dB = r * r / (s * s * s)
-        dpers_lam = dB * inv_one_b * inv_one_b
-        dres_lam = kappa * Bk1 * dB
-        inv_s2 = 1.0 / (sigma * sigma)
-        inv_Bk = 1.0 / Bk
+        B, inv_one_b, inv_Bk, inv_s2, dpers_lam, dres_lam = lens_terms(z, lam, r, kappa, sigma)
         gxs = 0.0
         gys = 0.0
         gzs = 0.0
@@ -239,17 +231,7 @@ def ceiling_gradients(states: np.ndarray, r: float, kappa: float, R: float, sigm
             wt = pw[c] if m else -pw[c]
             dx = px[c] - x
             dy = py[c] - y
-            d = math.sqrt(dx * dx + dy * dy + z * z)
-            inv_d = 1.0 / d
-            zd = z * inv_d
-            f_pers = (zd - B) * inv_one_b
-            f_res = f / f_pers
-            g = f_res * inv_Bk
-            inv_d3 = inv_d * inv_d * inv_d
-            C = f_res * (d - R) * inv_d * inv_s2
-            k_xy = z * inv_d3 * inv_one_b * f_res + f_pers * C
-            k_z = (inv_d - z * z * inv_d3) * inv_one_b * f_res - f_pers * C * z
-            k_l = (zd - 1.0) * dpers_lam * f_res + f_pers * dres_lam * g
+            k_xy, k_z, k_l = cell_terms(dx, dy, z, f, R, B, inv_one_b, inv_Bk, inv_s2, dpers_lam, dres_lam)
             gxs += wt * k_xy * dx
             gys += wt * k_xy * dy
             gzs += wt * k_z

@@ -18,6 +18,41 @@ from gcs.core.sensing import SensingModel, field, fov_radius
 
 # Compiled passes over grid cells. eq. (13) on one window, then the team's passes built on it.
 
+@njit(cache=True, fastmath=True, inline="always")
+def lens_terms(z: float, lam: float, r: float, kappa: float, sigma: float
+               ) -> tuple[float, float, float, float, float, float]:
+    """The per-agent constants of eq. (13)'s cell terms (`cell_terms`): B, 1 / (1 - B), 1 / B^kappa,
+    1 / sigma^2, and d f_pers / d lambda and d B^kappa / d lambda without their per-cell factors."""
+    s = math.sqrt(lam * lam + r * r)
+    B = lam / s
+    inv_one_b = 1.0 / (1.0 - B)
+    Bk = B**kappa
+    Bk1 = B ** (kappa - 1.0)
+    dB = r * r / (s * s * s)
+    return B, inv_one_b, 1.0 / Bk, 1.0 / (sigma * sigma), dB * inv_one_b * inv_one_b, kappa * Bk1 * dB
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def cell_terms(dx: float, dy: float, z: float, f: float, R: float, B: float, inv_one_b: float, inv_Bk: float,
+               inv_s2: float, dpers_lam: float, dres_lam: float) -> tuple[float, float, float]:
+    """df/dp at one cell (dx, dy) from the agent where its field is f > 0, as (k_xy, k_z, k_l): df/dx =
+    k_xy dx, df/dy = k_xy dy, df/dz = k_z, df/dlambda = k_l (the paper's appendix). Shared by the pass and
+    the benchmark's ceiling kernels, so that both do the same arithmetic."""
+    d = math.sqrt(dx * dx + dy * dy + z * z)
+    inv_d = 1.0 / d
+    zd = z * inv_d
+    f_pers = (zd - B) * inv_one_b
+    # f = f_pers B^kappa g with f > 0 here, so f_pers > 0: recover g without a second exp.
+    f_res = f / f_pers
+    g = f_res * inv_Bk
+    inv_d3 = inv_d * inv_d * inv_d
+    C = f_res * (d - R) * inv_d * inv_s2
+    k_xy = z * inv_d3 * inv_one_b * f_res + f_pers * C
+    k_z = (inv_d - z * z * inv_d3) * inv_one_b * f_res - f_pers * C * z
+    k_l = (zd - 1.0) * dpers_lam * f_res + f_pers * dres_lam * g
+    return k_xy, k_z, k_l
+
+
 @njit(cache=True, fastmath=True)
 def gradient_pass(x: float, y: float, z: float, lam: float, r: float, kappa: float, R: float, sigma: float,
              qx: np.ndarray, qy: np.ndarray, weight: np.ndarray, f_own: np.ndarray, best_other: np.ndarray,
@@ -30,16 +65,7 @@ def gradient_pass(x: float, y: float, z: float, lam: float, r: float, kappa: flo
     that all come from `field`, so equal fields tie exactly, and this loop may be compiled with fastmath.
     """
     ny, nx = qy.size, qx.size
-    s = math.sqrt(lam * lam + r * r)
-    B = lam / s
-    inv_one_b = 1.0 / (1.0 - B)
-    Bk = B**kappa
-    Bk1 = B ** (kappa - 1.0)
-    dB = r * r / (s * s * s)
-    dpers_lam = dB * inv_one_b * inv_one_b
-    dres_lam = kappa * Bk1 * dB
-    inv_s2 = 1.0 / (sigma * sigma)
-    inv_Bk = 1.0 / Bk
+    B, inv_one_b, inv_Bk, inv_s2, dpers_lam, dres_lam = lens_terms(z, lam, r, kappa, sigma)
     gx = 0.0
     gy = 0.0
     gz = 0.0
@@ -58,18 +84,7 @@ def gradient_pass(x: float, y: float, z: float, lam: float, r: float, kappa: flo
                 mine[j, i] = False
                 w = -w
             dx = qx[i] - x
-            d = math.sqrt(dx * dx + dy * dy + z * z)
-            inv_d = 1.0 / d
-            zd = z * inv_d
-            f_pers = (zd - B) * inv_one_b
-            # f = f_pers B^kappa g with f > 0 here, so f_pers > 0: recover g without a second exp.
-            f_res = f / f_pers
-            g = f_res * inv_Bk
-            inv_d3 = inv_d * inv_d * inv_d
-            C = f_res * (d - R) * inv_d * inv_s2
-            k_xy = z * inv_d3 * inv_one_b * f_res + f_pers * C
-            k_z = (inv_d - z * z * inv_d3) * inv_one_b * f_res - f_pers * C * z
-            k_l = (zd - 1.0) * dpers_lam * f_res + f_pers * dres_lam * g
+            k_xy, k_z, k_l = cell_terms(dx, dy, z, f, R, B, inv_one_b, inv_Bk, inv_s2, dpers_lam, dres_lam)
             gx += w * k_xy * dx
             gy += w * k_xy * dy
             gz += w * k_z
