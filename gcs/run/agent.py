@@ -33,6 +33,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -187,6 +188,12 @@ class AgentController:
         self._drop(what, j, t, f"{t - t_msg:.3f} s old, limit {self.stale_age} s")
         return False
 
+    def _pick(self, samples: TimedSamples, j: int, t: float) -> tuple[Any, Any]:
+        """(j's sample for step t or None, and where there is none the newest at all, for the staleness
+        event, else None)."""
+        x = samples.pick(j, t, self.stale_age)
+        return x, (samples.newest_before(j, t) if x is None else None)
+
     # --- the two phases ----------------------------------------------------------------------------------
     def own_state(self, t: float) -> AgentState | None:
         """This agent's own state of step t (stamped exactly t), or None."""
@@ -223,9 +230,7 @@ class AgentController:
         self._wait_for(ready, deadline)
         with self.cond:
             own = states.exact(self.id, t)
-            # (the newest sample at all is only needed, for the staleness event, where none is fresh)
-            picked = {j: (s, None if s is not None else states.newest_before(j, t))
-                      for j in states.ids() if j != self.id for s in (states.pick(j, t, self.stale_age),)}
+            picked = {j: self._pick(states, j, t) for j in states.ids() if j != self.id}
         if own is None or not own.active:
             return None
         ids, rows = [], []
@@ -284,8 +289,7 @@ class AgentController:
 
         self._wait_for(ready, time.monotonic() + self.wait)
         with self.cond:
-            picked = {j: (e, None if e is not None else edges.newest_before(j, t))
-                      for j in map(int, pend.nbr_ids) for e in (edges.pick(j, t, self.stale_age),)}
+            picked = {j: self._pick(edges, j, t) for j in map(int, pend.nbr_ids)}
         nbr_edges = {}
         # The neighbours' gradients of this step (published with their edges) let the members of a guarded
         # triangle share its budget as the in-process team does; a missing one falls back to equal shares.
