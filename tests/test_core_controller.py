@@ -218,3 +218,65 @@ def test_lone_agent(mission, grid, z):
         assert lz == hz == -cfg.limits.climb
     want = [d.u_nom[0], d.u_nom[1], np.clip(d.u_nom[2], lz, hz), np.clip(d.u_nom[3], ll, hl)]
     np.testing.assert_allclose(d.u, want, rtol=1e-9, atol=1e-10)
+
+
+def _lattice_mission(cols: int, rows: int, spacing: float, min_separation: float):
+    """The paper's mission on a cols x rows lattice of agents `spacing` apart (jittered, seeded)."""
+    d = load_mission(PAPER).to_dict()
+    rng = np.random.default_rng(cols * 100 + rows)
+    hx, hy = cols * spacing / 2 + 1.0, rows * spacing / 2 + 1.0
+    d["domain"]["polygon"] = [[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]]
+    d["domain"]["resolution"] = 0.1
+    base = d["agents"][0]
+    d["agents"] = [{**base, "id": c * rows + r,
+                    "position": [(c - (cols - 1) / 2) * spacing + rng.uniform(-0.2, 0.2),
+                                 (r - (rows - 1) / 2) * spacing + rng.uniform(-0.2, 0.2), base["position"][2]]}
+                   for c in range(cols) for r in range(rows)]
+    d["limits"]["min_separation"] = min_separation
+    return load_mission(d)
+
+
+@pytest.mark.parametrize("which", ["paper", "lattice"])
+def test_the_compiled_decision_is_the_python_paths_to_the_last_bit(which, monkeypatch):
+    """`decide` makes the decision in one compiled call (`_decide_nb`, OSQP run between calls when a solve
+    needs it); `_decide_py` is the same steps in Python around the compiled pieces. Along a flight, each
+    agent's decision both ways, each way on its own filters (OSQP warm-starts from its last answer): the
+    same numbers to the last bit, the same guards and memory."""
+    import gcs.core.controller as C
+    import gcs.core.team as T
+
+    m = load_mission(PAPER).with_section("domain", resolution=0.1) if which == "paper" else \
+        _lattice_mission(3, 3, 4.5, 2.0)
+    cfg = m.controller_config()
+    twins = {int(i): cfg.make_qp() for i in m.ids}
+    codes: dict[int, int] = {}
+    real_nb = C._decide_nb
+
+    def counted(*a):
+        out = real_nb(*a)
+        codes[out[0]] = codes.get(out[0], 0) + 1
+        return out
+
+    def python_path(*a):
+        return C._D_PY, -1, 0, np.zeros(0)
+
+    def both(own_id, p_i, perception, nbr_ids, nbr_states, edges, cfg_, qp, memory=None, grads=None):
+        monkeypatch.setattr(C, "_decide_nb", counted)
+        fast = C.decide(own_id, p_i, perception, nbr_ids, nbr_states, edges, cfg_, qp, memory, grads)
+        monkeypatch.setattr(C, "_decide_nb", python_path)
+        slow = C.decide(own_id, p_i, perception, nbr_ids, nbr_states, edges, cfg_, twins[own_id], memory, grads)
+        monkeypatch.setattr(C, "_decide_nb", real_nb)
+        for name in ("u_nom", "u"):
+            np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name))
+        for name in ("barriers", "status", "h_min", "slack", "pockets", "entering", "hold_ok"):
+            assert getattr(fast, name) == getattr(slow, name), name
+        assert fast.memory == slow.memory
+        return fast
+
+    monkeypatch.setattr(T, "decide", both)
+    team, states = T.Team(m.ids, cfg, m.grid()), m.initial_states()
+    active = np.ones(m.n, dtype=bool)
+    for _ in range(120 if which == "paper" else 40):
+        states = states + team.step(states, active).u * m.dt
+    # Both of the compiled call's outcomes were met: decided in one call, and OSQP needed between calls.
+    assert codes.get(C._D_DONE, 0) > 0 and codes.get(C._D_OSQP, 0) > 0

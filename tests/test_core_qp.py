@@ -305,8 +305,8 @@ def test_a_request_missed_at_the_all_hard_answer_skips_osqp_with_the_same_answer
     import gcs.core.qp as Q
 
     runs = []
-    hard = Q._Solver.solve_hard
-    monkeypatch.setattr(Q._Solver, "solve_hard", lambda self, *a: runs.append(1) or hard(self, *a))
+    run = Q._Solver.run  # every OSQP solve goes through it
+    monkeypatch.setattr(Q._Solver, "run", lambda self: runs.append(1) or run(self))
     A = np.array([[1.0, 0, 0, 0], [1.0, 0, 0, 0], [0.0, 1.0, 0, 0]])
     lo, hi = np.array([-1.5, 1.0, -0.2]), np.array([1.5, INF, INF])
     soft, price = np.array([0.0, 0.1, 1.0]), np.array([0.0, 0.6, 0.0])
@@ -327,8 +327,8 @@ def test_a_feasible_nominal_runs_no_solver(monkeypatch):
     import gcs.core.qp as Q
 
     runs = []
-    hard = Q._Solver.solve_hard
-    monkeypatch.setattr(Q._Solver, "solve_hard", lambda self, *a: runs.append(1) or hard(self, *a))
+    run = Q._Solver.run  # every OSQP solve goes through it
+    monkeypatch.setattr(Q._Solver, "run", lambda self: runs.append(1) or run(self))
     u_nom = np.array([0.1, -0.2, 0.05, 0.3])
     res = FilterQP(2, 0.5, soft_rows=2).solve(u_nom, np.eye(4)[:3], np.full(3, -1.0), np.array([1.0, 1.0, INF]),
                                               np.zeros(4), soft=np.array([0.0, 0.0, 1.0]))
@@ -374,7 +374,7 @@ def test_the_compiled_front_answers_as_the_solver_path_does():
         hi = np.where(tiers > 0, INF, lo + rng.uniform(0.5, 3.0, k))
         u_nom = rng.normal(size=4)
         qp = FilterQP(8, 0.3, soft_rows=8)
-        code, u, slack = Q._front(A, lo, hi, u_nom, tiers, prices, qp.scale, qp.rows, qp.soft_rows)
+        code, u, slack, _ = Q._front(A, lo, hi, u_nom, tiers, prices, qp.scale, qp.rows, qp.soft_rows, qp.infty)
         if code != Q._F_DONE:
             continue
         settled += 1
@@ -383,3 +383,34 @@ def test_the_compiled_front_answers_as_the_solver_path_does():
         np.testing.assert_array_equal(u, full.u)
         np.testing.assert_array_equal(slack, full.slack)
     assert settled > 30
+
+
+def test_step_one_on_osqp_answers_as_the_solver_path_does():
+    """The filter's step 1 as `solve` runs it (the problem packed by `_front`, OSQP, then the refinement
+    and checks in one compiled call) gives `_solve_osqp`'s answer to the last bit, on random problems that
+    need OSQP; each path on its own filters (OSQP warm-starts from its last answer)."""
+    import gcs.core.qp as Q
+
+    rng = np.random.default_rng(21)
+    need = 0
+    for _ in range(300):
+        k = int(rng.integers(2, 9))
+        A = rng.normal(size=(k, 4))
+        tiers = np.where(rng.random(k) < 0.5, 1.0, 0.0)
+        tiers[0] = 0.0
+        prices = np.where((tiers > 0) & (rng.random(k) < 0.3), rng.uniform(0.05, 2.0, k), 0.0)
+        tiers[prices > 0] = 0.1
+        lo = rng.normal(size=k) - np.where(tiers > 0, 0.0, 1.0)
+        hi = np.where(tiers > 0, INF, lo + rng.uniform(0.5, 3.0, k))
+        u_nom = 3.0 * rng.normal(size=4)
+        fast, full = FilterQP(8, 0.3, soft_rows=8), FilterQP(8, 0.3, soft_rows=8)
+        code = Q._front(A, lo, hi, u_nom, tiers, prices, fast.scale, fast.rows, fast.soft_rows, fast.infty)[0]
+        if code != Q._F_OSQP:
+            continue
+        need += 1
+        a = fast.solve(u_nom, A, lo, hi, np.zeros(4), soft=tiers, price=prices)
+        b = full._solve_osqp(u_nom, A, lo, hi, np.zeros(4), tiers, prices)
+        assert (a.status, a.exact, a.violation) == (b.status, b.exact, b.violation)
+        np.testing.assert_array_equal(a.u, b.u)
+        np.testing.assert_array_equal(a.slack, b.slack)
+    assert need > 100

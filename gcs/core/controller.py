@@ -59,7 +59,7 @@ from gcs.core.coverage import FieldCache, LocalCoverage, local_coverage
 from gcs.core.exact import py_hypot, smooth_max3_nb
 from gcs.core.grid import Grid
 from gcs.core.neighbours import _TOL, _power_spans, _power_vertices, tie_break
-from gcs.core.qp import FilterQP, _matvec
+from gcs.core.qp import _F_DONE, _F_OSQP, FilterQP, _after_first, _front, _matvec
 from gcs.core.sensing import SensingModel, fov_radius
 
 # Metres per lens unit: mission files give focal lengths (and r) in millimetres. The paper's w_lambda is
@@ -196,6 +196,13 @@ class ControllerConfig:
         """(V, 2) the geofence edges' inward unit normals (the static rows' first two columns), (0, 2)
         without a geofence."""
         out: np.ndarray = np.ascontiguousarray(self.static_rows[6:, :2])
+        return out
+
+    @cached_property
+    def fence_points(self) -> np.ndarray:
+        """(V, 2) the geofence's vertices as the compiled kernels take them, (0, 2) without a geofence."""
+        out: np.ndarray = np.ascontiguousarray(self.fence if self.fence is not None else np.zeros((0, 2)),
+                                               dtype=float)
         return out
 
     @cached_property
@@ -504,9 +511,7 @@ def _limit_bounds_nb(p_i: np.ndarray, fence: np.ndarray, n_in: np.ndarray, par: 
 
 def _limit_rows_fast(p_i: np.ndarray, cfg: ControllerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """`_limit_rows`, compiled for an agent inside the geofence (the common case; the same numbers)."""
-    fence = cfg.fence if cfg.fence is not None else np.zeros((0, 2))
-    inside, lo, hi, safe = _limit_bounds_nb(p_i, np.ascontiguousarray(fence, dtype=float), cfg.fence_normals,
-                                            cfg.kernel_params)
+    inside, lo, hi, safe = _limit_bounds_nb(p_i, cfg.fence_points, cfg.fence_normals, cfg.kernel_params)
     if not inside:
         return _limit_rows(p_i, cfg)
     return cfg.static_rows, lo, hi, safe
@@ -1014,6 +1019,76 @@ def _held_back(p_i: np.ndarray, u: np.ndarray, safe: np.ndarray, kinds: np.ndarr
     return True, safe
 
 
+# `_decide_nb`'s outcomes: the decision made (its numbers packed); OSQP needed for solve s (the problem
+# packed); the rest is the Python path's (`_decide_py`): an agent outside the geofence, a filter answer not
+# settled by `_front` or OSQP's refined step 1 (fallbacks, the relaxed problem on OSQP).
+_D_DONE, _D_OSQP, _D_PY = 0, 1, 2
+
+
+@njit(cache=True)
+def _decide_nb(p_i: np.ndarray, grad: np.ndarray, nbr: np.ndarray, tri_idx: np.ndarray, mem_kind: np.ndarray,
+               mem_old: np.ndarray, grads3: np.ndarray, shared: np.ndarray, pk_idx: np.ndarray, pk_mem: np.ndarray,
+               fence: np.ndarray, n_in: np.ndarray, static_rows: np.ndarray, sep_A: np.ndarray, sep_lo: np.ndarray,
+               par: np.ndarray, enabled: bool, max_soft: int, sqrtw: np.ndarray, max_hard: int, infty: float,
+               xs: np.ndarray, given: np.ndarray) -> tuple[int, int, int, np.ndarray]:
+    """`decide` from its inputs as arrays, compiled, when the filter needs no more than `_front` and OSQP's
+    step 1 (`_after_first`): the limit rows, `_decide_rows`, the filter, the secant rows and their solve,
+    `_held_back`, as the Python path does them. A solve s (0: the first, 1: the secant one) that needs
+    OSQP uses its answer xs[s] (4,) when given[s], else the call returns (_D_OSQP, s, its soft-row
+    count, the packed problem) and the caller runs OSQP and calls again (the same inputs give the same
+    numbers up to there). (_D_DONE, -, -, out): out = u_nom (4), u (4), the owed guards' largest slack,
+    hold_ok, levels (T), h_t (T), chosen (P), gap (P). (_D_PY, s, -, -): the Python path's case (s: the
+    solve that left it, or -1 before any)."""
+    inside, lim_lo, lim_hi, safe = _limit_bounds_nb(p_i, fence, n_in, par)
+    if not inside:
+        return _D_PY, -1, 0, np.zeros(0)
+    (u_nom, levels, h_t, chosen, gap, A, lo, hi, tiers, prices, g_lo, kinds, partners, values, owed,
+     hold_ok) = _decide_rows(p_i, grad, nbr, tri_idx, mem_kind, mem_old, grads3, shared, pk_idx, pk_mem,
+                             static_rows, lim_lo, lim_hi, sep_A, sep_lo, par, enabled, max_soft)
+    first = lim_lo.size + sep_lo.size
+    u = np.zeros(4)
+    slack = np.zeros(0)
+    rows = A
+    for s in range(2):
+        code, u_s, slack_s, vec = _front(rows, lo, hi, u_nom, tiers, prices, sqrtw, max_hard, max_soft, infty)
+        if code == _F_OSQP:
+            if not given[s]:
+                return _D_OSQP, s, int(slack_s[0]), vec
+            stage, u_s, _, slack_s = _after_first(rows, lo, hi, u_nom, tiers, prices, sqrtw, xs[s], True)
+            if not stage:
+                return _D_PY, s, 0, np.zeros(0)
+        elif code != _F_DONE:
+            return _D_PY, s, 0, np.zeros(0)
+        u, slack = u_s, slack_s
+        if s == 1 or g_lo.size == 0:
+            break
+        # Sampled data: the secant rows where the first order overestimated a barrier's change (`decide`).
+        replaced, A2 = _secant_rows(p_i, u, A, first, g_lo, kinds, partners, values, par)
+        if not replaced:
+            break
+        rows = A2
+    if g_lo.size:
+        moved, u_b = _held_back(p_i, u, safe, kinds, partners, values, g_lo, owed, par)
+        if moved:
+            u = u_b
+    T, P = levels.size, gap.size
+    out = np.empty(10 + 2 * T + 2 * P)
+    out[:4] = u_nom
+    out[4:8] = u
+    worst, have = 0.0, False
+    for e in range(g_lo.size):
+        if owed[e] and (not have or slack[first + e] > worst):
+            worst, have = slack[first + e], True
+    out[8] = worst
+    out[9] = 1.0 if hold_ok else 0.0
+    out[10:10 + T] = levels
+    out[10 + T:10 + 2 * T] = h_t
+    for q in range(P):
+        out[10 + 2 * T + q] = 1.0 if chosen[q] else 0.0
+    out[10 + 2 * T + P:] = gap
+    return _D_DONE, 0, 0, out
+
+
 def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.ndarray,
            nbr_states: np.ndarray, nbr_edges: Mapping[int, frozenset[int]], cfg: ControllerConfig,
            qp: FilterQP, memory: GuardMemory | None = None,
@@ -1034,7 +1109,7 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
     nbr_states = np.ascontiguousarray(nbr_states, dtype=float).reshape(-1, 4)
     where = {j: k for k, j in enumerate(nbr_ids.tolist())}
     # The guards' inputs as arrays (the triangles and pockets this agent can see, what it remembers of
-    # them, the members' gradients), then the QP's problem from them in one compiled call.
+    # them, the members' gradients), then the rest in one compiled call (`_decide_nb`).
     tris = [(j, k) for j, k in perception.triangles if j in where and k in where]
     T = len(tris)
     tri_idx = np.array([(where[j], where[k]) for j, k in tris], dtype=np.int64).reshape(T, 2)
@@ -1058,33 +1133,40 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
     pk_idx = np.array([where[k] for k in pk_ids], dtype=np.int64)
     pk_mem = np.array([memory is not None and frozenset((own_id, k)) in memory.pairs for k in pk_ids],
                       dtype=np.bool_)
-    lim_A, lim_lo, lim_hi, safe = _limit_rows_fast(p_i, cfg)
     sep_A, sep_lo = _separation_rows(p_i, nbr_states, cfg)
-    par = cfg.kernel_params
-    (u_nom, levels, h_t, chosen, gap, A, lo, hi, tiers, prices, g_lo, kinds, partners, values, owed,
-     hold_ok) = _decide_rows(p_i, np.ascontiguousarray(perception.grad, dtype=float), nbr_states, tri_idx,
-                             mem_kind, mem_old, grads3, shared, pk_idx, pk_mem, lim_A, lim_lo, lim_hi,
-                             np.ascontiguousarray(sep_A, dtype=float), np.ascontiguousarray(sep_lo, dtype=float),
-                             par, cfg.cbf.enabled, MAX_SOFT_ROWS)
-    result = qp.solve(u_nom, A, lo, hi, safe, soft=tiers, price=prices)
-    # Sampled data: a row is the first-order change of its barrier over the step. Evaluate the barrier
-    # exactly where this agent's answer u takes it (partners where they are). Where the first order
-    # overestimated it, replace the row by the secant through u = 0 and u and solve once more; then, if
-    # some guard would still fall by more than its share, back u off towards `safe`.
-    first = len(lim_lo) + len(sep_lo)
-    if len(g_lo) and result.status == "solved":
-        replaced, A2 = _secant_rows(p_i, result.u, A, first, g_lo, kinds, partners, values, par)
-        if replaced:
-            again = qp.solve(u_nom, A2, lo, hi, safe, soft=tiers, price=prices)
-            if again.status == "solved":
-                result = again
-        moved, u = _held_back(p_i, result.u, safe, kinds, partners, values, g_lo, owed, par)
-        if moved:
-            result = result._replace(u=u)
-    slack = 0.0
-    if result.slack is not None and len(g_lo):
-        owed_slack = result.slack[first:][owed]  # >= 0 each
-        slack = float(owed_slack.max()) if owed_slack.size else 0.0
+    grad = np.ascontiguousarray(perception.grad, dtype=float)
+    args = (p_i, grad, nbr_states, tri_idx, mem_kind, mem_old, grads3, shared, pk_idx, pk_mem,
+            np.ascontiguousarray(sep_A, dtype=float), np.ascontiguousarray(sep_lo, dtype=float))
+    # OSQP's answers to the solves that needed it, in the order they were run (the solver warm-starts
+    # from its last answer, so the Python path is handed these rather than solving again).
+    xs, given = np.zeros((2, 4)), np.zeros(2, dtype=np.bool_)
+    firsts: dict[int, tuple[np.ndarray | None, str]] = {}
+    while True:
+        code, s, ns, out = _decide_nb(*args[:10], cfg.fence_points, cfg.fence_normals, cfg.static_rows, *args[10:],
+                                      cfg.kernel_params, cfg.cbf.enabled, MAX_SOFT_ROWS, qp.scale, qp.rows,
+                                      qp.infty, xs, given)
+        if code != _D_OSQP:
+            break
+        x, status = qp.run_first(ns, out)
+        firsts[s] = (x, status)
+        if x is None:
+            code = _D_PY
+            break
+        xs[s], given[s] = x[:4], True
+    if code == _D_PY:
+        return _decide_py(own_id, *args, tris, keys, pk_ids, cfg, qp, firsts)
+    u_nom, u = out[:4], out[4:8]
+    levels, h_t = out[10:10 + T], out[10 + T:10 + 2 * T]
+    P = len(pk_ids)
+    chosen, gap = out[10 + 2 * T:10 + 2 * T + P] > 0.5, out[10 + 2 * T + P:]
+    return _decision(own_id, tris, keys, pk_ids, u_nom, u, "solved", float(out[8]), levels, h_t, chosen, gap,
+                     bool(out[9] > 0.5))
+
+
+def _decision(own_id: int, tris: list[tuple[int, int]], keys: list[frozenset[int]], pk_ids: list[int],
+              u_nom: np.ndarray, u: np.ndarray, status: str, slack: float, levels: np.ndarray, h_t: np.ndarray,
+              chosen: np.ndarray, gap: np.ndarray, hold_ok: bool) -> Decision:
+    """The `Decision` from the numbers: the guarded triangles (level not NaN) and pockets, the memory."""
     barriers: list[tuple[int, int, float]] = []
     mem_tris: dict[frozenset[int], float] = {}
     h_min: float | None = None
@@ -1100,5 +1182,40 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
             entering.append((j, k, h, lv))
     pockets = tuple((k, float(gap[q])) for q, k in enumerate(pk_ids) if chosen[q])
     mem_pairs = frozenset(frozenset((own_id, k)) for k, _ in pockets)
-    return Decision(u_nom, result.u, tuple(barriers), result.status, h_min, slack,
-                    GuardMemory(mem_tris, mem_pairs), pockets, entering=tuple(entering), hold_ok=bool(hold_ok))
+    return Decision(u_nom, u, tuple(barriers), status, h_min, slack, GuardMemory(mem_tris, mem_pairs), pockets,
+                    entering=tuple(entering), hold_ok=hold_ok)
+
+
+def _decide_py(own_id: int, p_i: np.ndarray, grad: np.ndarray, nbr_states: np.ndarray, tri_idx: np.ndarray,
+               mem_kind: np.ndarray, mem_old: np.ndarray, grads3: np.ndarray, shared: np.ndarray,
+               pk_idx: np.ndarray, pk_mem: np.ndarray, sep_A: np.ndarray, sep_lo: np.ndarray,
+               tris: list[tuple[int, int]], keys: list[frozenset[int]], pk_ids: list[int], cfg: ControllerConfig,
+               qp: FilterQP, firsts: Mapping[int, tuple[np.ndarray | None, str]]) -> Decision:
+    """`decide` in Python around the compiled pieces, for what `_decide_nb` leaves (see _D_PY); firsts:
+    OSQP's step-1 outcome of the solves already run (0: the first, 1: the secant one)."""
+    lim_A, lim_lo, lim_hi, safe = _limit_rows_fast(p_i, cfg)
+    par = cfg.kernel_params
+    (u_nom, levels, h_t, chosen, gap, A, lo, hi, tiers, prices, g_lo, kinds, partners, values, owed,
+     hold_ok) = _decide_rows(p_i, grad, nbr_states, tri_idx, mem_kind, mem_old, grads3, shared, pk_idx, pk_mem,
+                             lim_A, lim_lo, lim_hi, sep_A, sep_lo, par, cfg.cbf.enabled, MAX_SOFT_ROWS)
+    result = qp.solve(u_nom, A, lo, hi, safe, soft=tiers, price=prices, first=firsts.get(0))
+    # Sampled data: a row is the first-order change of its barrier over the step. Evaluate the barrier
+    # exactly where this agent's answer u takes it (partners where they are). Where the first order
+    # overestimated it, replace the row by the secant through u = 0 and u and solve once more; then, if
+    # some guard would still fall by more than its share, back u off towards `safe`.
+    first = len(lim_lo) + len(sep_lo)
+    if len(g_lo) and result.status == "solved":
+        replaced, A2 = _secant_rows(p_i, result.u, A, first, g_lo, kinds, partners, values, par)
+        if replaced:
+            again = qp.solve(u_nom, A2, lo, hi, safe, soft=tiers, price=prices, first=firsts.get(1))
+            if again.status == "solved":
+                result = again
+        moved, u = _held_back(p_i, result.u, safe, kinds, partners, values, g_lo, owed, par)
+        if moved:
+            result = result._replace(u=u)
+    slack = 0.0
+    if result.slack is not None and len(g_lo):
+        owed_slack = result.slack[first:][owed]  # >= 0 each
+        slack = float(owed_slack.max()) if owed_slack.size else 0.0
+    return _decision(own_id, tris, keys, pk_ids, u_nom, result.u, result.status, slack, levels, h_t, chosen, gap,
+                     bool(hold_ok))

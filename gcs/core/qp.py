@@ -262,7 +262,7 @@ class FilterQP:
         # each updated in place afterwards: a few barrier rows do not pay for the largest problem.
         self._solvers: dict[tuple[int, bool], _Solver] = {}
         self._by_count: dict[tuple[int, bool], _Solver] = {}
-        self._solver_for(0, hard=True)
+        self.infty = self._solver_for(0, hard=True).infty  # OSQP's infinity
 
     def _solver_for(self, ns: int, hard: bool = False) -> _Solver:
         """The OSQP problem for ns soft rows: with them as hard rows (hard=True), or relaxed by slacks."""
@@ -276,14 +276,20 @@ class FilterQP:
         self._by_count[(ns, hard)] = self._solvers[key]
         return self._solvers[key]
 
+    def run_first(self, ns: int, vec: np.ndarray) -> tuple[np.ndarray | None, str]:
+        """OSQP on step 1's problem as `_front` packs it, ns soft rows held hard: (answer or None, status)."""
+        return self._solver_for(ns, hard=True).run_packed(vec)
+
     def solve(self, u_nom: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-              safe: np.ndarray, soft: np.ndarray | None = None, price: np.ndarray | None = None) -> QPResult:
+              safe: np.ndarray, soft: np.ndarray | None = None, price: np.ndarray | None = None,
+              first: tuple[np.ndarray | None, str] | None = None) -> QPResult:
         """Filter u_nom (4,) through lo <= A u <= hi, A: (k, 4). soft: (k,) penalty tier of each row, 0 for
         a hard row (default: every row hard); a soft row must have hi = +inf. price: (k,) optional; a soft
         row with price > 0 is a *request*, relaxed at that price (per unit of the row's violation, in the
         units of the objective (u - u_nom)^T W (u - u_nom) / 2) instead of the exact penalty: the answer
         meets it only as far as that is worth it. `safe` (4,) is the defined input returned when the
-        solver fails or its answer is off (then status says why)."""
+        solver fails or its answer is off (then status says why). first: OSQP's outcome of step 1 on this
+        very problem (`run_first`), when the caller has run it already."""
         A = np.ascontiguousarray(A, dtype=float).reshape(-1, 4)
         lo = np.ascontiguousarray(lo, dtype=float).reshape(-1)
         hi = np.ascontiguousarray(hi, dtype=float).reshape(-1)
@@ -294,9 +300,19 @@ class FilterQP:
         safe = np.asarray(safe, float)
         # The answers found without OSQP (u_nom itself; the relaxed problem when a request fails at the
         # all-hard answer) in one compiled call: per agent, the set-up cost more than the solve.
-        code, u_fast, slack_fast = _front(A, lo, hi, u_nom, tiers, prices, self.scale, self.rows, self.soft_rows)
+        code, u_fast, slack_fast, vec = _front(A, lo, hi, u_nom, tiers, prices, self.scale, self.rows, self.soft_rows,
+                                               self.infty)
         if code == _F_DONE:
             return QPResult(u_fast, "solved", 0.0, True, slack_fast)
+        if code == _F_OSQP:
+            # Step 1 with what `_front` built: OSQP on the all-hard problem, then its answer refined and
+            # checked in one compiled call; `_solve_osqp` goes on from step 2 when that does not settle it.
+            x, status_text = first if first is not None else self.run_first(int(slack_fast[0]), vec)
+            stage, ans, violation, slack = _after_first(A, lo, hi, u_nom, tiers, prices, self.scale,
+                                                        x if x is not None else _NO_X, x is not None)
+            if stage:
+                return QPResult(ans, "solved", violation, True, slack)
+            return self._solve_osqp(u_nom, A, lo, hi, safe, tiers, prices, first_status=status_text)
         if code == _F_TOO_MANY_HARD or code == _F_TOO_MANY_SOFT:
             n_rows = int(slack_fast[0])
             if code == _F_TOO_MANY_HARD:
@@ -311,9 +327,10 @@ class FilterQP:
         return self._solve_osqp(u_nom, A, lo, hi, safe, tiers, prices)
 
     def _solve_osqp(self, u_nom: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, safe: np.ndarray,
-                    tiers: np.ndarray, prices: np.ndarray) -> QPResult:
+                    tiers: np.ndarray, prices: np.ndarray, first_status: str | None = None) -> QPResult:
         """`solve` from step 1 on, for the problems `_front` left (valid input that u_nom does not
-        satisfy and the relaxed problem did not settle beforehand): the same compiled pieces."""
+        satisfy and the relaxed problem did not settle beforehand): the same compiled pieces. With
+        first_status (OSQP's status in step 1), step 1 has been run and did not settle it: from step 2."""
         k = A.shape[0]
         An, lo_n, hi_n, norm = _scaled(A, lo, hi, self.scale)
         _, v0, scale, hard_idx, soft_idx, first_idx, req_idx = _prepare(A, An, lo, hi, lo_n, hi_n, self.scale,
@@ -334,8 +351,10 @@ class FilterQP:
         # With requests, the all-hard answer is first found by the dual active-set method: when it misses
         # a request by far more than two exact answers can differ (REQUEST_MISS), step 1 cannot answer
         # (OSQP and its refinement would find the same point, to rounding), and step 2 follows at once.
-        if req_idx.size == 0 or not _misses_requests(v0, A1, l1, h1, An[req_idx], lo_n[req_idx],
-                                                     REQUEST_MISS * scale):
+        if first_status is not None:
+            status_text = first_status
+        elif req_idx.size == 0 or not _misses_requests(v0, A1, l1, h1, An[req_idx], lo_n[req_idx],
+                                                       REQUEST_MISS * scale):
             first = self._solver_for(first_idx.size - nh, hard=True)
             x, status_text = first.solve_hard(A1, l1, h1, v0)
             stage, ans, violation = _first_stage(v0, A1, l1, h1, An[req_idx], lo_n[req_idx],
@@ -374,8 +393,10 @@ class FilterQP:
         return QPResult(safe, f"fallback: answer violates a row by {violation:.2e}", violation, slack=np.zeros(k))
 
 
-# `_front`'s codes beyond `_prepare`'s: answered; too many hard or soft rows (their number returned).
-_F_DONE, _F_TOO_MANY_HARD, _F_TOO_MANY_SOFT = 10, 11, 12
+# `_front`'s codes beyond `_prepare`'s: answered; too many hard or soft rows (their number returned);
+# step 1 on OSQP, its problem built (`_packed_first`).
+_F_DONE, _F_TOO_MANY_HARD, _F_TOO_MANY_SOFT, _F_OSQP = 10, 11, 12, 13
+_NO_X = np.zeros(4)  # `_after_first`'s x when OSQP gave no answer (not read)
 
 
 @njit(cache=True)
@@ -478,34 +499,81 @@ def _relaxed(v0: np.ndarray, An: np.ndarray, lo_n: np.ndarray, hi_n: np.ndarray,
 
 @njit(cache=True)
 def _front(A: np.ndarray, lo: np.ndarray, hi: np.ndarray, u_nom: np.ndarray, tiers: np.ndarray, prices: np.ndarray,
-           sqrtw: np.ndarray, max_hard: int, max_soft: int) -> tuple[int, np.ndarray, np.ndarray]:
-    """`FilterQP.solve` as far as it goes without OSQP, compiled: (_F_DONE, u, slack) when u_nom satisfies
-    every row (step 0) or when a request fails at the all-hard answer and the relaxed problem settles it
-    (step 2); otherwise `_prepare`'s code (or _F_TOO_MANY_*, the count in slack[0]) and the rest is
+           sqrtw: np.ndarray, max_hard: int, max_soft: int, infty: float
+           ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """`FilterQP.solve` as far as it goes without OSQP, compiled: (_F_DONE, u, slack, -) when u_nom
+    satisfies every row (step 0) or when a request fails at the all-hard answer and the relaxed problem
+    settles it (step 2); (_F_OSQP, v0, [its soft-row count], the packed problem) when step 1 is OSQP's
+    (`_packed_first`); otherwise `_prepare`'s code (or _F_TOO_MANY_*, the count in slack[0]) and the rest is
     `FilterQP._solve_osqp`'s."""
     An, lo_n, hi_n, norm = _scaled(A, lo, hi, sqrtw)
     code, v0, scale, hard_idx, soft_idx, first_idx, req_idx = _prepare(A, An, lo, hi, lo_n, hi_n, sqrtw, u_nom,
                                                                        tiers, prices)
     count = np.zeros(1)
+    none = np.zeros(0)
     if hard_idx.size > max_hard:
         count[0] = hard_idx.size
-        return _F_TOO_MANY_HARD, v0, count
+        return _F_TOO_MANY_HARD, v0, count, none
     if soft_idx.size > max_soft:
         count[0] = soft_idx.size
-        return _F_TOO_MANY_SOFT, v0, count
+        return _F_TOO_MANY_SOFT, v0, count, none
     if code == _NOMINAL:
         u = v0 / sqrtw
-        return _F_DONE, u, _slack(A, lo, soft_idx, u)
-    if code != _SOLVE or req_idx.size == 0:
-        return code, v0, count
-    if not _misses_requests(v0, An[first_idx], lo_n[first_idx], hi_n[first_idx], An[req_idx], lo_n[req_idx],
-                            REQUEST_MISS * scale):
-        return code, v0, count
+        return _F_DONE, u, _slack(A, lo, soft_idx, u), none
+    if code != _SOLVE:
+        return code, v0, count, none
+    if req_idx.size == 0 or not _misses_requests(v0, An[first_idx], lo_n[first_idx], hi_n[first_idx],
+                                                 An[req_idx], lo_n[req_idx], REQUEST_MISS * scale):
+        ns = first_idx.size - hard_idx.size
+        count[0] = ns
+        return _F_OSQP, v0, count, _packed_first(An[first_idx], lo_n[first_idx], hi_n[first_idx], v0,
+                                                 max_hard + _capacity(ns, max_soft), infty)
     stage, ans, _, _, _, _, _, _ = _relaxed(v0, An, lo_n, hi_n, norm, hard_idx, soft_idx, tiers, prices, scale)
     if stage != 1:
-        return code, v0, count
+        return code, v0, count, none
     u = ans[:4] / sqrtw
-    return _F_DONE, u, _slack(A, lo, soft_idx, u)
+    return _F_DONE, u, _slack(A, lo, soft_idx, u), none
+
+
+@njit(cache=True)
+def _capacity(ns: int, max_soft: int) -> int:
+    """The soft-row capacity of the solver for ns soft rows (`FilterQP._solver_for`): 0, else the next
+    power of two from 2, at most max_soft."""
+    if ns == 0:
+        return 0
+    cap = 2
+    while cap < ns:
+        cap *= 2
+    return min(cap, max_soft)
+
+
+@njit(cache=True)
+def _packed_first(A1: np.ndarray, l1: np.ndarray, h1: np.ndarray, v0: np.ndarray, H: int, infty: float
+                  ) -> np.ndarray:
+    """`_hard_vectors` for step 1 in one array: q (4), l (H), u (H), A's values (4 H) (`_Solver.run_packed`)."""
+    q, lv, uv, ax = _hard_vectors(A1, l1, h1, v0, H, infty)
+    out = np.empty(4 + 6 * H)
+    out[:4] = q
+    out[4:4 + H] = lv
+    out[4 + H:4 + 2 * H] = uv
+    out[4 + 2 * H:] = ax
+    return out
+
+
+@njit(cache=True)
+def _after_first(A: np.ndarray, lo: np.ndarray, hi: np.ndarray, u_nom: np.ndarray, tiers: np.ndarray,
+                 prices: np.ndarray, sqrtw: np.ndarray, x: np.ndarray, have_x: bool
+                 ) -> tuple[int, np.ndarray, float, np.ndarray]:
+    """Step 1 of `FilterQP.solve` after OSQP's answer x (have_x False: none), compiled: (stage, u, violation,
+    slack) as `_solve_osqp` finds them from the same rows (`_first_stage`); stage 0: step 1 did not settle it."""
+    An, lo_n, hi_n, _ = _scaled(A, lo, hi, sqrtw)
+    _, v0, scale, _, soft_idx, first_idx, req_idx = _prepare(A, An, lo, hi, lo_n, hi_n, sqrtw, u_nom, tiers, prices)
+    stage, ans, violation = _first_stage(v0, An[first_idx], lo_n[first_idx], hi_n[first_idx], An[req_idx],
+                                         lo_n[req_idx], x if have_x else v0, have_x, scale)
+    if not stage:
+        return 0, v0, 0.0, np.zeros(0)
+    u = ans / sqrtw
+    return stage, u, violation, _slack(A, lo, soft_idx, u)
 
 
 _NON_FINITE, _SOFT_BOUNDED, _CONTRADICTORY, _NOMINAL, _SOLVE = 0, 1, 2, 3, 4
@@ -744,10 +812,14 @@ class _Solver:
     def solve_hard(self, A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v0: np.ndarray
                    ) -> tuple[np.ndarray | None, str]:
         """`load` (every row hard, no slacks: S = 0) and `run`, the vectors built in compiled code."""
-        q, lv, uv, ax = _hard_vectors(A, lo, hi, v0, self.H, self.infty)
+        return self.run_packed(_packed_first(A, lo, hi, v0, self.H, self.infty))
+
+    def run_packed(self, vec: np.ndarray) -> tuple[np.ndarray | None, str]:
+        """`run` on the all-hard problem packed by `_packed_first` (S = 0)."""
+        H = self.H
         core = self.osqp._solver
-        core.update_data_vec(q=q, l=lv, u=uv)
-        core.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
+        core.update_data_vec(q=vec[:4], l=vec[4:4 + H], u=vec[4 + H:4 + 2 * H])
+        core.update_data_mat(P_x=None, P_i=None, A_x=vec[4 + 2 * H:], A_i=None)
         return self.run()
 
     def run(self) -> tuple[np.ndarray | None, str]:
