@@ -10,9 +10,10 @@ measured in the same run, on the same states.
    arithmetic per cell with no branches (every cell computed, selects instead of ifs) on contiguous
    blocks, compiled by numba. Target: the pass within 2x of its ceiling.
 2. The per-agent overhead around the QP: a short flight with the pieces timed (time.perf_counter_ns
-   wrappers installed by this benchmark only: `decide`, `FilterQP.solve`, OSQP's own solve inside the
-   solver objects OSQP.setup creates); overhead = time in decide - time in OSQP's solve, per agent per
-   step. Target < 0.05 ms.
+   wrappers installed by this benchmark only: `decide`, the compiled decision `_decide_nb` in it, the
+   filter's Python calls `FilterQP.run_first` and `FilterQP.solve`, OSQP's own solve inside the solver
+   objects OSQP.setup creates); overhead = time in decide - time in OSQP's solve, per agent per step.
+   Target < 0.05 ms.
 3. Team.step (no instrumentation), the paper mission's 4 agents and lattice teams of 64 and 100 at 0.05 m,
    a short flight from the start; beside it the grid passes' and OSQP's share from the instrumented
    flight. Targets 1 / 12 / 20 ms.
@@ -46,6 +47,7 @@ from rich.console import Console
 from rich.table import Table
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from gcs.core import controller as core_controller
 from gcs.core import coverage as core_coverage
 from gcs.core import qp as core_qp
 from gcs.core import team as core_team
@@ -353,8 +355,10 @@ def _timed(fn: Callable[..., Any], clock: Clock, key: str) -> Callable[..., Any]
 
 @contextlib.contextmanager
 def instrumented(clock: Clock) -> Iterator[None]:
-    """Time the pieces of a team step: team_local_coverage ('passes'), perceive, decide, FilterQP.solve
-    ('filter') and the OSQP solve of every solver set up meanwhile ('osqp'). Restores everything after."""
+    """Time the pieces of a team step: team_local_coverage ('passes'), perceive, decide, the compiled
+    decision inside decide (`_decide_nb`, 'kernel'), the filter's Python calls (FilterQP.run_first: OSQP
+    between kernel calls; FilterQP.solve: the Python path's solves; 'filter') and the OSQP solve of every
+    solver set up meanwhile ('osqp'). Restores everything after."""
     import osqp
 
     cls = osqp.OSQP
@@ -376,6 +380,8 @@ def instrumented(clock: Clock) -> Iterator[None]:
         if hasattr(core_team, name):
             patch(core_team, name, _timed(getattr(core_team, name), clock, key))
     patch(core_qp.FilterQP, "solve", _timed(core_qp.FilterQP.solve, clock, "filter"))
+    patch(core_qp.FilterQP, "run_first", _timed(core_qp.FilterQP.run_first, clock, "filter"))
+    patch(core_controller, "_decide_nb", _timed(core_controller._decide_nb, clock, "kernel"))
     try:
         yield
     finally:
@@ -568,6 +574,8 @@ def qp_overhead(mission: Mission, steps: int, warm: int) -> dict[str, Any]:
             "step_ms": med([r["wall"] / 1e6 for r in rows]),
             "passes_ms": med([r["ns"].get("passes", 0) / 1e6 for r in rows]),
             "perceive_ms_per_agent": per_agent("perceive"), "decide_ms_per_agent": per_agent("decide"),
+            "kernel_ms_per_agent": per_agent("kernel"),
+            "kernel_calls_per_agent": med([r["calls"].get("kernel", 0) / n for r in rows]),
             "filter_ms_per_agent": per_agent("filter"), "osqp_ms_per_agent": per_agent("osqp"),
             "osqp_solves_per_agent": calls,
             "filter_minus_osqp_ms_per_agent": med([(r["ns"].get("filter", 0) - r["ns"].get("osqp", 0)) / n / 1e6
@@ -680,13 +688,15 @@ def main(argv: list[str] | None = None) -> int:
 
     qps = [qp_overhead(missions[n], args.steps, args.warm) for n in args.agents]
     result["qp_overhead"] = qps
-    t = Table(title="Per agent per step, instrumented flight (decide, FilterQP.solve and OSQP's solve timed): "
-              f"overhead = decide - OSQP solve (target < {TARGET_QP_OVERHEAD_MS} ms)")
-    for col in ("agents", "perceive ms", "decide ms", "FilterQP ms", "OSQP solve ms", "solves",
-                "FilterQP - OSQP ms", "overhead ms", "target", "status"):
+    t = Table(title="Per agent per step, instrumented flight (decide; in it the compiled decision `_decide_nb`, "
+              "the filter's Python calls with OSQP (FilterQP.run_first, .solve) and OSQP's solve): overhead = "
+              f"decide - OSQP solve (target < {TARGET_QP_OVERHEAD_MS} ms)")
+    for col in ("agents", "perceive ms", "decide ms", "compiled ms", "calls", "filter ms", "OSQP solve ms",
+                "solves", "filter - OSQP ms", "overhead ms", "target", "status"):
         t.add_column(col, justify="right")
     for q in qps:
         t.add_row(str(q["agents"]), f"{q['perceive_ms_per_agent']:.3f}", f"{q['decide_ms_per_agent']:.3f}",
+                  f"{q['kernel_ms_per_agent']:.3f}", f"{q['kernel_calls_per_agent']:.2f}",
                   f"{q['filter_ms_per_agent']:.3f}", f"{q['osqp_ms_per_agent']:.3f}",
                   f"{q['osqp_solves_per_agent']:.2f}", f"{q['filter_minus_osqp_ms_per_agent']:.3f}",
                   f"{q['overhead_ms_per_agent']:.3f}", f"< {TARGET_QP_OVERHEAD_MS}",

@@ -1155,32 +1155,33 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
         xs[s], given[s] = x[:4], True
     if code == _D_PY:
         return _decide_py(own_id, *args, tris, keys, pk_ids, cfg, qp, firsts)
-    u_nom, u = out[:4], out[4:8]
-    levels, h_t = out[10:10 + T], out[10 + T:10 + 2 * T]
+    vals = out.tolist()
     P = len(pk_ids)
-    chosen, gap = out[10 + 2 * T:10 + 2 * T + P] > 0.5, out[10 + 2 * T + P:]
-    return _decision(own_id, tris, keys, pk_ids, u_nom, u, "solved", float(out[8]), levels, h_t, chosen, gap,
-                     bool(out[9] > 0.5))
+    return _decision(own_id, tris, keys, pk_ids, out[:4], out[4:8], "solved", vals[8], vals[10:10 + T],
+                     vals[10 + T:10 + 2 * T], [v > 0.5 for v in vals[10 + 2 * T:10 + 2 * T + P]],
+                     vals[10 + 2 * T + P:], vals[9] > 0.5)
 
 
 def _decision(own_id: int, tris: list[tuple[int, int]], keys: list[frozenset[int]], pk_ids: list[int],
-              u_nom: np.ndarray, u: np.ndarray, status: str, slack: float, levels: np.ndarray, h_t: np.ndarray,
-              chosen: np.ndarray, gap: np.ndarray, hold_ok: bool) -> Decision:
+              u_nom: np.ndarray, u: np.ndarray, status: str, slack: float, levels: list[float], h_t: list[float],
+              chosen: list[bool], gap: list[float], hold_ok: bool) -> Decision:
     """The `Decision` from the numbers: the guarded triangles (level not NaN) and pockets, the memory."""
     barriers: list[tuple[int, int, float]] = []
     mem_tris: dict[frozenset[int], float] = {}
     h_min: float | None = None
     entering: list[tuple[int, int, float, float]] = []
-    for t in np.flatnonzero(~np.isnan(levels)).tolist():
+    for t, lv in enumerate(levels):
+        if lv != lv:  # NaN: not guarded
+            continue
         j, k = tris[t]
-        lv, h = float(levels[t]), float(h_t[t])
+        h = h_t[t]
         mem_tris[keys[t]] = lv
         barriers.append((j, k, h))
         if lv == 0.0:
             h_min = h if h_min is None else min(h_min, h)
         elif lv < 0.0:
             entering.append((j, k, h, lv))
-    pockets = tuple((k, float(gap[q])) for q, k in enumerate(pk_ids) if chosen[q])
+    pockets = tuple((k, gap[q]) for q, k in enumerate(pk_ids) if chosen[q])
     mem_pairs = frozenset(frozenset((own_id, k)) for k, _ in pockets)
     return Decision(u_nom, u, tuple(barriers), status, h_min, slack, GuardMemory(mem_tris, mem_pairs), pockets,
                     entering=tuple(entering), hold_ok=hold_ok)
@@ -1217,5 +1218,5 @@ def _decide_py(own_id: int, p_i: np.ndarray, grad: np.ndarray, nbr_states: np.nd
     if result.slack is not None and len(g_lo):
         owed_slack = result.slack[first:][owed]  # >= 0 each
         slack = float(owed_slack.max()) if owed_slack.size else 0.0
-    return _decision(own_id, tris, keys, pk_ids, u_nom, result.u, result.status, slack, levels, h_t, chosen, gap,
-                     bool(hold_ok))
+    return _decision(own_id, tris, keys, pk_ids, u_nom, result.u, result.status, slack, levels.tolist(),
+                     h_t.tolist(), chosen.tolist(), gap.tolist(), bool(hold_ok))
