@@ -1110,25 +1110,34 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
     where = {j: k for k, j in enumerate(nbr_ids.tolist())}
     # The guards' inputs as arrays (the triangles and pockets this agent can see, what it remembers of
     # them, the members' gradients), then the rest in one compiled call (`_decide_nb`).
-    tris = [(j, k) for j, k in perception.triangles if j in where and k in where]
+    remembered = memory.triangles if memory is not None else None
+    tris: list[tuple[int, int]] = []
+    keys: list[frozenset[int]] = []
+    pairs: list[tuple[int, int]] = []
+    kind: list[int] = []
+    old: list[float] = []
+    trio: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = []
+    for j, k in perception.triangles:
+        a, b = where.get(j), where.get(k)
+        if a is None or b is None:
+            continue
+        key = frozenset((own_id, j, k))
+        tris.append((j, k))
+        keys.append(key)
+        pairs.append((a, b))
+        level = None if remembered is None else remembered.get(key)
+        kind.append(0 if remembered is None else 2 if level is None else 1)
+        old.append(0.0 if level is None else level)
+        trio.append((perception.grad, nbr_grads[j], nbr_grads[k])
+                    if nbr_grads is not None and j in nbr_grads and k in nbr_grads else None)
     T = len(tris)
-    tri_idx = np.array([(where[j], where[k]) for j, k in tris], dtype=np.int64).reshape(T, 2)
-    keys = [frozenset((own_id, j, k)) for j, k in tris]
-    mem_kind, mem_old = np.zeros(T, dtype=np.int64), np.zeros(T)
-    if memory is not None:
-        for t, key in enumerate(keys):
-            old = memory.triangles.get(key)
-            if old is None:
-                mem_kind[t] = 2
-            else:
-                mem_kind[t], mem_old[t] = 1, old
-    shared = np.zeros(T, dtype=np.bool_)
+    tri_idx = np.array(pairs, dtype=np.int64).reshape(T, 2)
+    mem_kind, mem_old = np.array(kind, dtype=np.int64), np.array(old, dtype=float)
+    shared = np.array([g is not None for g in trio], dtype=np.bool_)
     grads3 = np.zeros((T, 3, 4))
-    if nbr_grads is not None:
-        for t, (j, k) in enumerate(tris):
-            if j in nbr_grads and k in nbr_grads:
-                shared[t] = True
-                grads3[t, 0], grads3[t, 1], grads3[t, 2] = perception.grad, nbr_grads[j], nbr_grads[k]
+    for t, g in enumerate(trio):
+        if g is not None:
+            grads3[t] = g
     pk_ids = [k for k in perception.pockets if k in where]
     pk_idx = np.array([where[k] for k in pk_ids], dtype=np.int64)
     pk_mem = np.array([memory is not None and frozenset((own_id, k)) in memory.pairs for k in pk_ids],
