@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 from collections import deque
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from scipy.spatial import ConvexHull
 from gcs.core.grid import make_grid
 from gcs.core.holes import count_holes, covered, exact_holes, find_holes
 from tests.core_cases import square_grid
+from tests.reference import exact_holes_reference
 
 PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
 SQUARE = np.array([[-4.0, -4.0], [4.0, -4.0], [4.0, 4.0], [-4.0, 4.0]])
@@ -583,3 +585,220 @@ def test_step_metrics_and_evaluate_report_the_exact_count():
     four = np.vstack([states, [-5.0, 5.0, 1.5, 12.0]])
     ev = evaluate(m, four)
     assert ev.holes == 1 and ev.hole_area == pytest.approx(area, rel=1e-6) and ev.grid_holes == 0
+
+
+# ---- the compiled detector against its numpy reference ------------------------------------------------
+# gcs.core.holes.exact_holes is compiled with numba; tests/reference.py keeps the numpy implementation it
+# replaced. Mission logs are compared line by line with earlier runs, so the two must agree to the bit:
+# the same count, the same areas (each and their sum) and the same points, bitwise.
+
+
+def _bits(x):
+    return np.asarray(x, dtype=float).view(np.int64)
+
+
+def _assert_same_as_reference(c, r, poly):
+    """The compiled detector's answer is the reference's, bit for bit. Returns the answer."""
+    with np.errstate(invalid="ignore"):  # numpy's 0 / 0 for an edge of length 0 (the compiled one is silent)
+        ref = exact_holes_reference(c, r, poly)
+    got = exact_holes(c, r, poly)
+    assert got.count == ref.count
+    assert len(got.areas) == got.count and all(type(a) is float for a in got.areas)
+    np.testing.assert_array_equal(_bits(got.areas), _bits(ref.areas))
+    assert _bits(got.area) == _bits(ref.area)
+    assert got.points.shape == ref.points.shape == (ref.count, 2)
+    np.testing.assert_array_equal(_bits(got.points), _bits(ref.points))
+    return got
+
+
+def _convex_polygon(rng, scale):
+    """A random convex polygon (3 to 9 vertices) about the origin, counter-clockwise or not; now and then
+    closed (its first vertex repeated: an edge of length 0)."""
+    pts = rng.normal(size=(int(rng.integers(6, 13)), 2)) * scale
+    poly = pts[ConvexHull(pts).vertices]
+    if rng.uniform() < 0.3:
+        poly = poly[::-1]
+    if rng.uniform() < 0.05:
+        poly = np.vstack([poly, poly[:1]])
+    return poly
+
+
+def _scattered(rng):
+    """Up to 40 disks scattered over a square or a random convex Q."""
+    n = int(rng.integers(3, 40))
+    c, r = rng.uniform(-5, 5, (n, 2)), rng.uniform(0.5, 2.5, n)
+    return c, r, SQUARE * rng.uniform(0.75, 1.75) if rng.uniform() < 0.5 else _convex_polygon(rng, 5.0)
+
+
+def _lattice_team(rng):
+    """A jittered square lattice of up to 100 fields of view 3.8 m apart (as the benchmarks' teams), their
+    radii near the one at which the gaps open, some agents missing, Q a margin beyond."""
+    k = int(rng.integers(2, 11))
+    lattice = np.stack(np.meshgrid(np.arange(k), np.arange(k)), -1).reshape(-1, 2) * 3.8 - 1.9 * (k - 1)
+    c = lattice + rng.uniform(-0.4, 0.4, lattice.shape)
+    r = 3.8 * rng.uniform(0.66, 0.78) * rng.uniform(0.95, 1.05, len(c))
+    keep = rng.uniform(size=len(c)) < rng.uniform(0.8, 1.0)
+    return c[keep], r[keep], SQUARE / 4.0 * (1.9 * k + rng.uniform(0.0, 3.0))
+
+
+def _near_tangent(rng):
+    """A ring of disks whose neighbours touch, overlap or miss by 0 to 1e-7 of their radius (within and
+    beyond the tangency tolerance), sometimes with a middle disk that (nearly) touches them all."""
+    eps = rng.choice([0.0, 1e-16, 1e-14, 1e-13, 1e-12, 3e-12, 1e-11, 1e-9, 1e-7]) * rng.choice([-1.0, 1.0])
+    n, rad = int(rng.integers(3, 9)), rng.uniform(0.5, 2.0)
+    a = rad / math.sin(math.pi / n)  # neighbours tangent
+    c, r = _ring(*rng.uniform(-1, 1, 2), a, rad * (1 + eps), n=n, phase=rng.uniform(0, 2 * np.pi))
+    if rng.uniform() < 0.5:
+        r[rng.integers(0, n, 2)] *= 1 + rng.choice([-1.0, 1.0]) * rng.choice([1e-15, 1e-13, 1e-12, 1e-10])
+    if rng.uniform() < 0.3:
+        c, r = np.vstack([c, c.mean(axis=0)]), np.append(r, (a - rad) * (1 + eps))
+    return c, r, SQUARE / 4.0 * (a + rad) * rng.uniform(1.05, 3.0)
+
+
+def _doubled_and_nested(rng):
+    """A ring with coincident copies of its disks, disks inside others (some within the tolerance of
+    internal tangency), radii 0 and negative, shuffled."""
+    c, r = _ring(0.0, 0.0, 2.0, rng.uniform(1.0, 1.4), n=int(rng.integers(3, 8)), phase=rng.uniform(0, 2 * np.pi))
+    cs, rs = [c], [r]
+    if rng.uniform() < 0.7:
+        cs, rs = [c, c.copy()], [r, r.copy()]
+    idx = rng.integers(0, len(r), int(rng.integers(1, 5)))
+    off = rng.normal(size=(len(idx), 2)) * 0.2
+    cs.append(c[idx] + off)
+    rs.append(np.maximum(r[idx] - np.hypot(*off.T) - rng.choice([0.0, 1e-13, 0.1], len(idx)), 0.01))
+    if rng.uniform() < 0.5:  # internally tangent
+        k, t, s = int(rng.integers(0, len(r))), rng.uniform(0, 2 * np.pi), rng.uniform(0.2, 0.9)
+        cs.append(c[k] + (1 - s) * r[k] * np.array([[math.cos(t), math.sin(t)]]))
+        rs.append(np.array([s * r[k]]))
+    cs.append(rng.uniform(-3, 3, (2, 2)))
+    rs.append(rng.choice([0.0, -1.0], 2))
+    c, r = np.vstack(cs), np.concatenate(rs)
+    perm = rng.permutation(len(r))
+    return c[perm], r[perm], SQUARE * rng.uniform(0.9, 1.5) if rng.uniform() < 0.6 else _convex_polygon(rng, 5.0)
+
+
+def _holes_in_holes(rng):
+    """A big ring whose gap holds islands: small rings with holes of their own (some with an island in
+    them: nested holes) and loose disks; Q a square or a random convex polygon around it."""
+    n, big = int(rng.integers(8, 16)), rng.uniform(6.0, 9.0)
+    rad = big * math.sin(math.pi / n) * rng.uniform(1.05, 1.3)
+    c, r = _ring(0.0, 0.0, big, rad, n=n, phase=rng.uniform(0, 2 * np.pi))
+    cs, rs = [c], [r]
+    for _ in range(int(rng.integers(1, 4))):
+        k, a = int(rng.integers(3, 7)), rng.uniform(0.8, 1.6)
+        rk = a * math.sin(math.pi / k) * rng.uniform(1.02, 1.4)
+        mid = rng.uniform(-1, 1, 2) * (big - rad - a - rk) * 0.6
+        cs.append(_ring(*mid, a, rk, n=k, phase=rng.uniform(0, 2 * np.pi))[0])
+        rs.append(np.full(k, rk))
+        if rng.uniform() < 0.5:
+            cs.append(mid[None])
+            rs.append(np.array([rng.uniform(0.05, 0.3) * a]))
+    if rng.uniform() < 0.5:
+        cs.append(rng.uniform(-2, 2, (3, 2)))
+        rs.append(rng.uniform(0.1, 0.5, 3))
+    c, r = np.vstack(cs), np.concatenate(rs)
+    if rng.uniform() < 0.7:
+        return c, r, SQUARE / 4.0 * (big + rad) * rng.uniform(1.02, 1.5)
+    return c, r, _convex_polygon(rng, big * 1.2)
+
+
+def _through_one_point(rng):
+    """Three to five circles through one point, exactly or within 1e-15 to 1e-9 of it."""
+    p, m = rng.uniform(-1, 1, 2), int(rng.integers(3, 6))
+    t, rad = np.sort(rng.uniform(0, 2 * np.pi, m)), rng.uniform(0.8, 1.5, m)
+    c = p + rad[:, None] * np.column_stack([np.cos(t), np.sin(t)])
+    return c, rad * (1 + rng.choice([0.0, 1e-15, -1e-15, 1e-12, -1e-12, 1e-9, -1e-9], m)), SQUARE
+
+
+def _far_from_the_origin(rng):
+    """The fine-grid comparison's configurations at another scale, moved far from the origin."""
+    c, r, poly = _random_configuration(int(rng.integers(0, 10**6)), rng.uniform(0.5, 3.0))
+    off = rng.choice([0.0, 1e3, 1e5]) * rng.normal(size=2)
+    return c + off, r, poly + off
+
+
+@pytest.mark.parametrize("family", [_scattered, _lattice_team, _near_tangent, _doubled_and_nested, _holes_in_holes,
+                                    _through_one_point, _far_from_the_origin], ids=lambda f: f.__name__[1:])
+def test_compiled_exact_holes_is_the_numpy_reference_bit_for_bit(family):
+    rng = np.random.default_rng(sum(map(ord, family.__name__)))
+    holes = 0
+    for _ in range(150):
+        holes += _assert_same_as_reference(*family(rng)).count
+    if family is not _through_one_point:
+        assert holes >= 15  # not vacuous: the family has holes (three circles through a point have none)
+
+
+def _bench_team(n):
+    """tools/bench_core.py's lattice team of n (`_lattice`): cols x rows agents 3.8 m apart, jittered by up
+    to 0.2 m (seeded by n), 3 m fields of view (the paper's altitude and lens); Q 2.2 m beyond their cells."""
+    rows = max(d for d in range(1, math.isqrt(n) + 1) if n % d == 0)
+    cols = n // rows
+    rng = np.random.default_rng(n)
+    c = np.array([[(k % cols - (cols - 1) / 2) * 3.8 + rng.uniform(-0.2, 0.2),
+                   (k // cols - (rows - 1) / 2) * 3.8 + rng.uniform(-0.2, 0.2)] for k in range(n)])
+    hx, hy = cols * 3.8 / 2 + 2.2, rows * 3.8 / 2 + 2.2
+    return c, np.full(n, 3.0), np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
+
+
+def test_compiled_exact_holes_on_the_benchmarks_teams_and_the_paper_mission():
+    # The benchmarks' teams (hole-free at the start) and the same with the fields of view shrunk until
+    # holes open; the paper mission's start and the square of four with a hole in the middle.
+    from gcs.core.sensing import fov_radius
+    from gcs.mission import load_mission
+
+    for n in (4, 16, 64, 100):
+        c, r, q = _bench_team(n)
+        assert _assert_same_as_reference(c, r, q).count == 0
+        assert _assert_same_as_reference(c, 0.85 * r, q).count > 0  # 2.55 m: gaps between four close
+    m = load_mission(PAPER)
+    s = m.initial_states()
+    _assert_same_as_reference(s[:, :2], fov_radius(s[:, 2], s[:, 3], m.sensing.r), m.polygon)
+    four = np.array([[-1.8, -1.6], [2.0, -1.8], [2.1, 2.0], [-1.7, 2.2]]) * 1.25
+    assert _assert_same_as_reference(four, np.full(4, 3.0), SQUARE * 1.5).count == 1
+
+
+def test_compiled_exact_holes_on_the_hand_made_cases():
+    # The rings, islands and nested holes of the tests above, tangent triangles (doubled too), and Q given
+    # closed (its first vertex repeated: an edge of length 0) or clockwise.
+    c, r = _ring(0.0, 0.0, 2.0, 1.3)
+    cs, rs = _ring(0.0, 0.0, 0.2, 0.18, n=3)
+    nested = _assert_same_as_reference(np.vstack([c, cs, [0.0, 0.0]]), np.concatenate([r, rs, [0.005]]), SQUARE)
+    assert nested.count == 2
+    for rad in (0.3, 0.7 - 1e-9, 0.7, 0.7 + 1e-9):
+        _assert_same_as_reference(np.vstack([c, [0.0, 0.0]]), np.append(r, rad), SQUARE)
+    tangent = np.array([[0.0, 0.0], [2.0, 0.0], [1.0, math.sqrt(3)]])
+    for eps in (0.0, 1e-9, -1e-9, 1e-13, -1e-13):
+        _assert_same_as_reference(tangent, np.full(3, 1.0 + eps), SQUARE)
+        _assert_same_as_reference(np.vstack([tangent, tangent]), np.full(6, 1.0 + eps), SQUARE)
+    assert _assert_same_as_reference(c, r, np.vstack([SQUARE, SQUARE[:1]])).count == 0
+    _assert_same_as_reference(c, r, SQUARE[::-1])
+
+
+@pytest.mark.parametrize(("centres", "radii", "polygon"), [
+    ([[0.0, 0.0]], [1.0, 2.0], SQUARE),
+    ([[0.0, np.nan]], [1.0], SQUARE),
+    ([[0.0, 0.0]], [np.inf], SQUARE),
+    ([[0.0, 0.0]], [1.0], [[0.0, 0.0], [1.0, np.nan], [0.0, 1.0]]),
+    ([[0.0, 0.0]], [1.0], [[0.0, 0.0], [1.0, 0.0]]),
+    ([[0.0, 0.0]], [np.nan], [[0.0, 0.0], [1.0, 0.0]]),  # non-finite is reported before the polygon
+    ([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]], [1.0, 1.0, 1.0], np.zeros((0, 2))),
+])
+def test_compiled_exact_holes_rejects_what_the_reference_rejects(centres, radii, polygon):
+    with pytest.raises(ValueError) as expected:
+        exact_holes_reference(centres, radii, polygon)
+    with pytest.raises(ValueError, match=f"^{re.escape(str(expected.value))}$"):
+        exact_holes(centres, radii, polygon)
+
+
+def test_pairwise_sum_is_numpys():
+    # The compiled areas and winding numbers sum in numpy's order: np.sum is 0.0 + this, a segment of
+    # np.add.reduceat its first term + this over the others (numpy's pairwise summation).
+    from gcs.core.holes import _pairwise
+
+    rng = np.random.default_rng(5)
+    for n in [*range(0, 40), 127, 128, 129, 255, 256, 257, 1000, 4099]:
+        x = rng.normal(size=n + 3) * 10.0 ** rng.integers(-8, 8, n + 3)
+        seg = x[2:2 + n].copy()
+        assert _bits(0.0 + _pairwise(x, 2, n)) == _bits(np.sum(seg)), n
+        if n:
+            assert _bits(x[2] + _pairwise(x, 3, n - 1)) == _bits(np.add.reduceat(seg, [0])[0]), n
