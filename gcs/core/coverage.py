@@ -221,11 +221,11 @@ def _cost_sums(weight: np.ndarray, win: np.ndarray, off: np.ndarray, flat: np.nd
             j0, j1, i0, i1 = win[a, 0], win[a, 1], win[a, 2], win[a, 3]
             if not (j0 <= j < j1) or i1 <= i0:
                 continue
-            base = off[a] + (j - j0) * (i1 - i0)
-            for i in range(i0, i1):
-                v = flat[base + (i - i0)]
-                if v > best[i]:
-                    best[i] = v
+            base = off[a] + (j - j0) * (i1 - i0) - i0
+            for i in range(i0, i1):  # a select, not a branch: the loop vectorises (the same numbers)
+                v = flat[base + i]
+                b = best[i]
+                best[i] = v if v > b else b
                 total[i] += v
         r_c = 0.0
         r_o = 0.0
