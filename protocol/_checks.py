@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from typing import Any
 
 
@@ -22,6 +23,19 @@ _NUMBER = (int, float)
 def dumps_compact(obj: Any) -> bytes:
     """`json.dumps(obj, separators=(",", ":"), allow_nan=False)` as UTF-8 bytes (ValueError on NaN or inf)."""
     return _COMPACT.encode(obj).encode("utf-8")
+
+
+def dump_checked(obj: dict[str, Any], max_bytes: int, err: type[Exception],
+                 check: Callable[[dict[str, Any]], object]) -> bytes:
+    """An encoder's `obj` (plain JSON types only: dicts, lists, str, int, float, bool, None) as compact UTF-8
+    JSON, refused (`err`) as its decoder would refuse those bytes: the size limit, then `check`, the
+    decoder's own checks, on `obj` itself. Parsing the bytes back would give `obj` again (JSON keeps a
+    float's repr), so the verdict is the decoder's without the parse."""
+    data = dumps_compact(obj)
+    if len(data) > max_bytes:
+        raise err(f"payload of {len(data)} bytes exceeds the limit of {max_bytes}")
+    check(obj)
+    return data
 
 
 def load_json_object(data: bytes | bytearray | memoryview | str, max_bytes: int,

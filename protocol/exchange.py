@@ -77,10 +77,10 @@ class AgentCommand:
 
 
 def encode_exchange(obj: AgentEdges | AgentCommand) -> bytes:
-    """Payload -> compact UTF-8 JSON bytes; refuses (PayloadError) what the decoder would refuse."""
-    data = c.dumps_compact(obj.to_json())
-    (decode_agent_edges if isinstance(obj, AgentEdges) else decode_agent_command)(data)
-    return data
+    """Payload -> compact UTF-8 JSON bytes; refuses (PayloadError) what the decoder would refuse (its own
+    checks run on the payload before it goes, `_checks.dump_checked`)."""
+    return c.dump_checked(obj.to_json(), MAX_PAYLOAD_BYTES, PayloadError,
+                          _agent_edges if isinstance(obj, AgentEdges) else _agent_command)
 
 
 def _int_id(obj: dict[str, Any], what: str) -> int:
@@ -92,7 +92,10 @@ def _int_id(obj: dict[str, Any], what: str) -> int:
 
 def decode_agent_edges(data: bytes | bytearray | memoryview | str) -> AgentEdges:
     """Bytes -> AgentEdges, or PayloadError with the reason."""
-    obj = c.load_json_object(data, MAX_PAYLOAD_BYTES, PayloadError)
+    return _agent_edges(c.load_json_object(data, MAX_PAYLOAD_BYTES, PayloadError))
+
+
+def _agent_edges(obj: dict[str, Any]) -> AgentEdges:
     _header(obj, AGENT_EDGES_SCHEMA)
     w = "agent_edges"
     c.exact_keys(obj, {"schema", "v", "id", "t", "edges"}, {"grad"}, PayloadError, w)
@@ -113,7 +116,10 @@ def decode_agent_edges(data: bytes | bytearray | memoryview | str) -> AgentEdges
 
 def decode_agent_command(data: bytes | bytearray | memoryview | str) -> AgentCommand:
     """Bytes -> AgentCommand, or PayloadError with the reason."""
-    obj = c.load_json_object(data, MAX_PAYLOAD_BYTES, PayloadError)
+    return _agent_command(c.load_json_object(data, MAX_PAYLOAD_BYTES, PayloadError))
+
+
+def _agent_command(obj: dict[str, Any]) -> AgentCommand:
     _header(obj, AGENT_COMMAND_SCHEMA)
     w = "agent_command"
     c.exact_keys(obj, {"schema", "v", "id", "t", "u", "u_nom", "grad", "h_min", "status"}, set(), PayloadError, w)

@@ -90,12 +90,11 @@ class ZoomState:
 
 
 def encode(state: AgentState | ZoomState) -> bytes:
-    """Payload -> compact UTF-8 JSON bytes. Refuses (PayloadError) what decode would refuse."""
-    obj = state.to_json()
-    data = c.dumps_compact(obj)
-    # Round-trip check keeps the encoder and decoder from drifting apart (cheap: payloads are small).
-    (decode_agent_state if isinstance(state, AgentState) else decode_zoom_state)(data)
-    return data
+    """Payload -> compact UTF-8 JSON bytes. Refuses (PayloadError) what decode would refuse: the
+    decoder's own checks run on the payload before it goes (`_checks.dump_checked`), so the two cannot
+    drift apart."""
+    return c.dump_checked(state.to_json(), MAX_PAYLOAD_BYTES, PayloadError,
+                          _agent_state if isinstance(state, AgentState) else _zoom_state)
 
 
 def _header(obj: dict[str, Any], schema: str) -> None:
@@ -108,7 +107,10 @@ def _header(obj: dict[str, Any], schema: str) -> None:
 
 def decode_agent_state(data: bytes | bytearray | memoryview | str) -> AgentState:
     """Bytes -> AgentState, or PayloadError with the reason."""
-    obj = c.load_json_object(data, MAX_PAYLOAD_BYTES, PayloadError)
+    return _agent_state(c.load_json_object(data, MAX_PAYLOAD_BYTES, PayloadError))
+
+
+def _agent_state(obj: dict[str, Any]) -> AgentState:
     _header(obj, AGENT_STATE_SCHEMA)
     w = "agent_state"
     c.exact_keys(obj, {"schema", "v", "id", "t", "position", "velocity", "focal_length", "active"}, set(),
@@ -122,7 +124,10 @@ def decode_agent_state(data: bytes | bytearray | memoryview | str) -> AgentState
 
 def decode_zoom_state(data: bytes | bytearray | memoryview | str) -> ZoomState:
     """Bytes -> ZoomState, or PayloadError with the reason."""
-    obj = c.load_json_object(data, MAX_PAYLOAD_BYTES, PayloadError)
+    return _zoom_state(c.load_json_object(data, MAX_PAYLOAD_BYTES, PayloadError))
+
+
+def _zoom_state(obj: dict[str, Any]) -> ZoomState:
     _header(obj, CAMERA_ZOOM_SCHEMA)
     w = "camera_zoom"
     keys = set(_ZOOM_NUMBERS)

@@ -7,6 +7,7 @@ import math
 import os
 import struct
 
+import numpy as np
 import pytest
 
 import protocol as p
@@ -138,3 +139,65 @@ def test_tlog_format_is_read_by_pymavlink(tmp_path):
     assert a.get_type() == "HEARTBEAT" and a._timestamp == pytest.approx(1_700_000_000.0)
     assert b.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and (b.vx, b.vy, b.vz) == (1.0, 2.0, -0.5)
     assert b._timestamp == pytest.approx(1_700_000_000.5)
+
+
+def test_encoders_refuse_exactly_what_their_decoders_refuse():
+    """An encoder runs its decoder's checks on the payload it builds instead of parsing its bytes back
+    (`_checks.dump_checked`): on random payloads, good and bad in every field, the verdict and the
+    reason are the round trip's (encode the JSON, decode it), and what it accepts decodes to the same."""
+    from protocol import _checks
+    from protocol import payloads as pl
+
+    rng = np.random.default_rng(8)
+    numbers = [0.0, 1.5, -2.25, 7, 1e300, -1e-300, math.nan, math.inf, -math.inf, True, "1", None, 4.0]
+    ids = [0, 3, 17, -1, True, 2.0, "a", "b-1.x", "*", "", "no spaces", "x" * 5000]
+
+    def pick(pool):
+        return pool[int(rng.integers(len(pool)))]
+
+    def vec(n):
+        return tuple(pick(numbers) if rng.random() < 0.15 else float(rng.normal()) for _ in range(n))
+
+    def num(good):
+        return pick(numbers) if rng.random() < 0.2 else good
+
+    def made():
+        kind = int(rng.integers(4))
+        if kind == 0:
+            return pl.AgentState(pick(ids), num(1.0), vec(3), vec(3), num(float(rng.uniform(-1, 9))),
+                                 bool(rng.integers(2)))
+        if kind == 1:
+            lo = float(rng.uniform(-1, 10))
+            return pl.ZoomState(pick(ids), num(0.5), num(8.0), num(9.0), lo, num(lo + float(rng.uniform(-2, 8))),
+                                num(float(rng.uniform(-1, 3))), num(float(rng.uniform(-10, 200))))
+        own = pick(ids)
+        if kind == 2:
+            edges = tuple(int(j) for j in rng.integers(-1, 6, size=int(rng.integers(0, 5))))
+            if rng.random() < 0.05:
+                edges = tuple(range(1000, 1000 + int(rng.integers(250, 600))))  # too many, or too long
+            return p.AgentEdges(own, num(2.0), edges, vec(4) if rng.random() < 0.7 else None)
+        status = pick(["solved", "fallback: x", "s" * 300, 5])
+        return p.AgentCommand(own, num(2.0), vec(4), vec(4), vec(4), pick([None, 0.3, math.nan, "1", -2.0]),
+                              status)
+
+    decoders = {pl.AgentState: pl.decode_agent_state, pl.ZoomState: pl.decode_zoom_state,
+                p.AgentEdges: p.decode_agent_edges, p.AgentCommand: p.decode_agent_command}
+    verdicts = {"accepted": 0, "refused": 0}
+    for _ in range(3000):
+        obj = made()
+        encoder = pl.encode if isinstance(obj, pl.AgentState | pl.ZoomState) else p.encode_exchange
+        try:  # the round trip: to_json, the bytes, their decoder
+            data = _checks.dumps_compact(obj.to_json())
+            want: object = decoders[type(obj)](data)
+        except (p.PayloadError, ValueError, TypeError) as e:
+            want = (type(e), str(e))
+        try:
+            got_data: bytes | None = encoder(obj)
+        except (p.PayloadError, ValueError, TypeError) as e:
+            got_data, got = None, (type(e), str(e))
+        if got_data is not None:  # accepted: the very bytes of the round trip, and they decode
+            assert got_data == data
+            got = decoders[type(obj)](got_data)
+        assert got == want, obj
+        verdicts["refused" if isinstance(want, tuple) else "accepted"] += 1
+    assert min(verdicts.values()) > 300, verdicts
