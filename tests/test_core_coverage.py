@@ -189,3 +189,24 @@ def test_cost_from_the_team_pass_fields_is_the_same_bit_for_bit():
     fresh = C.coverage_cost(moved, grid, model)
     C._last_fields.clear()
     assert fresh == C.coverage_cost(moved, grid, model)
+
+
+def test_team_windows_are_each_agents_window():
+    """The compiled `team_windows` gives each agent's `agent_window` (the index bounds of the compiled
+    passes), for fields of view inside, across and beyond the grid's edge; a non-finite state is refused."""
+    from gcs.core.coverage import agent_window, team_windows
+
+    grid = square_grid(4.0, 0.05)
+    rng = np.random.default_rng(3)
+    states = np.column_stack([rng.uniform(-7, 7, 400), rng.uniform(-7, 7, 400), rng.uniform(0.5, 9, 400),
+                              rng.uniform(2, 16, 400)])
+    win = team_windows(states, grid, MODEL)
+    for p, w in zip(states, win, strict=True):
+        sy, sx = agent_window(grid, p, MODEL.r)
+        assert tuple(w) == (sy.start, sy.stop, sx.start, sx.stop)
+    assert any(w[0] == w[1] or w[2] == w[3] for w in win) and any(w[0] > 0 and w[3] < grid.x.size for w in win)
+    for bad in (np.nan, np.inf):
+        s = states[:3].copy()
+        s[1, 0] = bad
+        with pytest.raises(ValueError, match="not finite"):
+            team_windows(s, grid, MODEL)

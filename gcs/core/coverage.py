@@ -379,11 +379,32 @@ def local_coverage(p_i: np.ndarray, others: np.ndarray, grid: Grid, model: Sensi
 
 def team_windows(states: np.ndarray, grid: Grid, model: SensingModel) -> np.ndarray:
     """(n, 4) int rows (j0, j1, i0, i1): each agent's `agent_window`."""
-    win = np.zeros((len(states), 4), dtype=np.int64)
-    for a, p in enumerate(np.asarray(states, float)):
-        sy, sx = agent_window(grid, p, model.r)
-        win[a] = (sy.start, sy.stop, sx.start, sx.stop)
+    states = np.ascontiguousarray(states, dtype=float).reshape(-1, 4)
+    ok, win = _team_windows(states, model.r, float(grid.x[0]), float(grid.y[0]), grid.res, grid.x.size,
+                            grid.y.size)
+    if not ok:  # the windows bound the compiled passes' indices: never from a NaN or an infinite radius
+        raise ValueError(f"team_windows: a state or field-of-view radius is not finite: {states.tolist()}"[:500])
     return win
+
+
+@njit(cache=True)
+def _team_windows(states: np.ndarray, r: float, x0: float, y0: float, res: float, nx: int, ny: int
+                  ) -> tuple[bool, np.ndarray]:
+    """`team_windows` compiled: `Grid.window` of each agent's field of view plus a cell (the same
+    arithmetic); (False, -) if a centre or a radius is not finite."""
+    n = states.shape[0]
+    win = np.zeros((n, 4), dtype=np.int64)
+    for a in range(n):
+        cx, cy = states[a, 0], states[a, 1]
+        radius = r * states[a, 2] / states[a, 3] + res
+        if not (math.isfinite(cx) and math.isfinite(cy) and math.isfinite(radius)):
+            return False, win
+        i0 = max(int(np.floor((cx - radius - x0) / res)), 0)
+        i1 = min(int(np.ceil((cx + radius - x0) / res)) + 1, nx)
+        j0 = max(int(np.floor((cy - radius - y0) / res)), 0)
+        j1 = min(int(np.ceil((cy + radius - y0) / res)) + 1, ny)
+        win[a, 0], win[a, 1], win[a, 2], win[a, 3] = j0, max(j1, j0), i0, max(i1, i0)
+    return True, win
 
 
 def team_local_coverage(states: np.ndarray, neighbours: list[np.ndarray], grid: Grid,
@@ -404,7 +425,8 @@ def team_local_coverage(states: np.ndarray, neighbours: list[np.ndarray], grid: 
     idx = np.concatenate([np.asarray(nb, dtype=np.int64) for nb in neighbours]) if ptr[-1] else np.zeros(0, np.int64)
     grads, touch = _team_gradients(states, m.r, m.kappa, m.R, m.sigma, grid.x, grid.y, grid.weight,
                                           grid.inside, win, off, flat, ptr, idx)
-    return [LocalCoverage(grads[a], tuple(int(k) for k in np.flatnonzero(touch[ptr[a]:ptr[a + 1]])))
+    touched, bounds = touch.tolist(), ptr.tolist()
+    return [LocalCoverage(grads[a], tuple(k for k, hit in enumerate(touched[bounds[a]:bounds[a + 1]]) if hit))
             for a in range(n)]
 
 
