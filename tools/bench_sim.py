@@ -10,16 +10,17 @@
    each vehicle per step, physics at 100 or 50 Hz; reported: simulated seconds per wall second (target >= 50;
    issue 12: >= 100 at 0.05 s steps on 100 Hz physics) and the datagrams one vehicle's client receives per
    step (agent-sim coalesces a step's frames in lockstep; the LPOS count reads every frame of a datagram).
-3. A `gcs simulate` step (gcs.simulate.simulate, in this process) with and without its hole counting and
-   logging, for the paper mission and lattice teams of 64 and 100 (bench_core.team_mission) at 0.05 m:
-   'bare' = the team step and the integration (`step_metrics` replaced by a stub returning zeros, no log),
-   '+holes' = the exact hole count, '+H' = all of `step_metrics` (H, H_C, H_O and the holes), 'full' = that
-   and the mission log written (what `gcs simulate --log` does). Per step: the time between the
-   simulator's progress calls, median over every step of two interleaved rounds of the four variants.
-   Target (issue 12): full within 10 % of bare.
+3. A `gcs simulate --log` step (gcs.simulate.simulate, in this process) for the paper mission and
+   lattice teams of 64 and 100 (bench_core.team_mission) at 0.05 m, and in each step the time of its
+   exact hole count, its H (`coverage_cost`) and its log line (wrappers installed here): 'full' = the
+   time between the simulator's progress calls, 'bare' = full minus those three (the team step and the
+   integration), '+holes' and '+H' = bare plus the pieces in turn; 'added' = the median over the steps
+   of (holes + H + log line) / bare, each step's pieces against its own bare time (this machine's speed
+   drifts within seconds, so variants run one after another compare badly). Target (issue 12): under
+   10 %.
 
     python tools/bench_sim.py [--sizes 25,50,100,150] [--seconds 8] [--only realtime lockstep simulate]
-                              [--lockstep-same-core] [--sim-agents 4 64 100] [--sim-seconds 1.0] [--json FILE]
+                              [--lockstep-same-core] [--sim-agents 4 64 100] [--sim-seconds 3.0] [--json FILE]
 """
 
 from __future__ import annotations
@@ -224,47 +225,59 @@ TARGET_RT_VEHICLES = 100
 TARGET_SIM_OVERHEAD = 0.10  # hole counting and logging add under 10 % to a `gcs simulate` step
 
 
-def simulate_steps(n: int, sim_seconds: float, rounds: int = 2) -> dict[str, Any]:
-    """Per-step wall time of gcs.simulate.simulate with its hole counting and logging on and off (see the
-    module docstring); the variants interleaved, `rounds` times each."""
+def simulate_steps(n: int, sim_seconds: float) -> dict[str, Any]:
+    """Per-step wall time of gcs.simulate.simulate with its log written, and in each step the time of its
+    hole count, its H and its log line (timed by wrappers installed here): see the module docstring."""
     import importlib
 
     from bench_core import team_mission
 
-    from gcs.core.coverage import Cost
-    from gcs.core.holes import exact_holes
-    from gcs.core.sensing import fov_radius
+    from gcs.log import MissionLogWriter
 
-    gsim = importlib.import_module("gcs.simulate")  # the module (gcs.simulate is also the function's name)
-    real_metrics = gsim.step_metrics
+    # the modules (gcs.simulate and gcs.evaluate are also the names of functions)
+    gsim, evaluate = importlib.import_module("gcs.simulate"), importlib.import_module("gcs.evaluate")
     mission = team_mission(n).with_section("mission", duration=sim_seconds).with_section("domain", resolution=0.05)
+    spent = {"holes": 0, "H": 0, "log": 0}
 
-    def bare(states: Any, grid: Any, cfg: Any, polygon: Any) -> tuple[Cost, int]:
-        return Cost(0.0, 0.0, 0.0), 0
+    def timed(fn: Any, key: str) -> Any:
+        def inner(*a: Any, **k: Any) -> Any:
+            t0 = time.perf_counter_ns()
+            try:
+                return fn(*a, **k)
+            finally:
+                spent[key] += time.perf_counter_ns() - t0
+        return inner
 
-    def holes_only(states: Any, grid: Any, cfg: Any, polygon: Any) -> tuple[Cost, int]:
-        import numpy as np
-        s = np.asarray(states, float).reshape(-1, 4)
-        return Cost(0.0, 0.0, 0.0), exact_holes(s[:, :2], fov_radius(s[:, 2], s[:, 3], cfg.model.r), polygon).count
-
-    variants = {"bare": (bare, False), "+holes": (holes_only, False), "+H": (real_metrics, False),
-                "full": (real_metrics, True)}
-    steps: dict[str, list[float]] = {k: [] for k in variants}
+    saved = (evaluate.exact_holes, evaluate.coverage_cost, MissionLogWriter.step)
     gsim.simulate(mission, duration=min(sim_seconds, 0.2))  # warm every kernel
+    steps: list[dict[str, float]] = []
+    last = [time.perf_counter_ns()]
+
+    def progress(k: int, total: int) -> None:
+        now = time.perf_counter_ns()
+        steps.append({"step": now - last[0], **spent})
+        for key in spent:
+            spent[key] = 0
+        last[0] = time.perf_counter_ns()
+
+    evaluate.exact_holes = timed(saved[0], "holes")  # type: ignore[assignment]
+    evaluate.coverage_cost = timed(saved[1], "H")  # type: ignore[assignment]
+    MissionLogWriter.step = timed(saved[2], "log")  # type: ignore[method-assign]
     try:
-        for _ in range(rounds):
-            for name, (metrics, log) in variants.items():
-                gsim.step_metrics = metrics  # type: ignore[assignment]
-                marks: list[float] = []
-                with tempfile.TemporaryDirectory(prefix="bench-sim-") as d:
-                    gsim.simulate(mission, log_dir=Path(d) / "log" if log else None,
-                                  progress=lambda k, total, marks=marks: marks.append(time.perf_counter()))
-                steps[name] += [b - a for a, b in zip(marks[1:], marks[2:], strict=False)]
+        with tempfile.TemporaryDirectory(prefix="bench-sim-") as d:
+            gsim.simulate(mission, log_dir=Path(d) / "log", progress=progress)
     finally:
-        gsim.step_metrics = real_metrics
-    ms = {k: 1e3 * statistics.median(v) for k, v in steps.items()}
-    return {"agents": n, "sim_seconds": sim_seconds, "steps_per_variant": len(steps["bare"]),
-            "ms": ms, "overhead": ms["full"] / ms["bare"] - 1.0}
+        evaluate.exact_holes, evaluate.coverage_cost, MissionLogWriter.step = saved  # type: ignore[method-assign]
+    rows = steps[1:]  # the first step also paid the log's header and the team's set-up
+    bare = [r["step"] - r["holes"] - r["H"] - r["log"] for r in rows]
+    ms = {"bare": statistics.median(bare) / 1e6,
+          "+holes": statistics.median(b + r["holes"] for b, r in zip(bare, rows, strict=True)) / 1e6,
+          "+H": statistics.median(b + r["holes"] + r["H"] for b, r in zip(bare, rows, strict=True)) / 1e6,
+          "full": statistics.median(r["step"] for r in rows) / 1e6}
+    parts = {k: statistics.median(r[k] for r in rows) / 1e6 for k in ("holes", "H", "log")}
+    added = statistics.median((r["holes"] + r["H"] + r["log"]) / b for b, r in zip(bare, rows, strict=True))
+    return {"agents": n, "sim_seconds": sim_seconds, "steps": len(rows), "ms": ms, "parts_ms": parts,
+            "overhead": added}
 
 
 def main() -> int:
@@ -274,7 +287,7 @@ def main() -> int:
     ap.add_argument("--only", nargs="+", choices=("realtime", "lockstep", "simulate"),
                     default=["realtime", "lockstep", "simulate"])
     ap.add_argument("--sim-agents", type=int, nargs="+", default=[4, 64, 100])
-    ap.add_argument("--sim-seconds", type=float, default=1.0, help="simulated seconds per gcs simulate run")
+    ap.add_argument("--sim-seconds", type=float, default=3.0, help="simulated seconds per gcs simulate run")
     ap.add_argument("--lockstep-same-core", action="store_true",
                     help="lockstep: run the simulator and this client on one core (default: unpinned)")
     ap.add_argument("--json", help="write the results to this file")
@@ -319,14 +332,17 @@ def main() -> int:
     if "simulate" in a.only:
         sims = [simulate_steps(n, a.sim_seconds) for n in a.sim_agents]
         out["simulate"] = sims
-        t = Table(title="A `gcs simulate` step at 0.05 m, ms (median over the steps of two interleaved rounds): "
-                  "bare = team step + integration; +holes; +H = step_metrics; full = + the mission log")
-        for col in ("agents", "steps", "bare", "+holes", "+H", "full", "added", "target", "status"):
+        t = Table(title="A `gcs simulate --log` step at 0.05 m, ms (medians over its steps): bare = team step + "
+                  "integration; +holes; +H; full = + the mission log line; added = median of each step's "
+                  "(holes + H + log) / bare")
+        for col in ("agents", "steps", "bare", "+holes", "+H", "full", "holes", "H", "log", "added", "target",
+                    "status"):
             t.add_column(col, justify="right")
         for s in sims:
-            ms = s["ms"]
-            t.add_row(str(s["agents"]), str(s["steps_per_variant"]), f"{ms['bare']:.2f}", f"{ms['+holes']:.2f}",
-                      f"{ms['+H']:.2f}", f"{ms['full']:.2f}", f"{100 * s['overhead']:+.1f} %",
+            ms, pt = s["ms"], s["parts_ms"]
+            t.add_row(str(s["agents"]), str(s["steps"]), f"{ms['bare']:.2f}", f"{ms['+holes']:.2f}",
+                      f"{ms['+H']:.2f}", f"{ms['full']:.2f}", f"{pt['holes']:.3f}", f"{pt['H']:.3f}",
+                      f"{pt['log']:.3f}", f"{100 * s['overhead']:+.1f} %",
                       f"< {100 * TARGET_SIM_OVERHEAD:.0f} %",
                       "met" if s["overhead"] < TARGET_SIM_OVERHEAD else "not met")
         console.print(t)
