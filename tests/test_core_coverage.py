@@ -189,6 +189,14 @@ def test_cost_from_the_team_pass_fields_is_the_same_bit_for_bit():
     fresh = C.coverage_cost(moved, grid, model)
     C._last_fields.clear()
     assert fresh == C.coverage_cost(moved, grid, model)
+    # Teams of every size, windows overlapping in every way, across the grid's edge and beyond it.
+    for trial in range(40):
+        n = int(rng.integers(1, 30))
+        team = np.column_stack([rng.uniform(-8, 8, (n, 2)), rng.uniform(1.0, 5.0, n), rng.uniform(2.0, 8.0, n)])
+        C.team_local_coverage(team, [np.array([k for k in range(n) if k != a]) for a in range(n)], grid, model)
+        memo = C.coverage_cost(team, grid, model)
+        C._last_fields.clear()
+        assert memo == C.coverage_cost(team, grid, model), trial
 
 
 def test_team_windows_are_each_agents_window():

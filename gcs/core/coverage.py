@@ -197,42 +197,61 @@ class Cost(NamedTuple):
 @njit(cache=True)
 def _cost_sums(weight: np.ndarray, win: np.ndarray, off: np.ndarray, flat: np.ndarray) -> tuple[float, float]:
     """`_weighted_sums` of the best and the summed field of a team's fields on their windows (win[a] =
-    (j0, j1, i0, i1), stored flat at off[a]), row by row without the two grids: each row's best and sum
-    over the columns the windows covering it span (agents in order, as `coverage_cost` accumulates them
-    from scratch), then that row's sums in column order, then the rows'. The cells no window covers add
-    exactly 0 there, so skipping them gives the same sums to the last bit."""
+    (j0, j1, i0, i1), stored flat at off[a]), row by row without the two grids: in each row, each cell's
+    best and sum over the windows covering it (agents in order, as `coverage_cost` accumulates them from
+    scratch), added in column order, then the rows'. The cells no window covers add exactly 0 there, so
+    skipping them gives the same sums to the last bit. A row is cut where a window starts or ends, so that
+    in each piece the same agents cover every cell: the cell's best and sum stay in registers (stores to
+    a row buffer and loads of the fields behind them stalled the former loop by 2-3x, as the buffers'
+    addresses fell)."""
     ny, nx = weight.shape
     n = win.shape[0]
-    best = np.empty(nx)
-    total = np.empty(nx)
+    act = np.empty(n, dtype=np.int64)
+    cuts = np.empty(2 * n, dtype=np.int64)
+    base = np.empty(n, dtype=np.int64)
     h_c = 0.0
     h_o = 0.0
     for j in range(ny):
-        lo, hi = nx, 0
+        m = 0
         for a in range(n):
             if win[a, 0] <= j < win[a, 1] and win[a, 2] < win[a, 3]:
-                lo = min(lo, win[a, 2])
-                hi = max(hi, win[a, 3])
-        if hi <= lo:
+                act[m] = a
+                m += 1
+        if m == 0:
             continue
-        best[lo:hi] = 0.0
-        total[lo:hi] = 0.0
-        for a in range(n):
-            j0, j1, i0, i1 = win[a, 0], win[a, 1], win[a, 2], win[a, 3]
-            if not (j0 <= j < j1) or i1 <= i0:
-                continue
-            base = off[a] + (j - j0) * (i1 - i0) - i0
-            for i in range(i0, i1):  # a select, not a branch: the loop vectorises (the same numbers)
-                v = flat[base + i]
-                b = best[i]
-                best[i] = v if v > b else b
-                total[i] += v
+        nc = 0
+        for q in range(m):  # the window edges in this row, sorted (by insertion: a handful)
+            for e in (win[act[q], 2], win[act[q], 3]):
+                k = nc
+                while k > 0 and cuts[k - 1] > e:
+                    cuts[k] = cuts[k - 1]
+                    k -= 1
+                cuts[k] = e
+                nc += 1
         r_c = 0.0
         r_o = 0.0
-        for i in range(lo, hi):
-            w = weight[j, i]
-            r_c += w * best[i]
-            r_o += w * (total[i] - best[i])
+        for c in range(2 * m - 1):
+            c0, c1 = cuts[c], cuts[c + 1]
+            if c1 <= c0:
+                continue
+            k = 0
+            for q in range(m):  # the agents covering [c0, c1), in order
+                a = act[q]
+                if win[a, 2] <= c0 and c1 <= win[a, 3]:
+                    base[k] = off[a] + (j - win[a, 0]) * (win[a, 3] - win[a, 2]) - win[a, 2]
+                    k += 1
+            if k == 0:
+                continue
+            for i in range(c0, c1):
+                b = 0.0
+                t = 0.0
+                for q in range(k):
+                    v = flat[base[q] + i]
+                    b = v if v > b else b
+                    t += v
+                w = weight[j, i]
+                r_c += w * b
+                r_o += w * (t - b)
         h_c += r_c
         h_o += r_o
     return h_c, h_o
