@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
+import orjson
 
 LOG_SCHEMA = 1
 LOG_FILE = "mission.jsonl"
@@ -50,9 +51,9 @@ class MissionLogWriter:
     def _write(self, record: dict[str, Any]) -> None:
         if self._fh is None:
             raise ValueError("mission log is closed")
-        try:  # plain JSON types and finite numbers (a step line): what _clean would give, without the walk
-            line = json.dumps(record, allow_nan=False, separators=(",", ":"))
-        except (TypeError, ValueError):  # numpy scalars, NaN or inf somewhere
+        try:  # plain JSON types (a step line): orjson writes NaN and inf as null, as _clean does
+            line = orjson.dumps(record).decode("utf-8")
+        except TypeError:  # numpy scalars or arrays, integer keys, integers beyond 64 bits somewhere
             line = json.dumps(_clean(record), allow_nan=False, separators=(",", ":"))
         self._fh.write(line + "\n")
         self._fh.flush()

@@ -4,6 +4,7 @@ independent from-scratch evaluation of logged states on missions other than the 
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from collections import deque
@@ -252,3 +253,26 @@ def test_cli_simulate_and_plot(tmp_path):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000
     bad = subprocess.run([*cmd, "plot", str(tmp_path / "nothing-here")], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "nothing-here" in bad.stderr
+
+
+def test_log_lines_keep_every_value_and_write_non_finite_ones_as_null(tmp_path):
+    """The log writer (orjson for plain records, json after `_clean` for the rest): every float comes
+    back as the same float, NaN and inf as null, numpy scalars and arrays as numbers, integer keys as
+    strings, any text as written."""
+    from gcs.log import LOG_FILE, MissionLogWriter
+
+    rng = np.random.default_rng(4)
+    floats = [float(x) for x in rng.normal(size=200) * 10.0 ** rng.integers(-300, 300, size=200)]
+    floats += [0.0, -0.0, 1e-05, 1e16, 5e-324, 1.7976931348623157e308, 0.1, 1 / 3]
+    with MissionLogWriter(tmp_path, {"name": "Δ-mission °"}) as w:
+        w.event(0.0, "plain", "values", values=floats)
+        w.event(0.1, "odd", "non-finite", values=[math.nan, math.inf, -math.inf, 1.5])
+        w.event(0.2, "numpy", "scalars", values=[np.float64(2.5), np.int64(7)], array=np.arange(3.0),
+                why={0: "int key"})
+    lines = [json.loads(x) for x in (tmp_path / LOG_FILE).read_text(encoding="utf-8").splitlines()]
+    assert lines[0]["mission"] == {"name": "Δ-mission °"}
+    got = lines[1]["values"]
+    assert all(a == b and math.copysign(1, a) == math.copysign(1, b) for a, b in zip(got, floats, strict=True))
+    assert lines[2]["values"] == [None, None, None, 1.5]
+    assert lines[3]["values"] == [2.5, 7] and lines[3]["array"] == [0.0, 1.0, 2.0]
+    assert lines[3]["why"] == {"0": "int key"}
