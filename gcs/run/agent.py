@@ -207,30 +207,37 @@ class AgentController:
         deadline = time.monotonic() + self.wait
         self.inbox.advance(t)
         states = self.states
-
-        def recent() -> list[int]:
-            out = []
-            for j in states.ids():
-                s = states.pick(j, t, self.stale_age)
-                if s is not None and s.active:
-                    out.append(j)
-            return out
-
         # At its first step a controller has heard from nobody yet, so "everyone recently heard" would be
         # nobody: it then also waits (within the same deadline) for every agent of the mission, or it would
         # decide its first step from whichever states happened to arrive first.
         first = not self._gathered
         self._gathered = True
         everyone = [int(j) for j in self.mission.ids if int(j) != self.id]
+        seen: list[Any] = []
 
         def ready() -> bool:
-            expected = everyone if first else recent()
-            return states.exact(self.id, t) is not None and all(states.exact(j, t) is not None for j in expected)
-
-        self._wait_for(ready, deadline)
-        with self.cond:
+            """Every agent recently heard (active) has its state of step t here, and so has this one; what
+            was read is kept (`seen`), one look-up an agent: the picks of the moment it became true."""
             own = states.exact(self.id, t)
-            picked = {j: self._pick(states, j, t) for j in states.ids() if j != self.id}
+            picked: dict[int, tuple[Any, Any]] = {}
+            ok = own is not None
+            for j in states.ids():
+                if j == self.id:
+                    continue
+                x = states.exact(j, t)
+                if x is None:
+                    x = states.pick(j, t, self.stale_age)
+                    ok = ok and (x is None or not x.active)  # heard recently, its step-t state still to come
+                picked[j] = (x, states.newest_before(j, t) if x is None else None)
+            if first:
+                ok = own is not None and all(states.exact(j, t) is not None for j in everyone)
+            seen[:] = [own, picked]
+            return ok
+
+        if not self._wait_for(ready, deadline):  # timed out: what has come by now
+            with self.cond:
+                ready()
+        own, picked = seen
         if own is None or not own.active:
             return None
         ids, rows = [], []
@@ -283,13 +290,25 @@ class AgentController:
             return None
         needed = {j for tri in pend.perception.triangles for j in tri}
         edges = self.edges
+        nbr_ids = pend.nbr_ids.tolist()
+        seen: dict[int, tuple[Any, Any]] = {}
 
         def ready() -> bool:
-            return all(edges.exact(j, t) is not None for j in needed)
+            """The edges of step t of every member of this agent's triangles are here; the neighbours'
+            picks of the moment it became true are kept (`seen`)."""
+            ok = True
+            for j in nbr_ids:
+                x = edges.exact(j, t)
+                if x is None:
+                    ok = ok and j not in needed
+                    x = edges.pick(j, t, self.stale_age)
+                seen[j] = (x, edges.newest_before(j, t) if x is None else None)
+            return ok and all(j in seen or edges.exact(j, t) is not None for j in needed)
 
-        self._wait_for(ready, time.monotonic() + self.wait)
-        with self.cond:
-            picked = {j: self._pick(edges, j, t) for j in map(int, pend.nbr_ids)}
+        if not self._wait_for(ready, time.monotonic() + self.wait):  # timed out: what has come by now
+            with self.cond:
+                ready()
+        picked = seen
         nbr_edges = {}
         # The neighbours' gradients of this step (published with their edges) let the members of a guarded
         # triangle share its budget as the in-process team does; a missing one falls back to equal shares.
