@@ -356,6 +356,21 @@ def test_compiled_sums_are_numpys_to_the_last_bit():
             np.testing.assert_array_equal(_matvec(A, u), A @ u, err_msg=f"{k} rows")
 
 
+def _random_filter_problem(rng, p_request: float, nominal: float):
+    """A random filter problem of 2-8 rows: the first hard, about half soft (with bounds of the kind the
+    controller gives: hard rows boxed, soft rows bounded below), a soft row a request with probability
+    p_request; u_nom of scale `nominal`. (A, lo, hi, tiers, prices, u_nom)."""
+    k = int(rng.integers(2, 9))
+    A = rng.normal(size=(k, 4))
+    tiers = np.where(rng.random(k) < 0.5, 1.0, 0.0)
+    tiers[0] = 0.0
+    prices = np.where((tiers > 0) & (rng.random(k) < p_request), rng.uniform(0.05, 2.0, k), 0.0)
+    tiers[prices > 0] = 0.1
+    lo = rng.normal(size=k) - np.where(tiers > 0, 0.0, 1.0)
+    hi = np.where(tiers > 0, INF, lo + rng.uniform(0.5, 3.0, k))
+    return A, lo, hi, tiers, prices, nominal * rng.normal(size=4)
+
+
 def test_the_compiled_front_answers_as_the_solver_path_does():
     """`_front` (no OSQP) and `_solve_osqp` (the path after it) give the same answer, to the last bit,
     on random problems `_front` settles: u_nom inside every row, and requests missed at the all-hard answer."""
@@ -364,15 +379,7 @@ def test_the_compiled_front_answers_as_the_solver_path_does():
     rng = np.random.default_rng(5)
     settled = 0
     for _ in range(300):
-        k = int(rng.integers(2, 9))
-        A = rng.normal(size=(k, 4))
-        tiers = np.where(rng.random(k) < 0.5, 1.0, 0.0)
-        tiers[0] = 0.0
-        prices = np.where((tiers > 0) & (rng.random(k) < 0.5), rng.uniform(0.05, 2.0, k), 0.0)
-        tiers[prices > 0] = 0.1
-        lo = rng.normal(size=k) - np.where(tiers > 0, 0.0, 1.0)
-        hi = np.where(tiers > 0, INF, lo + rng.uniform(0.5, 3.0, k))
-        u_nom = rng.normal(size=4)
+        A, lo, hi, tiers, prices, u_nom = _random_filter_problem(rng, 0.5, 1.0)
         qp = FilterQP(8, 0.3, soft_rows=8)
         code, u, slack, _ = Q._front(A, lo, hi, u_nom, tiers, prices, qp.scale, qp.rows, qp.soft_rows, qp.infty)
         if code != Q._F_DONE:
@@ -394,15 +401,7 @@ def test_step_one_on_osqp_answers_as_the_solver_path_does():
     rng = np.random.default_rng(21)
     need = 0
     for _ in range(300):
-        k = int(rng.integers(2, 9))
-        A = rng.normal(size=(k, 4))
-        tiers = np.where(rng.random(k) < 0.5, 1.0, 0.0)
-        tiers[0] = 0.0
-        prices = np.where((tiers > 0) & (rng.random(k) < 0.3), rng.uniform(0.05, 2.0, k), 0.0)
-        tiers[prices > 0] = 0.1
-        lo = rng.normal(size=k) - np.where(tiers > 0, 0.0, 1.0)
-        hi = np.where(tiers > 0, INF, lo + rng.uniform(0.5, 3.0, k))
-        u_nom = 3.0 * rng.normal(size=4)
+        A, lo, hi, tiers, prices, u_nom = _random_filter_problem(rng, 0.3, 3.0)
         fast, full = FilterQP(8, 0.3, soft_rows=8), FilterQP(8, 0.3, soft_rows=8)
         code = Q._front(A, lo, hi, u_nom, tiers, prices, fast.scale, fast.rows, fast.soft_rows, fast.infty)[0]
         if code != Q._F_OSQP:
