@@ -309,20 +309,19 @@ class AgentController:
             with self.cond:
                 ready()
         picked = seen
-        nbr_edges = {}
-        # The neighbours' gradients of this step (published with their edges) let the members of a guarded
-        # triangle share its budget as the in-process team does; a missing one falls back to equal shares.
+        # The gradients of this step of the members of this agent's triangles (published with their edges)
+        # let a guarded triangle's members share its budget as the in-process team does; a missing one
+        # falls back to equal shares. Every neighbour's edges are checked for staleness (the events); the
+        # edges themselves `decide` does not need (its guards come from the states).
         grads: dict[int, np.ndarray] = {self.id: pend.perception.grad}
         for j, (e, newest) in picked.items():
             if e is None:
                 if newest is not None:
                     self._fresh("edges", j, newest.t, t)  # an event: too old
                 continue
-            if self._fresh("edges", j, e.t, t):
-                nbr_edges[j] = frozenset(e.edges)
-                if e.grad is not None and abs(e.t - t) <= 1e-9:
-                    grads[j] = np.array(e.grad)
-        d = decide(self.id, pend.p, pend.perception, pend.nbr_ids, pend.nbr_states, nbr_edges, self.cfg, self.qp,
+            if self._fresh("edges", j, e.t, t) and j in needed and e.grad is not None and abs(e.t - t) <= 1e-9:
+                grads[j] = np.array(e.grad)
+        d = decide(self.id, pend.p, pend.perception, pend.nbr_ids, pend.nbr_states, {}, self.cfg, self.qp,
                    self.memory, grads)
         if d.memory is not None:
             self.memory = d.memory
