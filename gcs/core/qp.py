@@ -399,7 +399,7 @@ class FilterQP:
 
 
 # `_front`'s codes beyond `_prepare`'s: answered; too many hard or soft rows (their number returned);
-# step 1 on OSQP, its problem built (`_packed_first`).
+# step 1 on OSQP, its problem packed (`_packed_first`).
 _F_DONE, _F_TOO_MANY_HARD, _F_TOO_MANY_SOFT, _F_OSQP = 10, 11, 12, 13
 _NO_X = np.zeros(4)  # `_after_first`'s x when OSQP gave no answer (not read)
 
@@ -555,13 +555,19 @@ def _capacity(ns: int, max_soft: int) -> int:
 @njit(cache=True)
 def _packed_first(A1: np.ndarray, l1: np.ndarray, h1: np.ndarray, v0: np.ndarray, H: int, infty: float
                   ) -> np.ndarray:
-    """`_hard_vectors` for step 1 in one array: q (4), l (H), u (H), A's values (4 H) (`_Solver.run_packed`)."""
-    q, lv, uv, ax = _hard_vectors(A1, l1, h1, v0, H, infty)
-    out = np.empty(4 + 6 * H)
-    out[:4] = q
-    out[4:4 + H] = lv
-    out[4 + H:4 + 2 * H] = uv
-    out[4 + 2 * H:] = ax
+    """What `_Solver.load` gives OSQP for step 1 (H hard rows, no slacks) in one array
+    (`_Solver.run_packed`): q = -v0 (4), the bounds clipped to OSQP's infinity (H each; unused rows free),
+    A's values column by column (4 H; unused rows 0)."""
+    out = np.zeros(4 + 6 * H)
+    out[:4] = -v0
+    out[4:4 + H] = -infty
+    out[4 + H:4 + 2 * H] = infty
+    ax = 4 + 2 * H
+    for r in range(l1.size):
+        out[4 + r] = max(l1[r], -infty)
+        out[4 + H + r] = min(h1[r], infty)
+        for c in range(4):
+            out[ax + c * H + r] = A1[r, c]
     return out
 
 
@@ -835,20 +841,3 @@ class _Solver:
         if info.status_val != osqp.SolverStatus.OSQP_SOLVED or not np.all(np.isfinite(x)):
             return None, str(info.status)
         return x, "solved"
-
-
-@njit(cache=True)
-def _hard_vectors(A: np.ndarray, lo: np.ndarray, hi: np.ndarray, v0: np.ndarray, H: int, infty: float
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """What `_Solver.load` gives OSQP for H hard rows and no slacks: q = -v0, the bounds clipped to
-    OSQP's infinity (unused rows free), and A's values column by column (unused rows 0)."""
-    q = -v0
-    lv = np.full(H, -infty)
-    uv = np.full(H, infty)
-    ax = np.zeros(4 * H)
-    for r in range(lo.size):
-        lv[r] = max(lo[r], -infty)
-        uv[r] = min(hi[r], infty)
-        for c in range(4):
-            ax[c * H + r] = A[r, c]
-    return q, lv, uv, ax
