@@ -291,6 +291,7 @@ class AgentController:
         needed = {j for tri in pend.perception.triangles for j in tri}
         edges = self.edges
         nbr_ids = pend.nbr_ids.tolist()
+        others = needed.difference(nbr_ids)  # (none: the triangles are the neighbours')
         seen: dict[int, tuple[Any, Any]] = {}
 
         def ready() -> bool:
@@ -303,7 +304,7 @@ class AgentController:
                     ok = ok and j not in needed
                     x = edges.pick(j, t, self.stale_age)
                 seen[j] = (x, edges.newest_before(j, t) if x is None else None)
-            return ok and all(j in seen or edges.exact(j, t) is not None for j in needed)
+            return ok and all(edges.exact(j, t) is not None for j in others)
 
         if not self._wait_for(ready, time.monotonic() + self.wait):  # timed out: what has come by now
             with self.cond:
