@@ -86,6 +86,19 @@ def test_the_brake_stops_outward_motion_at_the_geofence():
     assert out.velocity[0] == pytest.approx(BRAKE_GAIN * 0.1)
 
 
+def test_braked_names_the_brake_and_only_the_brake():
+    """`braked` is the brake's own notes (what the supervisor reports as `envelope_brake`), never the speed
+    or zoom clamps': a 50 m/s command far from the fence is clamped, not braked; at the fence it is both."""
+    far = clamp_command([-50.0, 0, 0, 0], 4.0, ENV, position=[0.0, 0, 3])
+    assert far.notes and far.braked == ()
+    near = clamp_command([-50.0, 0, 0, 0], 4.0, ENV, position=[-5.9, 0, 3])
+    assert len(near.notes) == 2 and near.braked == near.notes[1:] and "geofence" in near.braked[0]
+    assert near.velocity[0] == pytest.approx(-BRAKE_GAIN * 0.1)
+    low = clamp_command([0, 0, -0.5, 0], 4.0, ENV, position=[0, 0, 1.5])
+    assert low.braked == low.notes and "descent" in low.braked[0]
+    assert clamp_command([-50.0, 0, 0, 0], 4.0, ENV).braked == ()  # no position: no brake
+
+
 def test_a_correct_controller_is_never_braked():
     """The QP's own barriers (limits_gain 1/s) keep the outward velocity below 1/s x the distance left;
     the brake allows BRAKE_GAIN/s."""

@@ -483,7 +483,13 @@ def test_forged_command_of_50_m_s_is_clamped_and_braked_at_the_fence(tmp_path):
     ev = sup.events()
     clamped = [e for e in ev if e["kind"] == "setpoint_clamped"]
     assert clamped and all(e["agent"] == 0 for e in clamped) and "speed" in clamped[0]["message"]
-    assert any("geofence" in e["message"] for e in clamped)  # the brake at x = -6
+    # The clamps are rate-limited (one at every step); the brake's start is an event of its own kind, so it
+    # is never among the ones held back.
+    brakes = [e for e in ev if e["kind"] == "envelope_brake"]
+    assert brakes and brakes[0]["agent"] == 0 and brakes[0]["engaged"], brakes
+    assert "geofence" in brakes[0]["message"] and "(-5." in brakes[0]["message"], brakes[0]  # braked at x = -6
+    assert all(e["agent"] == 0 for e in brakes) and int(table_row(sup.out, "envelope brakes")) == sum(
+        e["engaged"] for e in brakes)
     x0 = truth.positions(1)[:, 0]
     assert x0.min() < -5.0 and x0.min() > -HALF - MARGIN  # it went as far as the fence, not beyond
     assert rc == 0, sup.out  # the envelope held; everyone landed

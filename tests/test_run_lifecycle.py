@@ -6,6 +6,7 @@ the outcomes are read from the mission log, the tlog and /proc."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -14,6 +15,8 @@ import time
 
 import pytest
 
+from gcs.mission import load_mission
+from protocol.mavlink import GCS_HEARTBEAT_PERIOD
 from tests.simtools.gcsrun import PAPER, ROOT, GcsRun, _env, alive, tlog_landed, wait_gone
 
 CLOCKS = {"lockstep": [], "realtime": ["--speed-up", "1"]}
@@ -113,25 +116,28 @@ def test_gcs_run_sends_gcs_heartbeats(tmp_path):
     from pymavlink import mavutil
 
     mlog = mavutil.mavlink_connection(str(log / "mission.tlog"), dialect="common")
-    # Stamp each of our heartbeats with the vehicles' clock (the newest time_boot_ms received before it):
-    # in lockstep that is the clock the vehicles' COM_DL_LOSS_T runs on.
-    sim_t = 0.0
+    # In lockstep the tlog's stamps are the simulator's time (its `tlog_clock` event), the clock the
+    # vehicles' COM_DL_LOSS_T runs on, taken at the moment each frame was sent or received; the newest
+    # time_boot_ms heard before a heartbeat would lag it by up to one telemetry interval.
+    clock = [json.loads(line) for line in (log / "mission.jsonl").read_text().splitlines()]
+    assert any(r.get("kind") == "tlog_clock" and "lockstep" in r["message"] for r in clock)
     ours: list[float] = []
     armed_at: float | None = None
     while (msg := mlog.recv_match()) is not None:
         kind = msg.get_type()
-        if msg.get_srcSystem() != 255 and hasattr(msg, "time_boot_ms"):
-            sim_t = max(sim_t, msg.time_boot_ms / 1000.0)
         if kind == "HEARTBEAT" and msg.get_srcSystem() == 255:
             assert (msg.type, msg.autopilot) == (6, 8)  # MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID
-            ours.append(sim_t)
+            ours.append(msg._timestamp)
         elif kind == "COMMAND_ACK" and msg.command == 400 and armed_at is None:
             assert msg.result == 0, msg  # armed at the first attempt: the heartbeats were there before
-            armed_at = sim_t
+            armed_at = msg._timestamp
     assert armed_at is not None and ours and ours[0] <= armed_at
     span = ours[-1] - ours[0]
     gaps = [b - a for a, b in zip(ours, ours[1:], strict=False)]
-    print(f"{len(ours)} GCS heartbeats over {span:.1f} s of sim time, largest gap {max(gaps):.2f} s")
+    print(f"{len(ours)} GCS heartbeats over {span:.1f} s of sim time, largest gap {max(gaps):.3f} s")
     assert span > 8.0  # take-off, approach, 4 s of mission, landing
-    assert max(gaps) <= 1.1  # 1 Hz on the vehicles' clock, every phase
+    # 1 Hz on the vehicles' clock, every phase: a heartbeat goes out at the first look at the links once the
+    # last is GCS_HEARTBEAT_PERIOD old, and the supervisor looks at least once a control step (dt) in every
+    # phase, the landing included; the tlog stamps are whole microseconds.
+    assert max(gaps) <= GCS_HEARTBEAT_PERIOD + load_mission(PAPER).dt + 2e-6
     assert len(ours) >= 4 * int(span)  # on each of the 4 links

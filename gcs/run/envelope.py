@@ -62,12 +62,14 @@ class Envelope:
 @dataclass(frozen=True)
 class Clamped:
     """A command after the envelope: velocity (3,) world ENU [m/s], zoom rate, the zoom target focal
-    length, and what was changed (empty: the command was within the limits)."""
+    length, and what was changed (empty: the command was within the limits); `braked`: those of the
+    notes that say the brake at the altitude range or the geofence acted (empty: it did not)."""
 
     velocity: np.ndarray
     zoom_rate: float
     focal: float
     notes: tuple[str, ...]
+    braked: tuple[str, ...] = ()
 
     @property
     def u(self) -> np.ndarray:
@@ -219,10 +221,12 @@ def clamp_command(u, focal: float, env: Envelope, position=None) -> Clamped | No
         if abs(rate) > env.limits.zoom_rate * (1 + _TOL):
             notes.append(f"zoom rate {rate:.3g} beyond zoom_rate {env.limits.zoom_rate:g}")
         rate = math.copysign(env.limits.zoom_rate, rate)
+    before = len(notes)
     if position is not None:
         p = np.asarray(position, dtype=float)
         if p.shape == (3,) and all(map(math.isfinite, p.tolist())) and not _brake_idle(v, p, env):
             v = _brake(v, p, env, notes)
+    braked = tuple(notes[before:])
     target = focal + rate * env.dt
     lo, hi = env.limits.focal_min, env.limits.focal_max
     if target < lo or target > hi:  # the lens range is a hard limit
@@ -230,4 +234,4 @@ def clamp_command(u, focal: float, env: Envelope, position=None) -> Clamped | No
             notes.append(f"focal length {target:.3g} outside the lens range [{lo:g}, {hi:g}]")
         target = min(max(target, lo), hi)
         rate = (target - focal) / env.dt if env.dt > 0 else 0.0
-    return Clamped(v, float(rate), float(target), tuple(notes))
+    return Clamped(v, float(rate), float(target), tuple(notes), braked)

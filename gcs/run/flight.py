@@ -265,7 +265,7 @@ class Flight:
             return v.tel.landed_state == LANDED_ON_GROUND or not v.tel.armed
 
         with self.stop.suspended():  # the Ctrl-C that led here must not cut the landing short
-            ok = self._wait_until(lambda: all(landed(v) for v in vs), s.land_timeout, step=0.1)
+            ok = self._wait_until(lambda: all(landed(v) for v in vs), s.land_timeout, step=self.m.dt)
         for v in vs:
             (out.landed if landed(v) else out.not_landed).append(v.agent_id)
         self.events("landed" if ok else "land_timeout",

@@ -619,7 +619,8 @@ class Links:
             return 0
         for url, conn in self.conns.items():
             last = self._heartbeat_t.get(url, -math.inf)
-            if not (force or t - last >= GCS_HEARTBEAT_PERIOD or t < last):
+            # (a run clock stepped in lockstep lands on the period up to rounding: not a step later for that)
+            if not (force or t - last >= GCS_HEARTBEAT_PERIOD - 1e-6 or t < last):
                 continue
             if getattr(conn, "udp_server", False) and not (getattr(conn, "clients", None)
                                                             or getattr(conn, "last_address", None)):

@@ -361,7 +361,7 @@ class MissionRunner:
            f"p99 {np.percentile(loop, 99):.1f} ms, max {loop.max():.1f} ms", steps=sm.steps,
            loop_ms_median=float(np.median(loop)), loop_ms_p99=float(np.percentile(loop, 99)),
            loop_ms_max=float(loop.max()), commands_refused=sm.commands_refused,
-           setpoints_clamped=sm.setpoints_clamped, tracking_max=sm.tracking_max)
+           setpoints_clamped=sm.setpoints_clamped, brakes=sm.brakes, tracking_max=sm.tracking_max)
 
     def _sim_dead(self) -> str | None:
         """How the simulator child ended, if it died during the run: its vehicles are gone with it."""

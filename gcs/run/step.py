@@ -172,6 +172,7 @@ class Watch:
     held: bool = False
     hold_failed: bool = False
     outside: bool = False  # shadow: outside the envelope at the last check (an event when it goes out)
+    braking: bool = False  # the envelope's brake changed our last command (an event when that starts, stops)
     admitting: bool = False  # the operator asked to re-admit it; hold setpoints are streaming
     admit_steps: int = 0  # steps of hold setpoints streamed so far
     admit_tries: int = 0  # OFFBOARD requests sent
@@ -571,6 +572,7 @@ class ControlStep:
                 self.events("setpoint_clamped", f"agent {aid}: command for t = {t:.2f} s clamped: "
                             + "; ".join(out.notes) + f" ({sm.setpoints_clamped} so far)", agent=aid,
                             u=list(c.u), sent=out.u.tolist())
+            self._brake_transition(aid, t, out.braked)
             if not self.shadow:
                 v.send_setpoint(out.velocity, int(now * 1000), out.focal)
                 watch = self.watch[aid]
@@ -584,6 +586,21 @@ class ControlStep:
             if c.status != "solved":
                 sm.qp_fallbacks += 1
         return grad, u_nom, u, h_all
+
+    def _brake_transition(self, aid: int, t: float, braked: tuple[str, ...]) -> None:
+        """An `envelope_brake` event when the brake starts (or stops) changing an agent's commands: a kind of
+        its own, so that the clamps' rate limit (one flooding controller clamped at every step) never hides
+        that the vehicle was braked at the geofence or the altitude range."""
+        w = self.watch[aid]
+        if bool(braked) == w.braking:
+            return
+        w.braking = bool(braked)
+        if braked:
+            self.summary.brakes += 1
+            self.events("envelope_brake", f"agent {aid}: braked at t = {t:.2f} s: " + "; ".join(braked), agent=aid,
+                        engaged=True)
+        else:
+            self.events("envelope_brake", f"agent {aid}: brake released at t = {t:.2f} s", agent=aid, engaged=False)
 
     def _evaluate(self, k: int, t: float, active: np.ndarray, grad: np.ndarray, u_nom: np.ndarray, u: np.ndarray,
                   h_all: list[float]) -> None:
