@@ -44,19 +44,19 @@ were sent. Without it (real time, by default) every frame is its own datagram, a
 them. Receivers that parse a datagram as a byte stream (pymavlink, MAVSDK, QGroundControl, MAVProxy, the
 supervisor) read every frame either way.
 
-Encoding: `encode` builds the MAVLink 2 frame (header, CRC, signature) itself from the payload pymavlink's
-own generated `pack` code produces, byte for byte what pymavlink's `msg.pack(mav)` would send, at a third of
-its cost; sequence numbers and the signing clock are those of the link's pymavlink encoders.
+Encoding and decoding: protocol.wire's `encode` builds each MAVLink 2 frame (header, CRC, signature) from
+the payload pymavlink's own generated `pack` code produces, byte for byte what pymavlink's `msg.pack(mav)`
+would send, at a third of its cost (sequence numbers and the signing clock are those of the link's
+pymavlink encoders); its `parse_datagram` reads the usual datagram, one whole frame, without pymavlink's
+byte-by-byte buffer (the same messages out).
 """
 
 from __future__ import annotations
 
 import errno
-import hashlib
 import logging
 import os
 import socket
-import struct
 import termios
 import time
 import tty
@@ -75,9 +75,9 @@ from protocol.mavlink import (
     frame_is_signed,
     signing_timestamp,
 )
+from protocol.wire import frame, parse_datagram, payload_of
 
-__all__ = ["DATAGRAM_MAX", "Link", "LinkBase", "RateLimitedLog", "SerialLink", "TokenBucket", "VehicleSigning",
-           "encode", "frame", "payload_of"]
+__all__ = ["DATAGRAM_MAX", "Link", "LinkBase", "RateLimitedLog", "SerialLink", "TokenBucket", "VehicleSigning"]
 
 MAX_PEERS = 4  # heartbeat peers answered besides the configured destinations
 PEER_TIMEOUT = 10.0  # [s sim] a peer without a valid HEARTBEAT for this long is answered no more
@@ -167,119 +167,6 @@ class VehicleSigning:
 
     def __repr__(self) -> str:  # never the key
         return f"VehicleSigning(active={self.active}, rejected={dict(self.rejected)})"
-
-
-_HEADER = struct.Struct("<BBBBBBHB")  # a MAVLink 2 header after its start byte (0xFD)
-_SIGNATURE_HEAD = struct.Struct("<BQ")  # link id, then the 48-bit timestamp: the first 7 bytes of this
-_CRC_EXTRA = [bytes((k,)) for k in range(256)]
-_mcrf4xx = getattr(mavlink2, "mcrf4xx", None)  # fastcrc's CRC-16/MCRF4XX (a pymavlink dependency), or None
-
-
-def _crc(data: bytes) -> int:
-    if _mcrf4xx is not None:
-        return int(_mcrf4xx(data, 0xFFFF))
-    return int(mavlink2.x25crc(data).crc)  # pymavlink's pure-Python CRC when fastcrc is missing
-
-
-def _payload_only(mav, crc_extra, payload, force_mavlink1=False):
-    """Stands in for MAVLink_message._pack during `encode`: pymavlink's generated `pack` hands it the payload."""
-    return payload
-
-
-def payload_of(msg) -> bytes:
-    """The full payload of `msg` (a pymavlink message object), made by pymavlink's own generated `pack` code
-    (its struct, its field order), before the trailing zeros are cut."""
-    msg._pack = _payload_only
-    try:
-        return bytes(msg.pack(None))
-    finally:
-        del msg._pack
-
-
-def encode(msg, mav) -> bytes:
-    """`msg` (a pymavlink message object) as the MAVLink 2 frame pymavlink's `msg.pack(mav)` makes, byte for
-    byte (see `frame`)."""
-    return frame(type(msg), payload_of(msg), mav)
-
-
-def frame(cls, payload: bytes, mav) -> bytes:
-    """The MAVLink 2 frame of a message of class `cls` (pymavlink's) with this full payload, from `mav` (a
-    pymavlink MAVLink encoder), byte for byte what pymavlink's pack makes: mav's sequence number (not
-    advanced, as pack), system and component ids, trailing zero bytes of the payload cut (keeping one), CRC
-    with the message's CRC_EXTRA, and when `mav.signing.sign_outgoing` the 13-byte signature (link id,
-    timestamp, the first 6 bytes of SHA-256(key + frame)), the timestamp then advanced by 1."""
-    body = payload.rstrip(b"\0") or payload[:1]
-    mid = cls.id
-    sg = mav.signing
-    sign = sg.sign_outgoing
-    head = _HEADER.pack(len(body), 1 if sign else 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF,
-                        mid >> 16) + body
-    out = b"\xfd" + head + _crc(head + _CRC_EXTRA[cls.crc_extra]).to_bytes(2, "little")
-    if sign:
-        out += _SIGNATURE_HEAD.pack(sg.link_id, sg.timestamp)[:7]
-        out += hashlib.sha256(sg.secret_key + out).digest()[:6]
-        sg.timestamp += 1
-    return out
-
-
-_HEAD_IN = _HEADER  # after the start byte: len, incompat, compat, seq, sysid, compid, id (low 16 bits, high 8)
-
-
-def _plain(cls) -> bool:
-    """A message class without arrays or strings: its fields are its struct's values, in its own order."""
-    return not any(cls.array_lengths) and "char" not in cls.fieldtypes
-
-
-_PLAIN = {mid: cls for mid, cls in mavlink2.mavlink_map.items() if _plain(cls)}
-
-
-def _decode_plain(parser, data: bytes):
-    """What `parser.decode(bytearray(data))` returns for one whole MAVLink 2 frame of a plain message (no
-    arrays, no strings) when the parser has no signing key, as agent-sim's parsers (signatures are checked by
-    VehicleSigning): the same message object with the same header, buffer and CRC. None when the frame is not
-    such a message or its CRC is wrong (decode then says why)."""
-    mlen, incompat, compat, seq, sysid, compid, lo, hi = _HEAD_IN.unpack_from(data, 1)
-    mid = lo | hi << 16
-    cls = _PLAIN.get(mid)
-    if cls is None or parser.signing.secret_key is not None:
-        return None
-    end = 10 + mlen
-    if data[end] | data[end + 1] << 8 != _crc(data[1:end] + _CRC_EXTRA[cls.crc_extra]):
-        return None
-    size = cls.unpacker.size
-    payload = data[10:end]
-    payload = payload[:size] if len(payload) >= size else payload + bytes(size - len(payload))
-    t = cls.unpacker.unpack(payload)
-    msg = cls(*[t[k] for k in cls.orders])
-    signature = 13 if incompat & 1 else 0
-    if signature:
-        parser.signing.sig_count += 1
-    msg._signed = False  # (decode: verified, which only a parser with a key does)
-    buf = bytearray(data)
-    msg._msgbuf = buf
-    msg._payload = buf[6:-(2 + signature)]  # (what decode stores, offset and all)
-    msg._crc = data[end] | data[end + 1] << 8
-    msg._header = mavlink2.MAVLink_header(mid, incompat, compat, mlen, seq, sysid, compid)
-    return msg
-
-
-def parse_datagram(parser, data: bytes) -> list:
-    """`parser.parse_buffer(data) or []`, with a shortcut for the usual datagram: exactly one whole MAVLink 2
-    frame, nothing left in the parser from an earlier one. That frame is decoded at once (`_decode_plain`, or
-    the parser's own `decode`: what parse_buffer would call on it, the same message out) instead of going
-    through the parser's byte buffer; a frame they refuse takes the long way, which turns it into BAD_DATA as
-    before (robust parsing)."""
-    n = len(data)
-    if (n >= 12 and data[0] == 0xFD and not data[2] & ~1 and n == 12 + data[1] + (13 if data[2] & 1 else 0)
-            and len(parser.buf) == parser.buf_index):
-        msg = _decode_plain(parser, data)
-        if msg is not None:
-            return [msg]
-        try:
-            return [parser.decode(bytearray(data))]
-        except mavlink2.MAVError:
-            pass
-    return parser.parse_buffer(data) or []
 
 
 class LinkBase:

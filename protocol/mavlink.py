@@ -284,8 +284,9 @@ def write_signing_key(path: str | Path, key: bytes) -> Path:
 
 
 def frame_is_signed(frame: bytes | bytearray) -> bool:
-    """A MAVLink 2 frame with the signed flag (and room for the signature)."""
-    return len(frame) > SIGNATURE_BYTES + 12 and frame[0] == 0xFD and bool(frame[2] & MAVLINK_IFLAG_SIGNED)
+    """A MAVLink 2 frame with the signed flag (and room for the signature: 10 header bytes, the payload, which
+    may be empty, 2 CRC bytes, 13 signature bytes)."""
+    return len(frame) >= SIGNATURE_BYTES + 12 and frame[0] == 0xFD and bool(frame[2] & MAVLINK_IFLAG_SIGNED)
 
 
 @dataclass

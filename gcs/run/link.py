@@ -71,6 +71,7 @@ from protocol.mavlink import (
     velocity_setpoint,
 )
 from protocol.px4 import Px4Mode
+from protocol.wire import parse_datagram
 
 from .tlog import TlogWriter
 
@@ -576,7 +577,7 @@ class Links:
                 conn.auto_mavlink_version(data)
             mav_ = conn.mav
             try:
-                msgs = mav_.parse_buffer(data) or []
+                msgs = parse_datagram(mav_, data)
             except Exception as exc:  # pymavlink raises a variety of errors on hostile input
                 msgs = []
                 self.events("link_error", f"{url}: unparseable datagram from {addr}: {exc}")

@@ -1,0 +1,173 @@
+"""MAVLink 2 frames on the wire, encoded and decoded byte for byte as pymavlink does, at a fraction of its cost.
+
+Both sides read and write thousands of frames a second through pymavlink, whose pure-Python parser walks a
+byte buffer twice per frame before it decodes one. What is here does the same work the short way, with
+pymavlink's own generated code where it matters (the payload's struct, the message classes, the CRC extra):
+
+- `encode(msg, mav)` / `frame(cls, payload, mav)`: the frame `msg.pack(mav)` makes (header, CRC, and the
+  signature when `mav.signing.sign_outgoing`), from the payload pymavlink's generated `pack` produces;
+  mav's sequence number is not advanced (as `pack`), its signing timestamp is (as `pack`).
+- `decode_frame(parser, data)`: what `parser.decode(bytearray(data))` returns for one whole MAVLink 2 frame
+  (or the MAVError it raises), signature check, signing counters and all; messages without arrays or
+  strings are unpacked here, the others by pymavlink's decode.
+- `parse_datagram(parser, data)`: what `parser.parse_buffer(data) or []` returns for a robust parser, with
+  a shortcut for the usual datagram, exactly one whole MAVLink 2 frame with nothing left in the parser
+  from an earlier one (the parser's counters and callback as parse_buffer leaves them); anything else
+  (MAVLink 1, several frames, a torn one, garbage) takes pymavlink's long way.
+
+Where the short way cannot tell (a CRC that does not match, a frame it does not know), it hands the frame
+to pymavlink's decode before anything has changed, so the error and the BAD_DATA reason are pymavlink's.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+__all__ = ["decode_frame", "encode", "frame", "parse_datagram", "payload_of"]
+
+_HEADER = struct.Struct("<BBBBBBHB")  # a MAVLink 2 header after its start byte (0xFD)
+_SIGNATURE_HEAD = struct.Struct("<BQ")  # link id, then the 48-bit timestamp: the first 7 bytes of this
+_CRC_EXTRA = [bytes((k,)) for k in range(256)]
+_SIGNATURE = mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN  # 13 bytes: link id, 6 of timestamp, 6 of SHA-256
+_mcrf4xx = getattr(mavlink2, "mcrf4xx", None)  # fastcrc's CRC-16/MCRF4XX (a pymavlink dependency), or None
+
+
+def _crc(data: bytes | bytearray) -> int:
+    if _mcrf4xx is not None:
+        return int(_mcrf4xx(bytes(data), 0xFFFF))
+    return int(mavlink2.x25crc(data).crc)  # pymavlink's pure-Python CRC when fastcrc is missing
+
+
+def _payload_only(mav: Any, crc_extra: int, payload: bytes, force_mavlink1: bool = False) -> bytes:
+    """Stands in for MAVLink_message._pack during `payload_of`: pymavlink's generated `pack` hands it the
+    payload."""
+    return payload
+
+
+def payload_of(msg: Any) -> bytes:
+    """The full payload of `msg` (a pymavlink message object), made by pymavlink's own generated `pack` code
+    (its struct, its field order), before the trailing zeros are cut."""
+    msg._pack = _payload_only
+    try:
+        return bytes(msg.pack(None))
+    finally:
+        del msg._pack
+
+
+def encode(msg: Any, mav: Any) -> bytes:
+    """`msg` (a pymavlink message object) as the MAVLink 2 frame pymavlink's `msg.pack(mav)` makes, byte for
+    byte (see `frame`)."""
+    return frame(type(msg), payload_of(msg), mav)
+
+
+def frame(cls: Any, payload: bytes, mav: Any) -> bytes:
+    """The MAVLink 2 frame of a message of class `cls` (pymavlink's) with this full payload, from `mav` (a
+    pymavlink MAVLink encoder), byte for byte what pymavlink's pack makes: mav's sequence number (not
+    advanced, as pack), system and component ids, trailing zero bytes of the payload cut (keeping one), CRC
+    with the message's CRC_EXTRA, and when `mav.signing.sign_outgoing` the 13-byte signature (link id,
+    timestamp, the first 6 bytes of SHA-256(key + frame)), the timestamp then advanced by 1."""
+    body = payload.rstrip(b"\0") or payload[:1]
+    mid = cls.id
+    sg = mav.signing
+    sign = sg.sign_outgoing
+    head = _HEADER.pack(len(body), 1 if sign else 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, mid & 0xFFFF,
+                        mid >> 16) + body
+    out = b"\xfd" + head + _crc(head + _CRC_EXTRA[cls.crc_extra]).to_bytes(2, "little")
+    if sign:
+        out += _SIGNATURE_HEAD.pack(sg.link_id, sg.timestamp)[:7]
+        out += hashlib.sha256(sg.secret_key + out).digest()[:6]
+        sg.timestamp += 1
+    return out
+
+
+def _plain(cls: Any) -> bool:
+    """A message class without arrays or strings: its fields are its struct's values, in its own order."""
+    return not any(cls.array_lengths) and "char" not in cls.fieldtypes
+
+
+_PLAIN = {mid: cls for mid, cls in mavlink2.mavlink_map.items() if _plain(cls)}
+
+
+def _accept(parser: Any, mid: int, signed: bool, buf: bytearray, sysid: int, compid: int) -> bool:
+    """pymavlink's decode on a parser with a signing key: the signature checked (`parser.check_signature`,
+    which install_signing replaces), else the allow-unsigned callback asked; its counters moved the same.
+    Returns whether the signature was good; raises MAVError('Invalid signature') if the frame is refused."""
+    s = parser.signing
+    sig_ok = accept = False
+    if signed:
+        sig_ok = accept = bool(parser.check_signature(buf, sysid, compid))
+        if sig_ok:
+            s.goodsig_count += 1
+        else:
+            s.badsig_count += 1
+    if not accept and s.allow_unsigned_callback is not None:
+        accept = bool(s.allow_unsigned_callback(parser, mid))
+        if accept:
+            s.unsigned_count += 1
+        else:
+            s.reject_count += 1
+    if not accept:
+        raise mavlink2.MAVError("Invalid signature")
+    return sig_ok
+
+
+def decode_frame(parser: Any, data: bytes | bytearray) -> Any:
+    """What `parser.decode(bytearray(data))` returns for `data`, one whole MAVLink 2 frame (its length
+    already checked against its header), or raises: the same message object (fields, header, buffer, CRC,
+    signed flag and link id), the parser's signing state and counters moved the same. Messages with arrays
+    or strings, unknown ids and a CRC that does not match go to pymavlink's own decode."""
+    mlen, incompat, compat, seq, sysid, compid, lo, hi = _HEADER.unpack_from(data, 1)
+    mid = lo | hi << 16
+    cls = _PLAIN.get(mid)
+    end = 10 + mlen
+    if cls is None or data[end] | data[end + 1] << 8 != _crc(data[1:end] + _CRC_EXTRA[cls.crc_extra]):
+        return parser.decode(bytearray(data))
+    signed = bool(incompat & 1)
+    buf = bytearray(data)
+    if signed:
+        parser.signing.sig_count += 1
+    sig_ok = False
+    if parser.signing.secret_key is not None:
+        sig_ok = _accept(parser, mid, signed, buf, sysid, compid)
+    size = cls.unpacker.size
+    payload = data[10:end]
+    payload = payload[:size] if len(payload) >= size else payload + bytes(size - len(payload))
+    t = cls.unpacker.unpack(payload)
+    msg = cls(*[t[k] for k in cls.orders])
+    msg._signed = sig_ok
+    if sig_ok:
+        msg._link_id = buf[-_SIGNATURE]
+    msg._msgbuf = buf
+    msg._payload = buf[6:-(2 + (_SIGNATURE if signed else 0))]  # (what decode stores, offset and all)
+    msg._crc = data[end] | data[end + 1] << 8
+    msg._header = mavlink2.MAVLink_header(mid, incompat, compat, mlen, seq, sysid, compid)
+    return msg
+
+
+def parse_datagram(parser: Any, data: bytes | bytearray) -> list[Any]:
+    """`parser.parse_buffer(data) or []` for one datagram: the same messages (BAD_DATA for what a robust
+    parser refuses, with pymavlink's reason), the parser's counters and callback as parse_buffer leaves them.
+    One whole MAVLink 2 frame on a robust parser with nothing buffered is decoded at once (`decode_frame`);
+    anything else goes through the parser's byte buffer."""
+    n = len(data)
+    if (n >= 12 and data[0] == mavlink2.PROTOCOL_MARKER_V2 and not data[2] & ~1
+            and n == 12 + data[1] + (_SIGNATURE if data[2] & 1 else 0)
+            and len(parser.buf) == parser.buf_index and parser.robust_parsing):
+        parser.total_bytes_received += n
+        try:
+            msg = decode_frame(parser, data)
+        except mavlink2.MAVError as reason:
+            msg = mavlink2.MAVLink_bad_data(bytearray(data), reason.message)
+            parser.total_receive_errors += 1
+        parser.have_prefix_error = False
+        parser.buf, parser.buf_index = bytearray(), 0
+        parser.expected_length = mavlink2.HEADER_LEN_V2 + 2
+        parser.total_packets_received += 1
+        if parser.callback is not None and parser.callback_args is not None and parser.callback_kwargs is not None:
+            parser.callback(msg, *parser.callback_args, **parser.callback_kwargs)
+        return [msg]
+    return parser.parse_buffer(data) or []
