@@ -7,6 +7,8 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+import orjson
+
 
 def _no_constants(name: str) -> Any:
     # json accepts NaN/Infinity/-Infinity literals by default: refuse them at parse time.
@@ -20,9 +22,29 @@ _COMPACT = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
 _NUMBER = (int, float)
 
 
+def _finite_numbers(obj: Any) -> bool:
+    """No NaN or infinity anywhere in `obj` (orjson writes them as null where json refuses them)."""
+    if isinstance(obj, float):
+        return math.isfinite(obj)
+    if isinstance(obj, dict):
+        return all(_finite_numbers(v) for v in obj.values())
+    if isinstance(obj, list | tuple):
+        return all(_finite_numbers(v) for v in obj)
+    return True
+
+
 def dumps_compact(obj: Any) -> bytes:
-    """`json.dumps(obj, separators=(",", ":"), allow_nan=False)` as UTF-8 bytes (ValueError on NaN or inf)."""
-    return _COMPACT.encode(obj).encode("utf-8")
+    """Compact UTF-8 JSON of `obj` (ValueError on NaN or inf): the values `json.dumps(obj, separators=(",",
+    ":"), allow_nan=False)` writes, in orjson's spelling when it takes obj (1e-5 for 1e-05, UTF-8 for \\u
+    escapes: the same values on any parser), by json otherwise (an int beyond 64 bits, a numpy scalar, a
+    key that is not a string)."""
+    try:
+        data = orjson.dumps(obj)
+    except TypeError:  # (orjson.JSONEncodeError is one)
+        return _COMPACT.encode(obj).encode("utf-8")
+    if b"null" in data and not _finite_numbers(obj):  # orjson writes NaN and inf as null; json refuses them
+        raise ValueError("Out of range float values are not JSON compliant")
+    return data
 
 
 def dump_checked(obj: dict[str, Any], max_bytes: int, err: type[Exception],

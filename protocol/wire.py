@@ -11,9 +11,9 @@ pymavlink's own generated code where it matters (the payload's struct, the messa
   (or the MAVError it raises), signature check, signing counters and all; messages without arrays or
   strings are unpacked here, the others by pymavlink's decode.
 - `parse_datagram(parser, data)`: what `parser.parse_buffer(data) or []` returns for a robust parser, with
-  a shortcut for the usual datagram, exactly one whole MAVLink 2 frame with nothing left in the parser
+  a shortcut for the usual datagram, nothing but whole MAVLink 2 frames with nothing left in the parser
   from an earlier one (the parser's counters and callback as parse_buffer leaves them); anything else
-  (MAVLink 1, several frames, a torn one, garbage) takes pymavlink's long way.
+  (MAVLink 1, a torn frame, garbage) takes pymavlink's long way.
 
 Where the short way cannot tell (a CRC that does not match, a frame it does not know), it hands the frame
 to pymavlink's decode before anything has changed, so the error and the BAD_DATA reason are pymavlink's.
@@ -148,26 +148,45 @@ def decode_frame(parser: Any, data: bytes | bytearray) -> Any:
     return msg
 
 
+def _whole_frames(data: bytes | bytearray) -> list[tuple[int, int]] | None:
+    """(start, end) of each frame if `data` is nothing but whole MAVLink 2 frames with valid incompat flags
+    (what a robust parser would cut it into, frame by frame), else None."""
+    n, pos, out = len(data), 0, []
+    while pos < n:
+        if n - pos < 12 or data[pos] != mavlink2.PROTOCOL_MARKER_V2 or data[pos + 2] & ~1:
+            return None
+        end = pos + 12 + data[pos + 1] + (_SIGNATURE if data[pos + 2] & 1 else 0)
+        if end > n:
+            return None
+        out.append((pos, end))
+        pos = end
+    return out or None
+
+
 def parse_datagram(parser: Any, data: bytes | bytearray) -> list[Any]:
     """`parser.parse_buffer(data) or []` for one datagram: the same messages (BAD_DATA for what a robust
     parser refuses, with pymavlink's reason), the parser's counters and callback as parse_buffer leaves them.
-    One whole MAVLink 2 frame on a robust parser with nothing buffered is decoded at once (`decode_frame`);
-    anything else goes through the parser's byte buffer."""
-    n = len(data)
-    if (n >= 12 and data[0] == mavlink2.PROTOCOL_MARKER_V2 and not data[2] & ~1
-            and n == 12 + data[1] + (_SIGNATURE if data[2] & 1 else 0)
-            and len(parser.buf) == parser.buf_index and parser.robust_parsing):
-        parser.total_bytes_received += n
+    A datagram of whole MAVLink 2 frames (one, as PX4 sends, or several, as agent-sim does in lockstep) on
+    a robust parser with nothing buffered is decoded frame by frame at once (`decode_frame`); anything else
+    goes through the parser's byte buffer."""
+    spans = (_whole_frames(data) if parser.robust_parsing and len(parser.buf) == parser.buf_index else None)
+    if spans is None:
+        return parser.parse_buffer(data) or []
+    parser.total_bytes_received += len(data)
+    cb = parser.callback is not None and parser.callback_args is not None and parser.callback_kwargs is not None
+    out = []
+    for a, b in spans:
+        one = data if len(spans) == 1 else data[a:b]
         try:
-            msg = decode_frame(parser, data)
+            msg = decode_frame(parser, one)
         except mavlink2.MAVError as reason:
-            msg = mavlink2.MAVLink_bad_data(bytearray(data), reason.message)
+            msg = mavlink2.MAVLink_bad_data(bytearray(one), reason.message)
             parser.total_receive_errors += 1
-        parser.have_prefix_error = False
-        parser.buf, parser.buf_index = bytearray(), 0
-        parser.expected_length = mavlink2.HEADER_LEN_V2 + 2
         parser.total_packets_received += 1
-        if parser.callback is not None and parser.callback_args is not None and parser.callback_kwargs is not None:
+        if cb:
             parser.callback(msg, *parser.callback_args, **parser.callback_kwargs)
-        return [msg]
-    return parser.parse_buffer(data) or []
+        out.append(msg)
+    parser.have_prefix_error = False
+    parser.buf, parser.buf_index = bytearray(), 0
+    parser.expected_length = mavlink2.HEADER_LEN_V2 + 2
+    return out

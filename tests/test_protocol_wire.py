@@ -369,6 +369,34 @@ def test_every_message_class_unsigned_and_signed(shortcuts: list[bytes]) -> None
     assert s.unsigned_count == 3 * len(UNSIGNED_ACCEPTED) and s.reject_count == len(frames) // 2 - s.unsigned_count
 
 
+def test_coalesced_datagrams_frame_by_frame(shortcuts: list[bytes]) -> None:
+    """Datagrams of several whole frames, as agent-sim sends a lockstep step's frames (up to 1472 bytes, any
+    classes, signed and unsigned, a bad CRC or an unknown id among them): every frame the short way, and
+    everything as pymavlink's byte buffer gives it."""
+    frames = _class_frames(9)
+    rng = random.Random(9)
+    twins = (Twin(), Twin(key=KEY), Twin(native_key=KEY, callback=False, reset=True))
+    taken = 0
+    for _ in range(300):
+        parts: list[bytes] = []
+        while True:
+            _, data, _ = rng.choice(frames)
+            if rng.random() < 0.05:
+                data = data[:-1] + bytes((data[-1] ^ 0x10,))  # a bad CRC or signature
+            elif rng.random() < 0.03:
+                data = raw_frame(60000, rng.randbytes(rng.randint(0, 40)))
+            if sum(map(len, parts)) + len(data) > 1472:
+                break
+            parts.append(data)
+        datagram = b"".join(parts)
+        for t in twins:
+            n = len(shortcuts)
+            assert len(t.feed(datagram)) == len(parts)
+            assert len(shortcuts) - n == len(parts)  # frame by frame, none through the byte buffer
+            taken += len(parts)
+    assert taken > 3000
+
+
 def test_trailing_zeros_and_short_payloads() -> None:
     """All-zero payloads (one byte on the wire) and payloads cut anywhere: zero padding on decode."""
     twin, keyed = Twin(), Twin(key=KEY)

@@ -201,3 +201,59 @@ def test_encoders_refuse_exactly_what_their_decoders_refuse():
         assert got == want, obj
         verdicts["refused" if isinstance(want, tuple) else "accepted"] += 1
     assert min(verdicts.values()) > 300, verdicts
+
+
+def test_dumps_compact_writes_json_values_and_refuses_non_finite():
+    """The payloads' encoder (orjson when it takes the object) against json.dumps with the same options: the
+    same values once parsed, float bits included, on random nested objects; NaN or inf anywhere refused as
+    json refuses it; what orjson does not take (an int beyond 64 bits, a non-string key, a numpy scalar)
+    written by json itself."""
+    from protocol import _checks
+
+    rng = np.random.default_rng(12)
+
+    def value(depth: int) -> object:
+        k = rng.integers(0, 9 if depth < 3 else 6)
+        if k == 0:
+            return float(struct.unpack("<d", rng.bytes(8))[0])  # any bits: subnormals, huge, tiny
+        if k == 1:
+            return float(rng.uniform(-1, 1) * 10.0 ** rng.integers(-30, 30))
+        if k == 2:
+            return int(rng.integers(-(2**62), 2**62))
+        if k == 3:
+            return ["null", "é\u2028\"\\", None, True, False][int(rng.integers(0, 5))]
+        if k == 4:
+            return -0.0
+        if k == 5:
+            return None
+        if k in (6, 7):
+            return [value(depth + 1) for _ in range(int(rng.integers(0, 5)))]
+        return {f"k{j}": value(depth + 1) for j in range(int(rng.integers(0, 5)))}
+
+    def bits(x: object) -> object:
+        if isinstance(x, float):
+            return struct.pack("<d", x)
+        if isinstance(x, list):
+            return [bits(v) for v in x]
+        if isinstance(x, dict):
+            return {k: bits(v) for k, v in x.items()}
+        return x
+
+    compared = 0
+    for _ in range(3000):
+        obj = {"a": value(0), "b": [value(1) for _ in range(3)]}
+        try:
+            want = json.dumps(obj, separators=(",", ":"), allow_nan=False)
+        except ValueError:
+            with pytest.raises(ValueError):
+                _checks.dumps_compact(obj)
+            continue
+        got = _checks.dumps_compact(obj)
+        assert bits(json.loads(got)) == bits(json.loads(want)) == bits(obj)
+        compared += 1
+    assert compared > 2000
+    for bad in (math.nan, math.inf, -math.inf):
+        with pytest.raises(ValueError):
+            _checks.dumps_compact({"x": [1.0, {"y": bad}], "s": "null"})
+    for odd in ({"n": 2**70}, {1: 2.5}, {"x": np.float64(0.1)}):
+        assert _checks.dumps_compact(odd) == json.dumps(odd, separators=(",", ":"), allow_nan=False).encode()
