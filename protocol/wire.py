@@ -7,6 +7,8 @@ pymavlink's own generated code where it matters (the payload's struct, the messa
 - `encode(msg, mav)` / `frame(cls, payload, mav)`: the frame `msg.pack(mav)` makes (header, CRC, and the
   signature when `mav.signing.sign_outgoing`), from the payload pymavlink's generated `pack` produces;
   mav's sequence number is not advanced (as `pack`), its signing timestamp is (as `pack`).
+- `send(mav, msg)`: what `mav.send(msg)` does (the frame written, the message and the encoder's state
+  left as pymavlink leaves them), with `encode`'s frame.
 - `decode_frame(parser, data)`: what `parser.decode(bytearray(data))` returns for one whole MAVLink 2 frame
   (or the MAVError it raises), signature check, signing counters and all; messages without arrays or
   strings are unpacked here, the others by pymavlink's decode.
@@ -23,11 +25,12 @@ from __future__ import annotations
 
 import hashlib
 import struct
+import sys
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-__all__ = ["decode_frame", "encode", "frame", "parse_datagram", "payload_of"]
+__all__ = ["decode_frame", "encode", "frame", "parse_datagram", "payload_of", "send"]
 
 _HEADER = struct.Struct("<BBBBBBHB")  # a MAVLink 2 header after its start byte (0xFD)
 _SIGNATURE_HEAD = struct.Struct("<BQ")  # link id, then the 48-bit timestamp: the first 7 bytes of this
@@ -82,6 +85,32 @@ def frame(cls: Any, payload: bytes, mav: Any) -> bytes:
         out += hashlib.sha256(sg.secret_key + out).digest()[:6]
         sg.timestamp += 1
     return out
+
+
+def send(mav: Any, msg: Any) -> bytes:
+    """What pymavlink's `mav.send(msg)` does, with the frame `encode` makes (the same bytes): written to
+    `mav.file`, msg's header, payload, buffer and CRC left as pack leaves them (a send callback reading
+    `msg.get_msgbuf()` sees the frame), the sequence number advanced, the counters moved, the send
+    callback called. Returns the frame. A MAVLink 1 encoder (pymavlink's v10 dialects) is left to `mav.send`."""
+    dialect = sys.modules[type(mav).__module__]
+    if dialect.WIRE_PROTOCOL_VERSION != "2.0":
+        mav.send(msg)
+        return bytes(msg.get_msgbuf())
+    payload = payload_of(msg)
+    buf = frame(type(msg), payload, mav)
+    body = payload.rstrip(b"\0") or payload[:1]
+    msg._payload = body
+    msg._header = dialect.MAVLink_header(msg._header.msgId, incompat_flags=buf[2], compat_flags=0, mlen=len(body),
+                                          seq=mav.seq, srcSystem=mav.srcSystem, srcComponent=mav.srcComponent)
+    msg._msgbuf = bytearray(buf)
+    msg._crc = buf[10 + len(body)] | buf[11 + len(body)] << 8
+    mav.file.write(buf)
+    mav.seq = (mav.seq + 1) % 256
+    mav.total_packets_sent += 1
+    mav.total_bytes_sent += len(buf)
+    if mav.send_callback is not None and mav.send_callback_args is not None and mav.send_callback_kwargs is not None:
+        mav.send_callback(msg, *mav.send_callback_args, **mav.send_callback_kwargs)
+    return buf
 
 
 def _plain(cls: Any) -> bool:

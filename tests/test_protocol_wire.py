@@ -716,3 +716,56 @@ def test_encode_never_advances_seq_and_signs_from_the_clock() -> None:
     for f in frames:
         (m,) = keyed.feed(f)
         assert m._signed and m._link_id == 3
+
+
+class _File:
+    """What an encoder writes to (a connection's `write`)."""
+
+    def __init__(self) -> None:
+        self.frames: list[bytes] = []
+
+    def write(self, data: bytes) -> None:
+        self.frames.append(bytes(data))
+
+
+def _sent_state(mav: Any) -> tuple[Any, ...]:
+    return (mav.seq, mav.total_packets_sent, mav.total_bytes_sent, mav.signing.timestamp, mav.file.frames)
+
+
+def test_send_is_pymavlinks_send() -> None:
+    """send(mav, msg) against mav2.send(msg2) on identical encoders, every class, unsigned and signed: the same
+    bytes written, the same encoder state (sequence wrapping at 256, counters, signing clock), the message's
+    pack state (header, payload, buffer, CRC), and the send callback called with the same messages."""
+    rng = random.Random(11)
+    for key in (None, KEY):
+        mav, mav2 = (encoder(sysid=7, compid=190, seq=250, key=key, link_id=2) for _ in range(2))
+        seen: tuple[list[Any], list[Any]] = ([], [])
+        for m, s in zip((mav, mav2), seen, strict=True):
+            m.file = _File()
+            m.set_send_callback(lambda msg, sink, tag: sink.append((tag, msg)), s, tag="sent")
+        for cls in CLASSES:
+            for zero in (False, True):
+                state = rng.getstate()
+                msg = random_message(cls, rng, zero)
+                rng.setstate(state)
+                msg2 = random_message(cls, rng, zero)
+                out = wire.send(mav, msg)
+                mav2.send(msg2)
+                assert out == mav2.file.frames[-1]
+                assert _sent_state(mav) == _sent_state(mav2), cls.msgname
+                assert message_state(msg) == message_state(msg2), cls.msgname
+                assert msg.get_msgbuf() == msg2.get_msgbuf()
+        assert [(t, message_state(m)) for t, m in seen[0]] == [(t, message_state(m)) for t, m in seen[1]]
+        assert len(seen[0]) == 2 * len(CLASSES) and mav.seq == (250 + 2 * len(CLASSES)) % 256
+
+
+def test_send_leaves_a_mavlink1_encoder_to_pymavlink() -> None:
+    """An encoder of a MAVLink 1 dialect (pymavlink's v10 modules) sends what pymavlink sends."""
+    from pymavlink.dialects.v10 import common as mavlink1
+
+    mav, mav2 = mavlink1.MAVLink(_File(), srcSystem=3), mavlink1.MAVLink(_File(), srcSystem=3)
+    for m in (mav, mav2):
+        m.file = _File()
+    wire.send(mav, mav.heartbeat_encode(6, 8, 0, 0, 4))
+    mav2.send(mav2.heartbeat_encode(6, 8, 0, 0, 4))
+    assert mav.file.frames == mav2.file.frames and mav.file.frames[0][0] == 0xFE and mav.seq == mav2.seq == 1

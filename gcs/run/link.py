@@ -71,7 +71,7 @@ from protocol.mavlink import (
     velocity_setpoint,
 )
 from protocol.px4 import Px4Mode
-from protocol.wire import parse_datagram
+from protocol.wire import parse_datagram, send
 
 from .tlog import TlogWriter
 
@@ -366,15 +366,17 @@ class Vehicle:
                      confirmation: int = 0) -> None:
         self._refuse_in_shadow(f"command {int(cmd)}")
         p = [float(x) for x in params] + [0.0] * 7
-        self.conn.mav.command_long_send(self.sysid, self.autopilot if compid is None else compid, int(cmd),
-                                        confirmation, *p[:7])
+        mav = self.conn.mav
+        send(mav, mav.command_long_encode(self.sysid, self.autopilot if compid is None else compid, int(cmd),
+                                          confirmation, *p[:7]))
 
     def send_velocity(self, v_enu: np.ndarray, time_boot_ms: int = 0) -> None:
         """One velocity-only SET_POSITION_TARGET_LOCAL_NED (world ENU in, NED on the wire)."""
         self._refuse_in_shadow("velocity setpoint")
         sp = velocity_setpoint(v_enu)
-        self.conn.mav.set_position_target_local_ned_send(time_boot_ms & 0xFFFFFFFF, self.sysid, self.autopilot,
-                                                         **sp.as_kwargs())
+        mav = self.conn.mav
+        send(mav, mav.set_position_target_local_ned_encode(time_boot_ms & 0xFFFFFFFF, self.sysid, self.autopilot,
+                                                           **sp.as_kwargs()))
 
     def send_zoom(self, focal: float) -> None:
         """MAV_CMD_SET_CAMERA_ZOOM with a focal length [mm] (zoom type 3) to the camera component."""
