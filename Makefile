@@ -44,6 +44,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench_core.py --json $(RUNS)/bench_core.json
 	$(BIN)/python tools/bench_scaling.py --json $(RUNS)/bench_scaling.json
 	$(BIN)/python tools/bench_sim.py --json $(RUNS)/bench_sim.json
+	$(BIN)/python tools/bench_wire.py --json $(RUNS)/bench_wire.json
 	$(BIN)/python tools/bench_run.py --json $(RUNS)/bench_run.json
 	$(BIN)/python tools/campaign.py --missions 300 --jobs 2 --json $(RUNS)/campaign.json
 

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .files import private_file_problem
-from .frames import enu_to_ned, yaw_enu_to_ned
+from .frames import yaw_enu_to_ned
 
 __all__ = [
     "AUTOPILOT_COMPID", "CAMERA_COMPID", "DEFAULT_BASE_PORT", "DEFAULT_GCS_PORT", "GCS_HEARTBEAT_PERIOD",
@@ -178,15 +178,17 @@ def velocity_setpoint(v_enu: ArrayLike, yaw_enu: float | None = None) -> Velocit
     Raises ValueError for a non-finite component, so that a NaN from the controller never reaches a vehicle.
     """
     v = np.asarray(v_enu, dtype=np.float64)
-    if v.shape != (3,) or not np.all(np.isfinite(v)):
+    if v.shape != (3,):
         raise ValueError(f"v_enu must be 3 finite numbers, got {v_enu!r}")
-    n = enu_to_ned(v)
+    east, north, up = v.tolist()  # (enu_to_ned on three floats, without its arrays: once per vehicle a step)
+    if not (math.isfinite(east) and math.isfinite(north) and math.isfinite(up)):
+        raise ValueError(f"v_enu must be 3 finite numbers, got {v_enu!r}")
     if yaw_enu is None:
-        return VelocitySetpoint(TYPE_MASK_VELOCITY, MAV_FRAME_LOCAL_NED, float(n[0]), float(n[1]), float(n[2]), 0.0)
+        return VelocitySetpoint(TYPE_MASK_VELOCITY, MAV_FRAME_LOCAL_NED, north, east, -up, 0.0)
     if not math.isfinite(yaw_enu):
         raise ValueError(f"yaw_enu must be finite, got {yaw_enu!r}")
     yaw = float(yaw_enu_to_ned(yaw_enu))
-    return VelocitySetpoint(TYPE_MASK_VELOCITY_YAW, MAV_FRAME_LOCAL_NED, float(n[0]), float(n[1]), float(n[2]), yaw)
+    return VelocitySetpoint(TYPE_MASK_VELOCITY_YAW, MAV_FRAME_LOCAL_NED, north, east, -up, yaw)
 
 
 # ----- MAVLink 2 signing (https://mavlink.io/en/guide/message_signing.html) -------------------------------

@@ -86,6 +86,18 @@ def test_velocity_setpoint_converts_to_ned():
     assert p.velocity_setpoint([0, 0, 0]).type_mask == 3527
     with pytest.raises(ValueError):
         p.velocity_setpoint([math.nan, 0, 0])
+    for bad in ([0, math.inf, 0], [0, 0, -math.inf], [1.0, 2.0], [[1.0, 2.0, 3.0]]):
+        with pytest.raises(ValueError):
+            p.velocity_setpoint(bad)
+    # The setpoint's NED velocity is enu_to_ned's, bit for bit (signed zeros too), for any finite vector.
+    rng = np.random.default_rng(5)
+    for v in [*rng.normal(size=(200, 3)) * 10.0 ** rng.integers(-8, 3, size=(200, 1)), [0.0, -0.0, 0.0],
+              [-0.0, 0.0, -0.0]]:
+        sp = p.velocity_setpoint(v)
+        want = p.enu_to_ned(np.asarray(v, dtype=float))
+        assert np.array_equal(np.signbit([sp.vx, sp.vy, sp.vz]), np.signbit(want))
+        assert (sp.vx, sp.vy, sp.vz) == tuple(want.tolist())
+        assert all(type(x) is float for x in (sp.vx, sp.vy, sp.vz))
     assert p.interval_us(50) == 20000 and p.interval_us(0) == -1
 
 
