@@ -47,8 +47,8 @@ supervisor) read every frame either way.
 Encoding and decoding: protocol.wire's `encode` builds each MAVLink 2 frame (header, CRC, signature) from
 the payload pymavlink's own generated `pack` code produces, byte for byte what pymavlink's `msg.pack(mav)`
 would send, at a third of its cost (sequence numbers and the signing clock are those of the link's
-pymavlink encoders); its `parse_datagram` reads the usual datagram, one whole frame, without pymavlink's
-byte-by-byte buffer (the same messages out).
+pymavlink encoders); its `parse_datagram` reads a datagram of whole frames (one, or a supervisor's
+setpoint and zoom command together) without pymavlink's byte-by-byte buffer (the same messages out).
 """
 
 from __future__ import annotations
