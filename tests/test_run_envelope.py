@@ -275,6 +275,41 @@ def test_the_bus_drops_unknown_ids_undecoded_and_id_key_mismatches():
     assert any("payload id 0 on the key of agent 2" in e["message"] for e in ev.seen)
 
 
+def test_the_in_process_inbox_judges_samples_heard_before_the_first_step():
+    """`gcs run`'s inbox knows the first step (t = 0) before it is computed: a state stamped 1e9 heard
+    between the mission's start and the first step is refused with an event, where `gcs agent`'s inbox
+    (start unknown: it may join a mission under way) keeps it, and only picks by time."""
+    import socket
+
+    from gcs.run.agent import Inbox
+    from gcs.run.bus import Bus, open_config
+    from protocol.ports import free_port
+    from protocol.zenoh_keys import agent_state_key
+
+    ev = RunEvents(say=lambda s: None)
+    port = free_port(socket.SOCK_STREAM)
+    with Bus(open_config("peer", listen=[f"tcp/127.0.0.1:{port}"]), ev) as bus:
+        run = Inbox(bus, "m", [0, 1], events=ev, future_tolerance=0.5, start=0.0)
+        joiner = Inbox(bus, "m", [0, 1], future_tolerance=0.5)
+        for x in (_st(0, 1e9, z=8.0), _st(0, 0.4), _st(0, 0.6), _st(1, 0.0)):
+            bus.put(agent_state_key("m", x.id), encode(x))
+
+        def heard(inbox, n):
+            with inbox.cond:
+                return inbox.cond.wait_for(lambda: len(inbox.states.since(0, 0)) + len(inbox.states.since(1, 0))
+                                           + inbox.refused >= n, timeout=5.0)
+
+        assert heard(run, 4) and heard(joiner, 4)
+        with run.cond:
+            assert run.refused == 2 and [x.t for _, x in run.states.since(0, 0)] == [0.4]
+        with joiner.cond:
+            assert joiner.refused == 0 and [x.t for _, x in joiner.states.since(0, 0)] == [1e9, 0.4, 0.6]
+            assert joiner.states.pick(0, 0.5, 0.25).t == 0.4  # the forged stamp is never a step's sample
+    ev.close()
+    refused = [e for e in ev.seen if e["kind"] == "future_state"]
+    assert sorted(e["stamp"] for e in refused) == [0.6, 1e9] and all(e["agent"] == 0 for e in refused)
+
+
 # --- the supervisor's watch of one vehicle ------------------------------------------------------------------
 class _Vehicle:
     """What ControlStep._verdict reads of a link's Vehicle."""

@@ -74,12 +74,15 @@ class Inbox:
     """
 
     def __init__(self, bus: Bus, mission_name: str, ids=None, *, events: EventSink | None = None,
-                 future_tolerance: float = FUTURE_TOLERANCE, depth: int = 8):
-        """ids: the mission's agent ids (None: any id, no key check)."""
+                 future_tolerance: float = FUTURE_TOLERANCE, depth: int = 8, start: float | None = None):
+        """ids: the mission's agent ids (None: any id, no key check). start: the mission time of the first
+        step where it is known before the first step (`gcs run`: 0), so that a sample heard between the
+        mission's start and its first step is judged against it too; None (`gcs agent`, which may join a
+        mission under way and takes its step from its own state) judges nothing before the first step."""
         self.states = TimedSamples(depth)
         self.edges = TimedSamples(depth)
         self.cond = threading.Condition()
-        self.now: float | None = None
+        self.now: float | None = None if start is None else float(start)
         self.future_tolerance = float(future_tolerance)
         self.events = events
         self.refused = 0

@@ -443,7 +443,7 @@ class MissionRunner:
             wait = s.exchange_wait(m.dt, self.clock.lockstep)
             warm_up(m, self.cfg, grid)
             # one decode per sample for all in-process controllers
-            inbox = Inbox(self.bus, m.name, m.ids, events=ev, future_tolerance=s.future_tolerance)
+            inbox = Inbox(self.bus, m.name, m.ids, events=ev, future_tolerance=s.future_tolerance, start=0.0)
             self.controllers = [AgentController(a.id, m, self.cfg, grid, self.bus, stale_age=s.stale_age, wait=wait,
                                                 events=ev, inbox=inbox) for a in m.agents]
 
