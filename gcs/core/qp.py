@@ -398,6 +398,33 @@ class FilterQP:
         return QPResult(safe, f"fallback: answer violates a row by {violation:.2e}", violation, slack=np.zeros(k))
 
 
+def warm_up() -> None:
+    """Load (or compile) every kernel that `FilterQP.solve` calls from Python, on a filter of its own (an
+    agent's filter warm-starts from its last answer: solving on it would change what it does next).
+    A kernel that only compiled code calls is part of its caller's cache entry, so numba loads the ones
+    below only when Python first calls them: mid-flight, the first time some agent's filter goes past
+    step 1 (60-250 ms of a control step, measured). `gcs.run.agent.warm_up` calls this; the test of the
+    run's warm-up checks that a flight and every step of the filter load nothing more."""
+    qp = FilterQP(2, 1.0, soft_rows=2)
+    zero = np.zeros(4)
+    x = np.array([[1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
+    lo, hi = np.array([-1.5, 1.0, -0.2]), np.array([1.5, INF, INF])
+    # |u_x| <= 1.5 hard, u_x >= 1 and u_y >= -0.2 soft: step 1 holds them all. With u_x >= 1 a request
+    # (priced), the all-hard answer misses it: `_front` skips to the relaxed problem; the path after it
+    # looks first (`_misses_requests`).
+    u_nom, tiers, prices = np.array([0.0, -1.0, 0.0, 0.0]), np.array([0.0, 0.1, 1.0]), np.array([0.0, 0.6, 0.0])
+    qp.solve(u_nom, x, lo, hi, zero, soft=np.array([0.0, 1.0, 1.0]))
+    qp.solve(u_nom, x, lo, hi, zero, soft=tiers, price=prices)
+    qp._solve_osqp(u_nom, x, lo, hi, zero, tiers, prices)
+    # u_x <= 1 hard, u_x >= 3 soft: no answer holds both; from step 1's answer and without it (`_scaled`,
+    # `_prepare`, `_relaxed`, `_slack`).
+    two, lo2, hi2, soft2 = x[:2], np.array([-INF, 3.0]), np.array([1.0, INF]), np.array([0.0, 1.0])
+    qp.solve(zero, two, lo2, hi2, zero, soft=soft2)
+    qp._solve_osqp(zero, two, lo2, hi2, zero, soft2, np.zeros(2))
+    # Step 4's refinement of OSQP's answer to the relaxed problem.
+    refine(np.zeros(5), np.eye(5), np.full(5, -1.0), np.ones(5), np.zeros(5), scale=1.0)
+
+
 # `_front`'s codes beyond `_prepare`'s: answered; too many hard or soft rows (their number returned);
 # step 1 on OSQP, its problem packed (`_packed_first`).
 _F_DONE, _F_TOO_MANY_HARD, _F_TOO_MANY_SOFT, _F_OSQP = 10, 11, 12, 13

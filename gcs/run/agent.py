@@ -40,6 +40,7 @@ import numpy as np
 from gcs.core.controller import ControllerConfig, GuardMemory, Perception, decide, perceive
 from gcs.core.coverage import FieldCache, LocalCoverage
 from gcs.core.grid import Grid
+from gcs.core.qp import warm_up as qp_warm_up
 from gcs.core.team import Team
 from gcs.mission import Mission
 from protocol.exchange import AgentCommand, AgentEdges, decode_agent_command, decode_agent_edges, encode_exchange
@@ -363,14 +364,19 @@ def _stderr_record(rec: dict) -> None:
 
 
 def warm_up(mission: Mission, cfg: ControllerConfig, grid: Grid) -> None:
-    """Two steps of the whole team from the mission's start, so that every compiled kernel of a step
-    (the first one, and the later ones that carry guard memory and the neighbours' gradients) is loaded
-    before the first control step: a cold first call costs hundreds of milliseconds, more on a clean
-    checkout where numba's cache is still empty."""
+    """Two steps of the whole team from the mission's start, and the filter on problems that reach each
+    of its steps (`gcs.core.qp.warm_up`), so that every compiled kernel of a step (the first one, the
+    later ones that carry guard memory and the neighbours' gradients, the filter's relaxed steps that a
+    flight reaches only when some agent's barrier rows cannot all hold) is loaded before the first
+    control step: a first call costs 60 ms to hundreds of milliseconds with numba's cache (measured: the
+    relaxed steps' first solve 57-64 ms mid-flight, 1-2 ms after this), and the compile itself (over a
+    minute on this machine) on a clean checkout where the cache is still empty. tests/test_run_warmup.py
+    checks that nothing is loaded after it."""
     team = Team(mission.ids, cfg, grid)
     states, active = mission.initial_states(), np.ones(mission.n, dtype=bool)
     for _ in range(2):
         states = states + cfg.dt * team.step(states, active).u
+    qp_warm_up()
 
 
 REFUSED_AFTER = 5.0  # [s] a router that accepts TCP but refuses the session this long refuses the login
