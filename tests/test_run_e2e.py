@@ -3,6 +3,7 @@ controllers on a real zenoh router; checked against the offline run and the tlog
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -74,6 +75,27 @@ def test_coverage_matches_the_offline_run(flown):
     # The inputs respect the limits the QP enforces.
     assert np.hypot(run.u[..., 0], run.u[..., 1]).max() <= m.limits.speed + 1e-6
     assert np.abs(run.u[..., 3]).max() <= m.limits.zoom_rate + 1e-6
+
+
+def _step_lines(log: Path) -> list[dict]:
+    with (log / "mission.jsonl").open() as f:
+        return [d for d in map(json.loads, f) if d.get("type") == "step"]
+
+
+def test_a_lockstep_flight_is_reproduced_bit_for_bit(flown, tmp_path):
+    """The same mission flown again in lockstep logs the same steps to the last bit (states from the
+    telemetry, commands, H, holes): nothing in a lockstep run depends on how fast either process runs.
+    (The simulator answers a command when it reads it; the supervisor reads the answers after the next
+    step, never before, or the mission would start a step earlier or later from run to run.)"""
+    proc, log = flown
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    again = tmp_path / "again"
+    proc2 = gcs("run", str(PAPER), "--sim", "--duration", str(DURATION), "--log", str(again), "--quiet")
+    assert proc2.returncode == 0, proc2.stdout + proc2.stderr
+    first, second = _step_lines(log), _step_lines(again)
+    assert len(first) == int(round(DURATION / 0.05)) + 1
+    differ = [k for k, (a, b) in enumerate(zip(first, second, strict=True)) if a != b]
+    assert not differ, (len(differ), first[differ[0]], second[differ[0]])
 
 
 def test_tlog_has_setpoints_positions_and_landing(flown):

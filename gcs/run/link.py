@@ -656,6 +656,10 @@ def command_all(links: Links, clock, vehicles: list[Vehicle], cmd: int, params: 
     accept = set(accept)
     results: dict[int, int | None] = {v.sysid: None for v in vehicles}
     pending = list(vehicles)
+    # In lockstep the answers are read after the simulator's next step, never before it: the simulator
+    # answers a command as soon as it reads it, which may or may not be before this process looks, and
+    # a lockstep run must not depend on which (the flight would start its mission a step earlier or later).
+    lockstep = bool(getattr(clock, "lockstep", False))
     for attempt in range(retries):
         markers = {}
         for v in pending:
@@ -665,6 +669,8 @@ def command_all(links: Links, clock, vehicles: list[Vehicle], cmd: int, params: 
         end = clock.now() + timeout
         waiting = {v.sysid for v in pending}
         while waiting:
+            if lockstep:
+                clock.wait(poll_dt)
             links.poll(clock.now())
             for v in pending:
                 c = v.autopilot if compid is None else compid
@@ -674,7 +680,8 @@ def command_all(links: Links, clock, vehicles: list[Vehicle], cmd: int, params: 
                     waiting.discard(v.sysid)
             if not waiting or clock.now() >= end:
                 break
-            clock.wait(poll_dt)
+            if not lockstep:
+                clock.wait(poll_dt)
         pending = [v for v in pending if results[v.sysid] not in accept]
         if not pending:
             break
