@@ -586,9 +586,10 @@ class Links:
             # A datagram holds whole frames: whatever is left of one does not continue in the next.
             mav_.buf, mav_.buf_index, mav_.expected_length = bytearray(), 0, 8
             ours = False
+            # (not pymavlink's post_message: its per-system message table and loss counts are read by nobody
+            # here; 2.6 us a message, about 0.4 ms of a 32-vehicle control step)
             for msg in msgs:
                 if self._use(url, conn, table, msg, t):
-                    conn.post_message(msg)
                     n += 1
                     ours = ours or msg.get_srcSystem() in table
             if conn.udp_server:
