@@ -1,6 +1,6 @@
 """The supervisor's warm-up (`gcs.run.agent.warm_up`): after it, nothing a control step calls loads a
 compiled kernel. numba puts a kernel that only compiled code calls into its caller's cache entry, so a
-kernel that Python calls first mid-flight is loaded then: 60-250 ms of one control step (measured with
+kernel that Python calls first mid-flight is loaded then: 57-64 ms of one control step (measured with
 the filter's relaxed steps, which a flight reaches the first time some agent's barrier rows cannot all
 hold).
 

@@ -403,7 +403,7 @@ def warm_up() -> None:
     agent's filter warm-starts from its last answer: solving on it would change what it does next).
     A kernel that only compiled code calls is part of its caller's cache entry, so numba loads the ones
     below only when Python first calls them: mid-flight, the first time some agent's filter goes past
-    step 1 (60-250 ms of a control step, measured). `gcs.run.agent.warm_up` calls this; the test of the
+    step 1 (57-64 ms of one control step, measured). `gcs.run.agent.warm_up` calls this; the test of the
     run's warm-up checks that a flight and every step of the filter load nothing more."""
     qp = FilterQP(2, 1.0, soft_rows=2)
     zero = np.zeros(4)

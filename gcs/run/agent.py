@@ -368,9 +368,9 @@ def warm_up(mission: Mission, cfg: ControllerConfig, grid: Grid) -> None:
     of its steps (`gcs.core.qp.warm_up`), so that every compiled kernel of a step (the first one, the
     later ones that carry guard memory and the neighbours' gradients, the filter's relaxed steps that a
     flight reaches only when some agent's barrier rows cannot all hold) is loaded before the first
-    control step: a first call costs 60 ms to hundreds of milliseconds with numba's cache (measured: the
-    relaxed steps' first solve 57-64 ms mid-flight, 1-2 ms after this), and the compile itself (over a
-    minute on this machine) on a clean checkout where the cache is still empty. tests/test_run_warmup.py
+    control step: a first call costs tens of milliseconds with numba's cache (measured: the relaxed
+    steps' first solve 57-64 ms mid-flight, 1-2 ms after this), and the compile itself (over a minute
+    on this machine) on a clean checkout where the cache is still empty. tests/test_run_warmup.py
     checks that nothing is loaded after it."""
     team = Team(mission.ids, cfg, grid)
     states, active = mission.initial_states(), np.ones(mission.n, dtype=bool)
