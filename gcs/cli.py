@@ -17,6 +17,7 @@ from gcs.log import read_log
 from gcs.mission import MissionError
 
 EXIT_BAD_INPUT = 2
+COMPUTING = {"simulate", "run", "agent", "replay"}  # the commands that run the core's compiled kernels
 
 
 def _cmd_simulate(args: argparse.Namespace, console: Console) -> int:
@@ -339,6 +340,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console = Console(stderr=False)
     err = Console(stderr=True)
+    if args.command in COMPUTING:
+        from gcs.kernel_cache import COLD_NOTE, cold_kernels
+
+        if cold_kernels():  # (said even with --quiet: it explains a silence of a minute or two)
+            err.print(f"note: {COLD_NOTE}", highlight=False, markup=False)
     try:
         return int(args.func(args, console))
     except MissionError as exc:

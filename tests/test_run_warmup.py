@@ -125,7 +125,7 @@ print(json.dumps({"exit": s.exit_code, "steps": s.steps, "after": added(first, o
 '''
 
 
-def _probe(script: str, *args: str) -> dict:
+def _probe(script: str, *args: str):
     done = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, cwd=ROOT,
                           timeout=600)
     assert done.returncode == 0, done.stderr[-4000:]
@@ -146,3 +146,37 @@ def test_a_flight_loads_no_kernel_after_its_first_step():
     out = _probe(_FLIGHT, str(ROOT / "missions" / "paper.toml"))
     assert out["exit"] == 0 and out["steps"] == 1201, out
     assert out["after"] == {}, out["after"]
+
+
+def _gcs(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess:
+    import os
+
+    return subprocess.run([sys.executable, "-m", "gcs.cli", *args], capture_output=True, text=True, cwd=ROOT,
+                          timeout=120, env=dict(os.environ, COLUMNS="300", **env))
+
+
+def test_a_cold_kernel_cache_is_said_before_the_command_starts(tmp_path):
+    """With numba's cache empty (NUMBA_CACHE_DIR pointing at a new directory) every entry kernel is cold
+    and the computing commands say so first (here before refusing a mission file that does not exist, so
+    nothing compiles); with the cache the warm-up has filled, nothing is cold and nothing is said."""
+    from gcs.kernel_cache import COLD_NOTE, ENTRY_KERNELS
+
+    empty = {"NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    warmed = _probe("import json, sys\nfrom gcs import load_mission\nfrom gcs.run.agent import warm_up\n"
+                    "from gcs.kernel_cache import cold_kernels\nm = load_mission(sys.argv[1])\n"
+                    "warm_up(m, m.controller_config(cbf=None), m.grid())\nfrom gcs.evaluate import evaluate\n"
+                    "evaluate(m)\nprint(json.dumps(cold_kernels()))",  # (gcs run's preflight and warm-up)
+                    str(ROOT / "missions" / "paper.toml"))
+    assert warmed == [], warmed
+    done = subprocess.run([sys.executable, "-c", "from gcs.kernel_cache import cold_kernels; import json; "
+                           "print(json.dumps(cold_kernels()))"], capture_output=True, text=True, cwd=ROOT,
+                          timeout=120, env={**__import__("os").environ, **empty})
+    assert json.loads(done.stdout) == [f"{m}.{k}" for m, k in ENTRY_KERNELS]
+    for command in ("simulate", "run"):
+        said = _gcs(command, str(tmp_path / "nowhere.toml"), env=empty)
+        assert said.returncode == 2 and f"note: {COLD_NOTE}" in said.stderr, said.stderr
+        assert "nowhere.toml" in said.stderr
+        warm = _gcs(command, str(tmp_path / "nowhere.toml"), env={})
+        assert warm.returncode == 2 and "note:" not in warm.stderr, warm.stderr
+    plot = _gcs("plot", str(tmp_path / "nowhere"), env=empty)  # draws figures: no kernel, no note
+    assert "note:" not in plot.stderr
