@@ -8,6 +8,8 @@ Each check runs in a fresh interpreter (this one has loaded everything by now) a
 overloads of every numba dispatcher of `gcs` and `protocol` before and after: the filter on the families
 of problems that reach each of its steps (tests/test_core_qp.py's), hostile team states, the paper
 mission through `Team`, and a whole `gcs run --sim` flight in lockstep, compared from its first step.
+Last, `gcs.kernel_cache`: a cache without the core's kernels (a fresh install) is told before a computing
+command starts, and a warmed one is not.
 """
 
 from __future__ import annotations
