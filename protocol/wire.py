@@ -96,7 +96,7 @@ def send(mav: Any, msg: Any) -> bytes:
     if dialect.WIRE_PROTOCOL_VERSION != "2.0":
         mav.send(msg)
         return bytes(msg.get_msgbuf())
-    buf = frame(type(msg), payload_of(msg), mav)
+    buf = encode(msg, mav)
     body = buf[10:10 + buf[1]]  # the payload as the frame carries it, its trailing zeros cut
     msg._payload = body
     msg._header = dialect.MAVLink_header(msg._header.msgId, incompat_flags=buf[2], compat_flags=0, mlen=len(body),
