@@ -18,19 +18,17 @@ place of a mission file: the log header's resolved mission.
 
 from __future__ import annotations
 
-import json
 import os
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from gcs.log import LOG_FILE, LOG_SCHEMA
+from gcs.log import LOG_FILE, TLOG_FILE, claim_log_dir, log_member
+from gcs.log import read_header as _read_header
 from gcs.mission import Mission, MissionError, load_mission
 
-__all__ = ["LogSource", "apply_sets", "load_source", "locate", "parse_sets", "read_header"]
-
-TLOG_FILE = "mission.tlog"
+__all__ = ["MAX_GAP", "LogSource", "apply_sets", "load_source", "locate", "parse_sets", "read_header", "refuse_gaps"]
 
 
 @dataclass(frozen=True)
@@ -66,17 +64,19 @@ def _is_json_log(p: Path) -> bool:
 
 
 def locate(path: str | Path) -> LogSource:
-    """The files of a recorded mission from LOG: a run directory, its mission.jsonl or its mission.tlog."""
+    """The files of a recorded mission from LOG: a run directory, its mission.jsonl or its mission.tlog.
+    The tlog is the header's `tlog`, a bare name in the same directory (never a path); files found in
+    the directory are never symbolic links."""
     p = Path(path)
     if p.is_dir():
-        jsonl = p / LOG_FILE if (p / LOG_FILE).is_file() else None
+        jsonl_path = log_member(p, LOG_FILE)
+        jsonl = jsonl_path if jsonl_path.is_file() else None
         name = TLOG_FILE
         if jsonl is not None:
-            try:
-                name = str(read_header(jsonl).get("tlog") or TLOG_FILE)
-            except MissionError:
-                pass
-        tlog = p / name if (p / name).is_file() else None
+            header = read_header(jsonl)
+            name = str(header.get("tlog") or TLOG_FILE)
+        tlog_path = log_member(p, name)
+        tlog = tlog_path if tlog_path.is_file() else None
         if jsonl is None and tlog is None:
             raise MissionError(f"{p}: no mission log ({LOG_FILE}) or MAVLink log ({TLOG_FILE}) in this directory")
         return LogSource(p, jsonl, tlog)
@@ -85,31 +85,17 @@ def locate(path: str | Path) -> LogSource:
     if not p.is_file():
         raise MissionError(f"{p}: not a run directory or a log file")
     if p.suffix == ".tlog":
-        jsonl = p.parent / LOG_FILE
+        jsonl = log_member(p.parent, LOG_FILE)
         return LogSource(p.parent, jsonl if jsonl.is_file() else None, p)
-    tlog = p.parent / TLOG_FILE
+    name = str(read_header(p).get("tlog") or TLOG_FILE) if _is_json_log(p) else TLOG_FILE
+    tlog = log_member(p.parent, name)
     return LogSource(p.parent, p, tlog if tlog.is_file() else None)
 
 
 def read_header(jsonl: str | Path) -> dict[str, Any]:
-    """The header line of a mission log (read alone, not the whole file). MissionError if there is none."""
-    p = Path(jsonl)
-    try:
-        with p.open(encoding="utf-8") as fh:
-            line = fh.readline()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MissionError(f"{p}: cannot read the mission log: {exc}") from exc
-    try:
-        header = json.loads(line)
-    except json.JSONDecodeError:
-        header = None
-    if not isinstance(header, dict) or header.get("type") != "header":
-        raise MissionError(f"{p}: not a mission log (its first line is not a header)")
-    if header.get("schema") != LOG_SCHEMA:
-        raise MissionError(f"{p}: log schema {header.get('schema')!r}, this build reads schema {LOG_SCHEMA}")
-    if not isinstance(header.get("mission"), dict):
-        raise MissionError(f"{p}: the header holds no resolved mission")
-    return header
+    """The header line of a mission log (read alone, at most MAX_LINE_BYTES, checked against the schema:
+    gcs.log.read_header). MissionError if there is none."""
+    return _read_header(jsonl)
 
 
 def mission_of_log(jsonl: str | Path) -> Mission:
@@ -137,6 +123,21 @@ def load_source(path: str | Path) -> Mission:
     return load_mission(p)
 
 
+MAX_GAP = 600.0  # [s of the recording] the longest silence a replay waits through (10 phase timeouts)
+
+
+def refuse_gaps(times: Any, where: str, what: str = "record") -> None:
+    """MissionError when consecutive times [s] (a tlog's stamps, a log's step times) jump forward by more
+    than MAX_GAP: a paced replay would wait that long in silence (a stamp 1e15 us on: 31 years)."""
+    prev = None
+    for k, t in enumerate(times):
+        if prev is not None and t - prev > MAX_GAP:
+            raise MissionError(f"{where}: {what} {k + 1} is stamped {t - prev:.6g} s after {what} {k}, more than "
+                               f"{MAX_GAP:g} s: a replay at the recorded pace would wait that long; nothing sent "
+                               "(cut the recording with --from/--to)")
+        prev = t
+
+
 def same_directory(a: str | Path, b: str | Path) -> bool:
     """Whether two paths name the same directory (a log about to be overwritten by its own replay)."""
     pa, pb = Path(a), Path(b)
@@ -147,7 +148,9 @@ def same_directory(a: str | Path, b: str | Path) -> bool:
 
 
 def refuse_overwrite(source: str | Path, log_dir: str | Path | None) -> None:
-    """MissionError when `log_dir` is the run directory `source` is read from (its log would be replaced)."""
+    """MissionError when `log_dir` is the run directory `source` is read from (its log would be replaced),
+    or a directory a log may not be written in (`gcs.log.claim_log_dir`: not empty and not a log of
+    ours, or a file of the log a symbolic link); checked before anything starts."""
     if log_dir is None:
         return
     p = Path(source)
@@ -155,6 +158,7 @@ def refuse_overwrite(source: str | Path, log_dir: str | Path | None) -> None:
     if (src_dir / LOG_FILE).is_file() and same_directory(src_dir, log_dir):
         raise MissionError(f"--log {log_dir}: is the run directory the mission comes from; its log would be "
                            "overwritten: give another --log")
+    claim_log_dir(log_dir)
 
 
 def _value(text: str) -> Any:

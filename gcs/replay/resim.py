@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from gcs.log import LOG_FILE, MissionLog
+from gcs.log import LOG_FILE, MAX_LINE_BYTES, MissionLog, log_member, open_log_file, read_header
 from gcs.mission import Mission, MissionError, load_mission
 
 
@@ -34,16 +35,16 @@ def from_logged_start(mission: Mission, log: MissionLog) -> Mission:
 
 
 def annotate(log_dir: str | Path, **extra: Any) -> None:
-    """Add keys to the header line of the mission log in `log_dir` (rewritten atomically)."""
-    path = Path(log_dir) / LOG_FILE
-    lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
-    if not lines:
-        return
-    header = json.loads(lines[0])
+    """Add keys to the header line of the mission log in `log_dir` (rewritten atomically: a new file
+    beside it, never through a symbolic link, renamed over it)."""
+    path = log_member(log_dir, LOG_FILE)
+    header = dict(read_header(path))
     header.update(extra)
-    lines[0] = json.dumps(header, allow_nan=False, separators=(",", ":")) + "\n"
-    tmp = path.with_suffix(".jsonl.tmp")
-    tmp.write_text("".join(lines), encoding="utf-8")
+    tmp = Path(log_dir) / (LOG_FILE + ".tmp")
+    with path.open("rb") as src, open_log_file(tmp, binary=True) as out:
+        src.readline(MAX_LINE_BYTES + 1)  # the old header (read_header checked it)
+        out.write(json.dumps(header, allow_nan=False, separators=(",", ":")).encode("utf-8") + b"\n")
+        shutil.copyfileobj(src, out)
     os.replace(tmp, path)
 
 

@@ -39,6 +39,7 @@ import sys
 import time
 from pathlib import Path
 
+from gcs.log import claim_log_dir, open_log_file
 from gcs.mission import Mission
 from protocol.mavlink import DEFAULT_GCS_PORT
 from protocol.ports import free_port, free_udp_block
@@ -117,9 +118,10 @@ class SimChild:
         return SimControlClient(self.control_port, timeout=timeout, token=self.control_token)
 
     def start(self, timeout: float = 30.0) -> dict:
-        self.directory.mkdir(parents=True, exist_ok=True)
+        claim_log_dir(self.directory)
         path = self.directory / "sim-mission.toml"
-        path.write_text(sim_mission_text(self.mission), encoding="utf-8")
+        with open_log_file(path) as fh:  # never through a symbolic link
+            fh.write(sim_mission_text(self.mission))
         self.base_port = free_udp_block(self.mission.n)
         self.control_port = free_port()
         args = [sys.executable, "-m", "agent_sim", "--mission", str(path), "--base-port", str(self.base_port),
@@ -145,7 +147,7 @@ class SimChild:
                 os.close(key_w)
             args += ["--signing-key-fd", str(key_r)]
         args += self.extra_args
-        self._err = (self.directory / "agent-sim.log").open("w", encoding="utf-8")
+        self._err = open_log_file(self.directory / "agent-sim.log")
         env = dict(os.environ, PYTHONUNBUFFERED="1", **{TOKEN_ENV: self.control_token})
         try:
             self.proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=self._err,

@@ -26,6 +26,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from gcs.log import open_log_file
+
 _STAMP = struct.Struct(">Q")
 MAVLINK_V1, MAVLINK_V2 = 0xFE, 0xFD
 _SIGNED = 0x01  # MAVLink 2 incompat flag: a 13-byte signature follows the checksum
@@ -45,7 +47,7 @@ class TlogWriter:
                  clock: Callable[[], Any] | None = None):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh: BinaryIO | None = self.path.open("wb", buffering=0)
+        self._fh: BinaryIO | None = open_log_file(self.path, binary=True, buffering=0)  # type: ignore[assignment]
         self._lock = threading.Lock()
         self.records = 0
         self.clock = clock
