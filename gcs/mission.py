@@ -5,10 +5,12 @@ Every mistake raises `MissionError` naming the key and the bad value; nothing is
 The resolved form (`Mission.to_dict()`) has the file's keys with every default filled in: it is what
 the mission log's header carries, and `load_mission(that_dict)` gives the same mission back.
 
-Bad input never gets past the loader (`gcs simulate`, `gcs run`, `gcs agent` and `gcs plot` all load
-through here): a path that is not a regular file, an unreadable or non-UTF-8 file, a file larger than
-`MAX_FILE_BYTES`, text that is not TOML, a section or key of the wrong type, NaN, an infinity or an
-integer too large for a float all raise MissionError. Every number also has a physical bound
+Bad input never gets past the loader (`gcs simulate`, `gcs run`, `gcs check`, `gcs agent`, `gcs replay`
+and `gcs plot` all load through here; the [network] and [vehicles] sections are checked by their
+reader, gcs.run.settings, for every command): a path that is not a regular file, an unreadable or
+non-UTF-8 file, a file larger than `MAX_FILE_BYTES`, text that is not TOML, an integer of more digits
+than Python converts (4300), a section or key of the wrong type, NaN, an infinity or an integer too
+large for a float all raise MissionError naming the key. Every number also has a physical bound
 (`BOUNDS`, inclusive; where no infinity makes sense):
 
     mission.dt                      1e-3 .. 10 s        (1 kHz is beyond any MAVLink offboard stream)
@@ -450,6 +452,23 @@ def _read_toml(path: Path) -> dict[str, Any]:
         raise MissionError(f"{path}: not valid TOML: {exc}") from exc
     except RecursionError as exc:
         raise MissionError(f"{path}: not valid TOML: arrays or tables nested too deeply") from exc
+    except ValueError as exc:  # Python's limit on the digits of an integer (4300), met inside tomllib
+        raise MissionError(f"{path}: {_long_integer(text)}: far beyond any key's range") from exc
+
+
+def _long_integer(text: str) -> str:
+    """Where the integer too long to convert is: its line and key (for the error of `_read_toml`)."""
+    table = ""
+    for n, line in enumerate(text.splitlines(), 1):
+        head = re.match(r"\s*\[\[?\s*([A-Za-z0-9_.\- ]+?)\s*\]\]?\s*(#.*)?$", line)
+        if head:
+            table = head.group(1) + "."
+        digits = re.search(r"[0-9_]{1000,}", line)
+        if digits:
+            before = line[:digits.start()]
+            key = table + before.partition("=")[0].strip() if "=" in before else "a value"
+            return f"line {n}: {key} = an integer of {len(digits.group().replace('_', ''))} digits"
+    return "an integer of too many digits"
 
 
 def _grid_bytes(poly: np.ndarray, res: float, n: int, delta_max: float) -> tuple[float, float]:
@@ -591,7 +610,7 @@ def load_mission(source: str | Path | dict[str, Any]) -> Mission:
     if cbf["enabled"] and cbf["M"] >= delta_min:
         raise key_error("cbf.M", cbf["M"], f"must be below the smallest field-of-view radius ({delta_min:.3g} m)")
     extra = {k: raw[k] for k in _PASSTHROUGH if k in raw}
-    return Mission(
+    mission = Mission(
         name=s["mission"]["name"], dt=s["mission"]["dt"], duration=s["mission"]["duration"],
         polygon=poly, resolution=s["domain"]["resolution"],
         density_base=s["density"]["base"], gaussians=s["density"]["gaussian"],
@@ -599,3 +618,9 @@ def load_mission(source: str | Path | dict[str, Any]) -> Mission:
         controller=Gains(**s["controller"]),
         agents=tuple(agents), extra=extra,
     )
+    # [network] and [vehicles] are read by gcs run and gcs agent, but checked here, by their own reader,
+    # for every command: a file `gcs run` refuses is refused by `gcs simulate` and `gcs check` too.
+    from gcs.run.settings import run_settings
+
+    run_settings(mission)
+    return mission
