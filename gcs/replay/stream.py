@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from gcs.mission import MissionError
+from gcs.replay import refuse_gaps
 from gcs.run.tlog import frame_source, read_tlog
 from protocol.mavlink import GCS_SYSID
 
@@ -115,6 +116,7 @@ def stream(tlog: str | Path, to: str = DEFAULT_TO, *, speed: float = 1.0, vehicl
     records = select(records, vehicles_only=vehicles_only, start=start, end=end)
     if not records:
         raise MissionError(f"{tlog}: no MAVLink records to stream (in the window given)")
+    refuse_gaps((us / 1e6 for us, _ in records), str(tlog))
     conn = open_destination(to, say=say)
     stats = StreamStats(recorded_span=(records[-1][0] - records[0][0]) / 1e6)
     try:
@@ -124,6 +126,9 @@ def stream(tlog: str | Path, to: str = DEFAULT_TO, *, speed: float = 1.0, vehicl
         w0 = time.monotonic()
         for k, (us, frame) in enumerate(records):
             due = w0 + (us - s0) / 1e6 / speed
+            if due - time.monotonic() > 5.0:
+                say(f"record {k + 1}: {(us - records[k - 1][0]) / 1e6:.3g} s of the recording without a record; "
+                    f"waiting {due - time.monotonic():.3g} s")
             _sleep_until(due)
             late = time.monotonic() - due
             stats.max_late = max(stats.max_late, late)

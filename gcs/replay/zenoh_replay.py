@@ -30,6 +30,7 @@ import numpy as np
 
 from gcs.log import MissionLog
 from gcs.mission import Mission, MissionError
+from gcs.replay import refuse_gaps
 from protocol.camera import hfov_rad, sensor_size_mm
 from protocol.exchange import decode_agent_command
 from protocol.payloads import AgentState, PayloadError, ZoomState, encode
@@ -104,6 +105,7 @@ def publish(log: MissionLog, mission: Mission, *, speed: float = 1.0, listen: li
 
     if not (speed > 0 and speed <= 1e4):
         raise MissionError(f"--speed = {speed!r}: must be within (0, 10000]")
+    refuse_gaps(log.t.tolist(), str(log.path), "step")
     cfg, mode, where = session_config(mission, listen, connect)
     name, dt = mission.name, mission.dt
     lim = mission.limits
