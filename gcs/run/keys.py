@@ -106,6 +106,22 @@ def new_users(agent_ids: Iterable[int | str]) -> dict[str, str]:
     return users
 
 
+def make_private_dirs(d: Path) -> None:
+    """d and every missing folder above it, made mode 0700 whatever the umask (under umask 000 a plain
+    mkdir leaves the parents it makes 0777: anyone could swap the keys' folder)."""
+    missing = []
+    p = d
+    while not p.exists() and not p.is_symlink() and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    for folder in reversed(missing):
+        try:
+            folder.mkdir(mode=0o700)
+        except FileExistsError:  # made meanwhile by someone else: its mode is checked (d) or theirs
+            continue
+        os.chmod(folder, 0o700)
+
+
 def init_keys(directory: str | Path, agent_ids: Iterable[int | str]) -> list[Path]:
     """`gcs keys init DIR`: DIR/zenoh-users (every user) and DIR/agent-<id>.cred per agent. Refuses to
     overwrite any of them (nothing is written then)."""
@@ -113,7 +129,7 @@ def init_keys(directory: str | Path, agent_ids: Iterable[int | str]) -> list[Pat
     if not ids:
         raise CredentialsError("gcs keys init: no agent ids")
     d = Path(directory)
-    d.mkdir(mode=0o700, parents=True, exist_ok=True)
+    make_private_dirs(d)
     if d.stat().st_mode & 0o077:
         raise CredentialsError(f"{str(d)!r}: group or others may access this directory; run `chmod 700 {d}` "
                                "or choose another")

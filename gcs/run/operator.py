@@ -48,7 +48,7 @@ def parse_command(line: str) -> OperatorCommand | None:
     if verb in ("status", "help", "?") and len(words) == 1:
         return OperatorCommand("help" if verb == "?" else verb)
     if verb == "admit":
-        if len(words) == 2 and re.fullmatch(r"\d{1,5}", words[1]):
+        if len(words) == 2 and re.fullmatch(r"[0-9]{1,5}", words[1]):  # ASCII digits: `admit ٣` is not `admit 3`
             return OperatorCommand("admit", int(words[1]))
         return OperatorCommand("invalid", text=f"{line.strip()[:60]!r}: admit takes one agent id, e.g. `admit 3`")
     return OperatorCommand("invalid", text=f"{line.strip()[:60]!r} is not a command; {HELP}")
