@@ -29,7 +29,7 @@ from typing import IO, Any, NamedTuple, TextIO
 import numpy as np
 import orjson
 
-from gcs.mission import MAX_AGENTS, MissionError
+from gcs.mission import MAX_AGENTS, MissionError, load_mission
 
 LOG_SCHEMA = 1
 LOG_FILE = "mission.jsonl"
@@ -446,6 +446,10 @@ def read_log(path: str | Path) -> MissionLog:
     if first is None:
         raise LogError(f"{name}: not a mission log (no header line)")
     header = check_header(first, f"{name}:1")
+    try:  # the resolved mission, through the mission loader's checks (what every reader of it relies on)
+        load_mission(header["mission"])
+    except MissionError as exc:
+        raise LogError(f"{name}:1: the header's mission: {exc}") from None
     steps: list[_Step] = []
     events: list[dict[str, Any]] = []
     for k, rec in enumerate(records, 2):

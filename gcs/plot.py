@@ -53,7 +53,7 @@ def default_times(log: MissionLog) -> list[float]:
     """The start, the first step with a hole (if any), and the end."""
     times = [float(log.t[0])]
     first = np.flatnonzero(log.holes > 0)
-    if first.size:
+    if first.size and log.t.size > 1:
         times.append(float(log.t[min(first[0] + max(int(0.5 / max(log.t[1] - log.t[0], 1e-9)), 1),
                                      len(log.t) - 1)]))
     else:

@@ -158,11 +158,11 @@ def test_stream_takes_the_header_tlog_only_as_a_name(base_log, tmp_path, tlog):
 def test_header_tlog_never_opens_a_file_outside(base_log, tmp_path):
     """`tlog: ../../../../etc/shadow`: on main the file was opened and its first byte echoed in the error."""
     d = copy_log(base_log, tmp_path)
-    secret = tmp_path / "secret"
-    secret.write_text("S3CRET")
+    secret = tmp_path / "shadow"
+    secret.write_text("root:$6$rounds=5000$0123456789abcdef$hash:19000:0:99999:7:::\n")
     set_header(d, tlog="../" * 8 + str(secret).lstrip("/"))
     text = refused(gcs("replay", d, "--stream", "--to", "udpout:127.0.0.1:9", "--quiet", timeout=60), "tlog")
-    assert "0x53" not in text and "S3CRET" not in text
+    assert "byte 0x" not in text and "$6$" not in text  # main: "no MAVLink frame (byte 0x72)"
 
 
 # --- 3. a mission file with a 5000-digit integer, and one validation for every command -----------------------
@@ -221,6 +221,15 @@ def _hostile(d: Path, how: str) -> str:
     elif how == "nested":
         lines[0] = '{"type":"header","schema":1,"mission":' + "[" * 100_000 + "]" * 100_000 + "}\n"
         key = "depth"
+    elif how == "mission":  # plot read log.mission["mission"]["name"]: a KeyError traceback on main
+        header = json.loads(lines[0])
+        header["mission"] = {"cbf": {"enabled": True}}
+        lines[0] = json.dumps(header, separators=(",", ":")) + "\n"
+        key = "the header's mission"
+    elif how == "ids":  # a step whose agents are not the first step's
+        step["agents"][0]["id"] = 7
+        lines[k] = json.dumps(step) + "\n"
+        key = "ids differ"
     elif how == "huge":
         header = json.loads(lines[0])
         header["pad"] = "x" * (5 << 20)
@@ -230,7 +239,7 @@ def _hostile(d: Path, how: str) -> str:
     return key
 
 
-HOW = ["agents", "t", "x", "active", "array", "nested", "huge"]
+HOW = ["agents", "t", "x", "active", "array", "nested", "mission", "ids", "huge"]
 
 
 @pytest.mark.parametrize("how", HOW)

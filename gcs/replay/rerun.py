@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from gcs.log import MissionLog, MissionLogWriter
-from gcs.mission import Mission, load_mission
+from gcs.mission import Mission, MissionError, load_mission
 
 from .controllers import FlightControllers, TeamControllers, producer_of
 
@@ -114,7 +114,7 @@ def _step_of(ev: dict[str, Any], dt: float) -> int | None:
     the step its mission time falls in."""
     if ev.get("step_t") is not None:
         return int(round(float(ev["step_t"]) / dt))
-    mt = re.search(r"for t = ([0-9.]+) s", str(ev.get("message", "")))
+    mt = re.search(r"for t = ([0-9]{1,9}(?:\.[0-9]{1,9})?) s", str(ev.get("message", "")))
     if mt and dt >= 0.02:
         return int(round(float(mt.group(1)) / dt))
     if ev.get("t") is None:
@@ -200,7 +200,8 @@ def rerun(log: MissionLog, mission: Mission, *, log_dir: str | Path | None = Non
     grid = mission.grid()
     T, n = log.t.size, log.ids.size
     if [int(i) for i in log.ids] != [int(i) for i in mission.ids]:
-        raise ValueError(f"the log's agents {log.ids.tolist()} are not the mission's {mission.ids.tolist()}")
+        raise MissionError(f"{log.path}: the log's agents {log.ids.tolist()} are not its mission's "
+                           f"{mission.ids.tolist()}")
     events: list[dict[str, Any]] = []
 
     def sink(kind: str, message: str, agent: int | None = None, **extra: Any) -> None:
