@@ -7,6 +7,7 @@ Fig. 4 draws, for each log, the fields of view at chosen times over the density,
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -17,8 +18,17 @@ from matplotlib.patches import Circle, Polygon
 
 from gcs.core.holes import find_holes
 from gcs.core.sensing import fov_radius
-from gcs.log import MissionLog
+from gcs.log import MissionLog, open_log_file
 from gcs.mission import load_mission
+
+
+def _save(fig: Any, path: Path) -> None:
+    """The figure as PNG at path, never written through a symbolic link (gcs.log.open_log_file)."""
+    try:
+        with open_log_file(path, binary=True) as fh:
+            fig.savefig(fh, format="png")
+    finally:
+        plt.close(fig)
 
 
 def log_label(log: MissionLog) -> str:
@@ -44,8 +54,7 @@ def plot_cost(logs: list[MissionLog], path: Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _save(fig, path)
     return path
 
 
@@ -96,6 +105,5 @@ def plot_fields(log: MissionLog, path: Path, times: list[float] | None = None) -
         ax.set_ylabel("y north [m]")
     fig.suptitle(f"Fields of view over the density (Fig. 4): {log_label(log)}", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _save(fig, path)
     return path

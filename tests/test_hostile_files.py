@@ -105,6 +105,15 @@ def test_resim_from_an_archive_refuses_its_symlinks(base_log, tmp_path):
     assert victim.read_text() == PRECIOUS
 
 
+def test_plot_never_writes_through_a_symlink(base_log, tmp_path):
+    victim = _victim(tmp_path)
+    out = tmp_path / "figures"
+    out.mkdir()
+    (out / "fig3_cost.png").symlink_to(victim)
+    refused(gcs("plot", base_log, "--out", out, timeout=120), "fig3_cost.png", "symbolic link")
+    assert victim.read_text() == PRECIOUS
+
+
 def test_a_folder_that_is_not_a_log_is_not_written(tmp_path):
     d = tmp_path / "photos"
     d.mkdir()
