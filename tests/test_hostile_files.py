@@ -273,6 +273,18 @@ def test_stream_refuses_a_stamp_jump(base_log, tmp_path):
     refused(res, "mission.tlog", "record 2", "stamped")
 
 
+def test_zenoh_replay_refuses_a_step_time_jump(base_log, tmp_path):
+    """The mission log's step times pace `replay --zenoh`: a last step at t = 1e9 s waited 31 years."""
+    d = copy_log(base_log, tmp_path)
+    lines = (d / "mission.jsonl").read_text().splitlines(keepends=True)
+    k = [i for i, line in enumerate(lines) if json.loads(line)["type"] == "step"][-1]
+    step = json.loads(lines[k])
+    step["t"] = 1e9
+    lines[k] = json.dumps(step) + "\n"
+    (d / "mission.jsonl").write_text("".join(lines))
+    refused(gcs("replay", d, "--zenoh", "--quiet", timeout=60), "mission.jsonl", "step 5", "stamped")
+
+
 # --- 6. smaller ----------------------------------------------------------------------------------------------
 def test_keys_init_makes_private_folders_under_umask_000(tmp_path):
     res = gcs("keys", "init", tmp_path / "keys" / "team" / "a", "--agents", "0,1", umask=0o000, timeout=120)

@@ -126,15 +126,15 @@ def load_source(path: str | Path) -> Mission:
 MAX_GAP = 600.0  # [s of the recording] the longest silence a replay waits through (10 phase timeouts)
 
 
-def refuse_gaps(times: Any, where: str, what: str = "record") -> None:
+def refuse_gaps(times: Any, where: str, what: str = "record", hint: str = "") -> None:
     """MissionError when consecutive times [s] (a tlog's stamps, a log's step times) jump forward by more
     than MAX_GAP: a paced replay would wait that long in silence (a stamp 1e15 us on: 31 years)."""
     prev = None
     for k, t in enumerate(times):
         if prev is not None and t - prev > MAX_GAP:
             raise MissionError(f"{where}: {what} {k + 1} is stamped {t - prev:.6g} s after {what} {k}, more than "
-                               f"{MAX_GAP:g} s: a replay at the recorded pace would wait that long; nothing sent "
-                               "(cut the recording with --from/--to)")
+                               f"{MAX_GAP:g} s: a replay at the recorded pace would wait that long; nothing sent"
+                               + hint)
         prev = t
 
 

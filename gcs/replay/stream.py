@@ -116,7 +116,7 @@ def stream(tlog: str | Path, to: str = DEFAULT_TO, *, speed: float = 1.0, vehicl
     records = select(records, vehicles_only=vehicles_only, start=start, end=end)
     if not records:
         raise MissionError(f"{tlog}: no MAVLink records to stream (in the window given)")
-    refuse_gaps((us / 1e6 for us, _ in records), str(tlog))
+    refuse_gaps((us / 1e6 for us, _ in records), str(tlog), hint=" (--from/--until cut a window)")
     conn = open_destination(to, say=say)
     stats = StreamStats(recorded_span=(records[-1][0] - records[0][0]) / 1e6)
     try:
