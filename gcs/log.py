@@ -56,6 +56,24 @@ def log_member(directory: str | Path, name: str) -> Path:
     return p
 
 
+def open_for_reading(path: str | Path, what: str = "log") -> IO[bytes]:
+    """A log file opened to be read, in binary: LogError if it is not a regular file (a pipe or a device
+    would block the reader forever) or cannot be opened."""
+    p = Path(path)
+    try:
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as exc:
+        raise LogError(f"{p}: cannot read the {what}: {exc.strerror or exc}") from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise LogError(f"{p}: not a regular file (a directory, pipe, socket or device), not a {what}")
+        os.set_blocking(fd, True)
+    except BaseException:
+        os.close(fd)
+        raise
+    return os.fdopen(fd, "rb")
+
+
 def _is_our_log(d: Path) -> bool:
     """Whether d holds a mission log this product wrote: its mission.jsonl empty or opening with a header."""
     try:
@@ -256,11 +274,7 @@ def iter_records(path: str | Path) -> Iterator[dict[str, Any]]:
     p = Path(path)
     if p.is_dir():
         p = log_member(p, LOG_FILE)
-    try:
-        fh = p.open("rb")
-    except OSError as exc:
-        raise LogError(f"{p}: cannot read the mission log: {exc.strerror or exc}") from None
-    with fh:
+    with open_for_reading(p, "mission log") as fh:
         k = 0
         while True:
             line = fh.readline(MAX_LINE_BYTES + 1)

@@ -132,6 +132,14 @@ def test_a_log_of_ours_is_written_again(base_log, tmp_path):
     assert (d / "notes.txt").read_text() == "mine"
 
 
+def test_a_pipe_for_a_mission_log_is_refused_not_waited_on(tmp_path):
+    """A FIFO named mission.jsonl: on main `gcs plot` and `replay --rerun` blocked forever opening it."""
+    d = tmp_path / "run"
+    d.mkdir()
+    os.mkfifo(d / "mission.jsonl")
+    refused(gcs("plot", d, "--out", tmp_path / "fig", timeout=60), "mission.jsonl", "not a regular file")
+
+
 # --- 2. the header's tlog is a bare name in the log's folder ----------------------------------------------
 def _frame(seq: int) -> bytes:
     """A MAVLink 2 HEARTBEAT frame of system 1 (the checksum is not looked at by the stream)."""

@@ -26,7 +26,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from gcs.log import open_log_file
+from gcs.log import open_for_reading, open_log_file
 
 _STAMP = struct.Struct(">Q")
 MAVLINK_V1, MAVLINK_V2 = 0xFE, 0xFD
@@ -154,7 +154,8 @@ def frame_msgid(frame: bytes | bytearray) -> int:
 def read_tlog(path: str | Path) -> list[tuple[int, bytes]]:
     """The records of a tlog: (stamp [us since the epoch], raw frame), in file order. A truncated last
     record (a crash) is dropped; anything else that is not a record is a ValueError naming the offset."""
-    data = Path(path).read_bytes()
+    with open_for_reading(path, "MAVLink log") as fh:  # a pipe named mission.tlog would block forever
+        data = fh.read()
     out: list[tuple[int, bytes]] = []
     at = 0
     while at < len(data):
