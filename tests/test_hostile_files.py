@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import shutil
 import struct
 import subprocess
@@ -25,13 +26,22 @@ PAPER = ROOT / "missions" / "paper.toml"
 PRECIOUS = "precious: must not be overwritten\n"
 
 
-def gcs(*args: str | Path, timeout: float = 240, umask: int | None = None) -> subprocess.CompletedProcess[str]:
-    """`gcs ARGS` as a user runs it, from the repository (bounded: a hang fails the test, it never waits)."""
+def gcs(*args: str | Path, timeout: float = 240, umask: int | None = None,
+        address_space: int | None = None) -> subprocess.CompletedProcess[str]:
+    """`gcs ARGS` as a user runs it, from the repository (bounded: a hang fails the test, it never waits;
+    address_space: a limit on its memory [bytes], so that a reader that takes a file whole fails alone)."""
     env = dict(os.environ, COLUMNS="200")
+
+    def limits() -> None:
+        if umask is not None:
+            os.umask(umask)
+        if address_space is not None:
+            resource.setrlimit(resource.RLIMIT_AS, (address_space, address_space))
+
     try:
         return subprocess.run([sys.executable, "-m", "gcs.cli", *map(str, args)], cwd=ROOT, env=env,
                               capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL,
-                              preexec_fn=None if umask is None else (lambda: os.umask(umask)))
+                              preexec_fn=limits)
     except subprocess.TimeoutExpired as exc:
         pytest.fail(f"gcs {' '.join(map(str, args))} did not exit within {timeout} s (output: {exc.stdout!r} "
                     f"{exc.stderr!r})")
@@ -291,6 +301,16 @@ def test_zenoh_replay_refuses_a_step_time_jump(base_log, tmp_path):
     lines[k] = json.dumps(step) + "\n"
     (d / "mission.jsonl").write_text("".join(lines))
     refused(gcs("replay", d, "--zenoh", "--quiet", timeout=60), "mission.jsonl", "step 5", "stamped")
+
+
+def test_stream_reads_a_huge_sparse_tlog_a_chunk_at_a_time(base_log, tmp_path):
+    """A 16 GiB sparse mission.tlog (free to make): on main read whole (MemoryError under a 4 GiB address
+    space limit); now read a chunk at a time, and refused at its first record."""
+    d = copy_log(base_log, tmp_path)
+    with (d / "mission.tlog").open("wb") as fh:
+        fh.truncate(16 << 30)
+    res = gcs("replay", d, "--stream", "--to", "udpout:127.0.0.1:9", "--quiet", timeout=120, address_space=4 << 30)
+    refused(res, "mission.tlog", "record at byte 0", "no MAVLink frame")
 
 
 # --- 6. smaller ----------------------------------------------------------------------------------------------

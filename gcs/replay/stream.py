@@ -16,14 +16,14 @@ from __future__ import annotations
 import re
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from gcs.mission import MissionError
 from gcs.replay import refuse_gaps
-from gcs.run.tlog import frame_source, read_tlog
+from gcs.run.tlog import frame_source, iter_tlog
 from protocol.mavlink import GCS_SYSID
 
 DEFAULT_TO = "udpout:127.0.0.1:14550"
@@ -43,24 +43,28 @@ class StreamStats:
     late_over_10ms: int = 0
 
 
-def select(records: list[tuple[int, bytes]], *, vehicles_only: bool = False, start: float | None = None,
+def select(records: Iterable[tuple[int, bytes]], *, vehicles_only: bool = False, start: float | None = None,
            end: float | None = None) -> list[tuple[int, bytes]]:
     """The records to stream: without the supervisor's own (system id GCS_SYSID) when vehicles_only;
     within [start, end] seconds after the first record of the file when given."""
-    if not records:
-        return []
-    t0 = records[0][0]
-    out = []
+    return list(iter_select(records, vehicles_only=vehicles_only, start=start, end=end))
+
+
+def iter_select(records: Iterable[tuple[int, bytes]], *, vehicles_only: bool = False, start: float | None = None,
+                end: float | None = None) -> Iterator[tuple[int, bytes]]:
+    """`select`, one record at a time."""
+    t0: int | None = None
     for us, frame in records:
+        if t0 is None:
+            t0 = us
         rel = (us - t0) / 1e6
         if start is not None and rel < start - 1e-9:
             continue
         if end is not None and rel > end + 1e-9:
-            break
+            return
         if vehicles_only and frame_source(frame)[0] == GCS_SYSID:
             continue
-        out.append((us, frame))
-    return out
+        yield us, frame
 
 
 def open_destination(url: str, wait: float = 60.0, say: Callable[[str], None] = print) -> Any:
@@ -109,26 +113,40 @@ def stream(tlog: str | Path, to: str = DEFAULT_TO, *, speed: float = 1.0, vehicl
     after opening the destination before the first record."""
     if not (speed > 0 and speed <= 1e4):
         raise MissionError(f"--speed = {speed!r}: must be within (0, 10000]")
+    def records() -> Iterator[tuple[int, bytes]]:  # read again for each pass: memory is one chunk of the file
+        return iter_select(iter_tlog(tlog), vehicles_only=vehicles_only, start=start, end=end)
+
+    total, first, last = 0, 0, 0
+
+    def stamps() -> Iterator[float]:  # the first pass: every record and the stamps checked before sending
+        nonlocal total, first, last
+        for us, _ in records():
+            total += 1
+            first = us if total == 1 else first
+            last = us
+            yield us / 1e6
+
     try:
-        records = read_tlog(tlog)
+        refuse_gaps(stamps(), str(tlog), hint=" (--from/--until cut a window)")
+    except MissionError:
+        raise
     except (OSError, ValueError) as exc:
         raise MissionError(f"{tlog}: cannot read the MAVLink log: {exc}") from exc
-    records = select(records, vehicles_only=vehicles_only, start=start, end=end)
-    if not records:
+    if not total:
         raise MissionError(f"{tlog}: no MAVLink records to stream (in the window given)")
-    refuse_gaps((us / 1e6 for us, _ in records), str(tlog), hint=" (--from/--until cut a window)")
     conn = open_destination(to, say=say)
-    stats = StreamStats(recorded_span=(records[-1][0] - records[0][0]) / 1e6)
+    stats = StreamStats(recorded_span=(last - first) / 1e6)
     try:
         if lead > 0:
             time.sleep(lead)
-        s0 = records[0][0]
+        s0, prev = first, first
         w0 = time.monotonic()
-        for k, (us, frame) in enumerate(records):
+        for k, (us, frame) in enumerate(records()):
             due = w0 + (us - s0) / 1e6 / speed
             if due - time.monotonic() > 5.0:
-                say(f"record {k + 1}: {(us - records[k - 1][0]) / 1e6:.3g} s of the recording without a record; "
+                say(f"record {k + 1}: {(us - prev) / 1e6:.3g} s of the recording without a record; "
                     f"waiting {due - time.monotonic():.3g} s")
+            prev = us
             _sleep_until(due)
             late = time.monotonic() - due
             stats.max_late = max(stats.max_late, late)
@@ -136,9 +154,11 @@ def stream(tlog: str | Path, to: str = DEFAULT_TO, *, speed: float = 1.0, vehicl
             conn.write(frame)
             stats.sent += 1
             stats.by_source[frame_source(frame)] += 1
-            if progress and (k % 200 == 0 or k + 1 == len(records)):
-                progress(k + 1, len(records))
+            if progress and (k % 200 == 0 or k + 1 == total):
+                progress(k + 1, total)
         stats.wall_span = time.monotonic() - w0
+    except ValueError as exc:  # the file changed between the passes
+        raise MissionError(f"{tlog}: cannot read the MAVLink log: {exc}") from exc
     finally:
         conn.close()
     return stats

@@ -151,24 +151,37 @@ def frame_msgid(frame: bytes | bytearray) -> int:
     return frame[5]
 
 
-def read_tlog(path: str | Path) -> list[tuple[int, bytes]]:
-    """The records of a tlog: (stamp [us since the epoch], raw frame), in file order. A truncated last
-    record (a crash) is dropped; anything else that is not a record is a ValueError naming the offset."""
+MAX_RECORD = _STAMP.size + 12 + 255 + 13  # a stamp and the longest frame (MAVLink 2, signed)
+
+
+def iter_tlog(path: str | Path, chunk: int = 1 << 20) -> Iterator[tuple[int, bytes]]:
+    """The records of a tlog, (stamp [us since the epoch], raw frame) in file order, read `chunk` bytes
+    at a time (a tlog of any size, a sparse one included, costs a chunk of memory). A truncated last record
+    (a crash) is dropped; anything else that is not a record is a ValueError naming the offset."""
     with open_for_reading(path, "MAVLink log") as fh:  # a pipe named mission.tlog would block forever
-        data = fh.read()
-    out: list[tuple[int, bytes]] = []
-    at = 0
-    while at < len(data):
-        if len(data) - at < _STAMP.size + 3:
-            break
-        (us,) = _STAMP.unpack_from(data, at)
-        try:
-            n = frame_length(data, at + _STAMP.size)
-        except ValueError as exc:
-            raise ValueError(f"{path}: record at byte {at}: {exc}") from None
-        end = at + _STAMP.size + n
-        if end > len(data):
-            break
-        out.append((us, data[at + _STAMP.size:end]))
-        at = end
-    return out
+        buf, base, at, eof = b"", 0, 0, False
+        while True:
+            if not eof and len(buf) - at < MAX_RECORD:
+                more = fh.read(chunk)
+                eof = not more
+                buf, base, at = buf[at:] + more, base + at, 0
+                continue
+            if len(buf) - at < _STAMP.size + 3:
+                return
+            (us,) = _STAMP.unpack_from(buf, at)
+            try:
+                n = frame_length(buf, at + _STAMP.size)
+            except ValueError as exc:
+                why = str(exc).partition(": ")[2]
+                raise ValueError(f"{path}: record at byte {base + at}: offset {base + at + _STAMP.size}: {why}") \
+                    from None
+            end = at + _STAMP.size + n
+            if end > len(buf):  # only at the end of the file: a record cut by a crash
+                return
+            yield us, bytes(buf[at + _STAMP.size:end])
+            at = end
+
+
+def read_tlog(path: str | Path) -> list[tuple[int, bytes]]:
+    """The records of a tlog as a list (`iter_tlog`)."""
+    return list(iter_tlog(path))
