@@ -2,7 +2,8 @@
 write it: for each message an 8-byte big-endian timestamp [microseconds since the Unix epoch], then
 the raw MAVLink frame. pymavlink's `mavlogdump.py` and `mavutil.mavlink_connection(path)` read it.
 
-The file is unbuffered: every record reaches the operating system as it is written, so a crash loses
+The file is opened with gcs.log.open_log_file (never through a symbolic link, never a file with other
+hard links). It is unbuffered: every record reaches the operating system as it is written, so a crash loses
 nothing that was sent or received; inside `held()` (one poll of the links, one step's setpoints to a
 vehicle) the records are kept in order and reach it in one write when the block ends, however it ends.
 
@@ -13,7 +14,8 @@ writer was opened plus the simulator's time, and MAVLink tools see the flight's 
 then kept in the mission log: a `tlog_clock` event at the first stamp (wall time, simulator time, the
 stamps' epoch) and a `tlog_end` event when the writer closes.
 
-`read_tlog(path)` reads a tlog back as (stamp [us], frame) records, without decoding the messages.
+`iter_tlog(path)` reads a tlog back as (stamp [us], frame) records, a chunk of the file at a time and
+without decoding the messages (`read_tlog`: the same as a list); only a regular file is read.
 """
 
 from __future__ import annotations
