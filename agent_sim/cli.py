@@ -14,6 +14,7 @@ from protocol.geodesy import GeoOrigin
 from protocol.links import DEFAULT_BAUD, LinkSyntaxError, parse_link
 from protocol.mavlink import SigningKeyError, load_signing_keys, parse_signing_keys
 from protocol.simctl import TOKEN_ENV
+from protocol.simfaults import FaultSpec, FaultSyntaxError, parse_fault
 
 from .link import Link
 from .mission import MissionError, default_mission, load_mission
@@ -31,6 +32,19 @@ def _fault(text: str) -> tuple[int, float]:
     if t < 0 or t != t:
         raise argparse.ArgumentTypeError(f"fault time must be >= 0 s, got {text!r}")
     return s, t
+
+
+def _fault_spec(text: str) -> FaultSpec:
+    try:
+        return parse_fault(text)
+    except FaultSyntaxError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _seed(text: str) -> int:
+    if not text.isdigit() or int(text) >= 2**63:
+        raise argparse.ArgumentTypeError(f"expected a whole number 0..2**63-1, got {text!r}")
+    return int(text)
 
 
 def _home(text: str) -> GeoOrigin:
@@ -142,6 +156,13 @@ def build_parser() -> argparse.ArgumentParser:
                     "repeatable")
     ap.add_argument("--remove", type=_fault, action="append", default=[], metavar="SYSID@T",
                     help="at sim time T, vehicle SYSID vanishes (link dead, motion frozen); repeatable")
+    ap.add_argument("--fault", type=_fault_spec, action="append", default=[], metavar="WHO:WHAT@T",
+                    help="at sim time T, a fault for vehicle WHO (a system id, or 'all'): silence, remove, clear, or "
+                    "settings NAME=VALUE[,...]: loss=20%%, latency=0.1, jitter=0.02 [s], noise=0.05, bias=E/N/U [m], "
+                    "wind=3, dir=270 [deg from], gust=1, gust_tau=2, battery=50%%, drain=10 [%%/min]; e.g. "
+                    "'2:loss=20%%@30', 'all:wind=2,gust=1@0' (README: Faults); repeatable")
+    ap.add_argument("--fault-seed", type=_seed, default=0, metavar="N",
+                    help="seed of every random fault (default 0): the same seed, the same lockstep run")
     ap.add_argument("--watch-fd", type=int, metavar="FD",
                     help="die with the parent: stop cleanly when FD (the read end of a pipe whose write end the "
                     "parent holds) reaches EOF; on Linux also SIGTERM when the parent dies (PR_SET_PDEATHSIG)")
@@ -210,6 +231,7 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
         mission = default_mission(args.vehicles or 1, args.spacing)
     faults = [Fault(s, "silence", t) for s, t in args.silence]
     faults += [Fault(s, "remove", t) for s, t in args.remove]
+    faults += [Fault.from_spec(spec) for spec in args.fault]
     # The control token comes in the environment (not on the command line, where `ps` shows it); it is
     # removed from it at once.
     token = os.environ.pop(TOKEN_ENV, None) or None
@@ -219,7 +241,7 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
                      tick_hz=args.tick_hz, control_port=args.control_port, zenoh_port=args.zenoh_port,
                      zenoh_connect=args.zenoh_connect, origin=args.home, faults=faults, watch_fd=args.watch_fd,
                      signing_keys=signing_keys(args), usb_base_port=args.usb_base_port, control_token=token,
-                     coalesce=args.coalesce)
+                     coalesce=args.coalesce, fault_seed=args.fault_seed)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -90,6 +90,8 @@ class Fleet:
         self.landed_since = np.zeros(n)
         self.flown = np.zeros(n, dtype=bool)  # took off since the last arming
         self.frozen = np.zeros(n, dtype=bool)  # removed by a fault: motion stops
+        self.wind = np.zeros((n, 3))  # [m/s] world ENU, acting as drag (agent_sim.faults; written in place)
+        self.drag = 0.0  # [1/s] the airframe's linear drag in the wind
         self._was_landed = np.ones(n, dtype=bool)
         self._landed: np.ndarray | None = None
         # Latest valid offboard setpoint, already converted to world ENU; NaN where not given.
@@ -338,7 +340,8 @@ class Fleet:
                   self.yaw, self.yaw_rate, self.hold, self.spawn, self.takeoff_z, self.armed, self.frozen, self.sp_vel,
                   self.sp_pos, self.sp_yaw, self.sp_yaw_rate, P["MPC_TKO_SPEED"], P["MPC_LAND_SPEED"],
                   P["MPC_YAWRAUTO_MAX"], P["MPC_XY_VEL_MAX"], P["MPC_Z_VEL_MAX_UP"], P["MPC_Z_VEL_MAX_DN"],
-                  P["MPC_ACC_HOR"], P["MPC_ACC_UP_MAX"], P["MPC_ACC_DOWN_MAX"], P["SIM_VEL_TAU"], float(dt))
+                  P["MPC_ACC_HOR"], P["MPC_ACC_UP_MAX"], P["MPC_ACC_DOWN_MAX"], P["SIM_VEL_TAU"], float(dt), self.wind,
+                  self.drag)
         new_landed = _quiet_step(t, landed, self._was_landed, self.sp_time, self.dl_lost, self.gcs_seen, self.flown,
                                  self.landed_since, self.arm_time, self.fence_breached, P["COM_OF_LOSS_T"],
                                  P["COM_DL_LOSS_T"], P["GF_MAX_HOR_DIST"], P["GF_MAX_VER_DIST"], P["GF_ACTION"],
@@ -439,14 +442,14 @@ def _quiet_step(t, landed, was_landed, sp_time, dl_lost, gcs_seen, flown, landed
                 of_loss_t, dl_loss_t, gf_hor, gf_ver, gf_action, disarm_land, disarm_prflt, mode, hold_lut, m_tko,
                 m_land, m_rtl, m_off, pos, vel, acc, yaw, yaw_rate, hold, spawn, takeoff_z, armed, frozen, sp_vel,
                 sp_pos, sp_yaw, sp_yaw_rate, tko_speed, land_speed, yaw_rate_max_deg, v_xy, v_up, v_dn, a_hor, a_up,
-                a_dn, tau, dt):
+                a_dn, tau, dt, wind, drag):
     if not _quiet_modes(t, landed, was_landed, armed, mode, frozen, pos, spawn, sp_time, dl_lost, gcs_seen, takeoff_z,
                         flown, landed_since, arm_time, fence_breached, of_loss_t, dl_loss_t, gf_hor, gf_ver, gf_action,
                         disarm_land, disarm_prflt, m_off, m_tko):
         return np.empty(0, dtype=np.bool_)
     return _advance(mode, hold_lut, m_tko, m_land, m_rtl, m_off, pos, vel, acc, yaw, yaw_rate, hold, spawn, takeoff_z,
                     armed, frozen, sp_vel, sp_pos, sp_yaw, sp_yaw_rate, tko_speed, land_speed, yaw_rate_max_deg, v_xy,
-                    v_up, v_dn, a_hor, a_up, a_dn, tau, dt)
+                    v_up, v_dn, a_hor, a_up, a_dn, tau, dt, wind, drag)
 
 
 # velocity_command, dynamics.step and the yaw update of Fleet.step in one compiled call: pos, vel, acc, yaw
@@ -454,11 +457,11 @@ def _quiet_step(t, landed, was_landed, sp_time, dl_lost, gcs_seen, flown, landed
 @njit(cache=True)
 def _advance(mode, hold_lut, m_tko, m_land, m_rtl, m_off, pos, vel, acc, yaw, yaw_rate, hold, spawn, takeoff_z, armed,
              frozen, sp_vel, sp_pos, sp_yaw, sp_yaw_rate, tko_speed, land_speed, yaw_rate_max_deg, v_xy, v_up, v_dn,
-             a_hor, a_up, a_dn, tau, dt):
+             a_hor, a_up, a_dn, tau, dt, wind, drag):
     v_cmd, yr = _velocity_command(mode, hold_lut, m_tko, m_land, m_rtl, m_off, pos, hold, spawn, takeoff_z, armed,
                                   sp_vel, sp_pos, sp_yaw, sp_yaw_rate, yaw, tko_speed, land_speed, yaw_rate_max_deg)
     new_pos, new_vel, new_acc = dynamics._step(pos, vel, v_cmd, armed, frozen, v_xy, v_up, v_dn, a_hor, a_up, a_dn,
-                                               tau, dt)
+                                               tau, dt, wind, drag)
     n = pos.shape[0]
     landed = np.empty(n, dtype=np.bool_)
     two_pi = 2 * math.pi

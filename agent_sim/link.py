@@ -77,6 +77,8 @@ from protocol.mavlink import (
 )
 from protocol.wire import frame, parse_datagram, payload_of
 
+from .faults import LinkFaults
+
 __all__ = ["DATAGRAM_MAX", "Link", "LinkBase", "RateLimitedLog", "SerialLink", "TokenBucket", "VehicleSigning"]
 
 MAX_PEERS = 4  # heartbeat peers answered besides the configured destinations
@@ -317,6 +319,7 @@ class Link(LinkBase):
         self.talkers: dict[tuple[str, int], float] = {}  # heartbeat peer -> sim time of its last valid heartbeat
         self.targets = list(self.default_dests)
         self.inputs: dict[tuple[str, int], TokenBucket] = {STRANGERS: TokenBucket(INPUT_RATE, INPUT_BURST)}
+        self.faults: LinkFaults | None = None  # loss and delay (agent_sim.faults), set by the simulator
 
     @property
     def local_port(self) -> int:
@@ -335,6 +338,18 @@ class Link(LinkBase):
         buf = self._pack(cls, payload, camera)
         if buf is None:
             return
+        if self.faults is not None and self.faults.active and not self.faults.out(buf):
+            return  # lost, or on its way (release_due sends it)
+        self._emit(buf)
+
+    def release_due(self, t: float) -> None:
+        """Send the frames delayed by the link's faults that are due by sim time t."""
+        if self.faults is not None:
+            for buf in self.faults.due("out", t):
+                if self.enabled:
+                    self._emit(buf)
+
+    def _emit(self, buf: bytes) -> None:
         if self.coalesce:
             if self._held_bytes + len(buf) > DATAGRAM_MAX:
                 self.flush()
@@ -419,7 +434,7 @@ class Link(LinkBase):
     def receive(self, warn: RateLimitedLog, t: float = 0.0) -> list:
         """Read what is waiting (non-blocking), within the input budgets at sim time t. Returns the valid,
         admitted messages (each with `.trusted`); warns about invalid input, counts what it drops."""
-        out = []
+        out: list = []
         for _ in range(MAX_DATAGRAMS_PER_READ):
             try:
                 data, addr = self.sock.recvfrom(65535)
@@ -432,32 +447,41 @@ class Link(LinkBase):
             if not self._budget(addr).take(t):
                 self.dropped += 1
                 continue
-            parser = self._parser_for(addr)
-            try:
-                msgs = parse_datagram(parser, data)
-            except Exception as e:  # pymavlink raises a variety of errors on hostile input
-                self.bad += 1
-                warn.warning((self.sysid, "parse"), "vehicle %d: unparseable datagram from %s: %s",
-                             self.sysid, addr, e)
-                parser.buf = bytearray()
-                parser.buf_index = 0
-                continue
-            good = False
-            for m in msgs:
-                if m.get_type() == "BAD_DATA":
-                    self.bad += 1
-                    warn.warning((self.sysid, "bad"), "vehicle %d: invalid MAVLink bytes from %s (%s)",
-                                 self.sysid, addr, getattr(m, "reason", "bad data"))
-                    continue
-                if not self._admit(m, warn, addr):
-                    continue
-                good = True
-                out.append(m)
-                if m.get_msgId() == MSG_ID_HEARTBEAT and m.trusted:
-                    self._learn(addr, t, warn)
-            if good:
-                self.received += 1
+            if self.faults is not None and self.faults.active and not self.faults.inbound((data, addr)):
+                continue  # lost, or on its way (handled once due, below)
+            self._parse(data, addr, t, warn, out)
+        if self.faults is not None and self.enabled:
+            for data, addr in self.faults.due("in", t):
+                self._parse(data, addr, t, warn, out)
         return out
+
+    def _parse(self, data: bytes, addr: tuple[str, int], t: float, warn: RateLimitedLog, out: list) -> None:
+        """Parse one datagram from addr, admit its messages (signing) into `out`."""
+        parser = self._parser_for(addr)
+        try:
+            msgs = parse_datagram(parser, data)
+        except Exception as e:  # pymavlink raises a variety of errors on hostile input
+            self.bad += 1
+            warn.warning((self.sysid, "parse"), "vehicle %d: unparseable datagram from %s: %s",
+                         self.sysid, addr, e)
+            parser.buf = bytearray()
+            parser.buf_index = 0
+            return
+        good = False
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                self.bad += 1
+                warn.warning((self.sysid, "bad"), "vehicle %d: invalid MAVLink bytes from %s (%s)",
+                             self.sysid, addr, getattr(m, "reason", "bad data"))
+                continue
+            if not self._admit(m, warn, addr):
+                continue
+            good = True
+            out.append(m)
+            if m.get_msgId() == MSG_ID_HEARTBEAT and m.trusted:
+                self._learn(addr, t, warn)
+        if good:
+            self.received += 1
 
     def close(self) -> None:
         self._held.clear()

@@ -33,8 +33,13 @@ Q_DOWN = [math.cos(-math.pi / 4), 0.0, math.sin(-math.pi / 4), 0.0]
 class Snapshot:
     """The fleet's state at one instant, converted lazily (each piece at most once per tick) to lists."""
 
-    def __init__(self, fleet: Fleet, origin: GeoOrigin, t: float, home_lla: list):
+    def __init__(self, fleet: Fleet, origin: GeoOrigin, t: float, home_lla: list, err: np.ndarray | None = None,
+                 imp=None):
         self.fleet, self.origin, self.t = fleet, origin, t
+        # The position estimate's error (agent_sim.faults), shape=(N, 3) world ENU [m]: what the vehicle
+        # reports is truth + err. None: no error.
+        self.err = err
+        self.imp = imp  # agent_sim.faults.Impairments (the battery), or None
         self.ms = int(t * 1000.0) & 0xFFFFFFFF
         self.home_lla = home_lla  # (N, 3) spawn points, lat, lon [deg], alt [m AMSL]: fixed
         self._lpos: list | None = None
@@ -47,8 +52,13 @@ class Snapshot:
         self._in_air: list | None = None
 
     @classmethod
-    def take(cls, fleet: Fleet, origin: GeoOrigin, t: float, home_lla: list | None = None) -> Snapshot:
-        return cls(fleet, origin, t, home_lla or enu_to_geodetic(fleet.spawn, origin).tolist())
+    def take(cls, fleet: Fleet, origin: GeoOrigin, t: float, home_lla: list | None = None,
+             err: np.ndarray | None = None, imp=None) -> Snapshot:
+        return cls(fleet, origin, t, home_lla or enu_to_geodetic(fleet.spawn, origin).tolist(), err, imp)
+
+    @property
+    def pos(self) -> np.ndarray:  # (N, 3) world ENU [m]: the position estimate
+        return self.fleet.pos if self.err is None else self.fleet.pos + self.err
 
     @property
     def mode(self) -> list:  # (N,) Px4Mode
@@ -74,7 +84,7 @@ class Snapshot:
     def _local(self):
         if self._lpos is None:
             f = self.fleet
-            lp, lv = _local_ned(f.pos, f.spawn, f.vel)  # Fleet.local_ned's numbers
+            lp, lv = _local_ned(self.pos, f.spawn, f.vel)  # Fleet.local_ned's numbers (of the estimate)
             self._lpos, self._lvel = lp.tolist(), lv.tolist()
         return self._lpos, self._lvel
 
@@ -89,7 +99,7 @@ class Snapshot:
     @property
     def lla(self) -> list:  # (N, 3) lat, lon [deg], alt [m AMSL]
         if self._lla is None:
-            self._lla = enu_to_geodetic(self.fleet.pos, self.origin).tolist()
+            self._lla = enu_to_geodetic(self.pos, self.origin).tolist()
         assert self._lla is not None
         return self._lla
 
@@ -187,7 +197,11 @@ def build_stream(msg_id: int, s: Snapshot, i: int):
     if msg_id == m.MAVLINK_MSG_ID_HEARTBEAT:
         return heartbeat(s.mode[i], s.armed[i], s.in_air[i])
     if msg_id == m.MAVLINK_MSG_ID_SYS_STATUS:
+        if s.imp is not None and s.imp.any_battery:
+            return sys_status(s.armable[i], round(s.imp.voltage(i) * 1000), round(float(s.imp.battery[i]) * 100))
         return sys_status(s.armable[i])
+    if msg_id == m.MAVLINK_MSG_ID_BATTERY_STATUS:
+        return battery_status(s, i)
     if msg_id == m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
         landed = m.MAV_LANDED_STATE_IN_AIR if s.in_air[i] else m.MAV_LANDED_STATE_ON_GROUND
         mode = s.mode[i].name
@@ -208,11 +222,29 @@ def build_stream(msg_id: int, s: Snapshot, i: int):
     raise KeyError(msg_id)
 
 
-def sys_status(armable: bool = True):
+def sys_status(armable: bool = True, voltage_mv: int = 16200, remaining: int = 100):
     """Every sensor present, enabled and healthy; the pre-arm bit of the health field (MAVSDK's 'armable')
-    only while the preflight checks pass (not without a data link, as PX4)."""
-    return m.MAVLink_sys_status_message(SENSORS, SENSORS, SENSORS | (PREARM if armable else 0), 150, 16200, -1,
-                                        100, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    only while the preflight checks pass (not without a data link, as PX4); the battery's voltage [mV] and
+    remaining charge [%]."""
+    return m.MAVLink_sys_status_message(SENSORS, SENSORS, SENSORS | (PREARM if armable else 0), 150, voltage_mv, -1,
+                                        remaining, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+
+
+# PX4's battery_status warning level -> MAV_BATTERY_CHARGE_STATE (ok, low, critical, emergency)
+_CHARGE_STATE = (m.MAV_BATTERY_CHARGE_STATE_OK, m.MAV_BATTERY_CHARGE_STATE_LOW, m.MAV_BATTERY_CHARGE_STATE_CRITICAL,
+                 m.MAV_BATTERY_CHARGE_STATE_EMERGENCY)
+
+
+def battery_status(s: Snapshot, i: int):
+    """BATTERY_STATUS (147) of vehicle i: a 4S pack, its remaining charge [%] and PX4's warning level as the
+    charge state (full and OK without a battery fault)."""
+    imp = s.imp
+    rem = 1.0 if imp is None else float(imp.battery[i])
+    level = 0 if imp is None else int(imp.level[i])
+    cell = 4050 if imp is None else round(imp.voltage(i) * 1000 / 4)
+    return m.MAVLink_battery_status_message(0, m.MAV_BATTERY_FUNCTION_ALL, m.MAV_BATTERY_TYPE_LIPO, 2500,
+                                            [cell] * 4 + [65535] * 6, -1, -1, -1, round(rem * 100), 0,
+                                            _CHARGE_STATE[level])
 
 
 def home_position(s: Snapshot, i: int):

@@ -69,6 +69,14 @@ PARAMS: tuple[ParamSpec, ...] = (
               doc="max horizontal distance from home [m], 0 off (not simulated)"),
     ParamSpec("GF_MAX_VER_DIST", REAL32, 0.0, 0.0, 10000.0,
               doc="max vertical distance from home [m], 0 off (not simulated)"),
+    # The battery (agent_sim.faults, with a battery fault): PX4's warning thresholds (battery_params.c, remaining
+    # charge below each) and the commander's action (failsafe.cpp: 0 Warning, 1 Return (deprecated), 2 Land,
+    # 3 Return at critical, Land at emergency).
+    ParamSpec("BAT_LOW_THR", REAL32, 0.15, 0.12, 0.5, doc="low battery threshold [fraction]"),
+    ParamSpec("BAT_CRIT_THR", REAL32, 0.07, 0.05, 0.25, doc="critical battery threshold [fraction]"),
+    ParamSpec("BAT_EMERGEN_THR", REAL32, 0.05, 0.03, 0.1, doc="emergency battery threshold [fraction]"),
+    ParamSpec("COM_LOW_BAT_ACT", INT32, 0, 0, 3,
+              doc="battery failsafe: 0 warning, 1 Return, 2 Land, 3 Return at critical, Land at emergency"),
     ParamSpec("MPC_XY_VEL_MAX", REAL32, 12.0, 0.0, 20.0, doc="horizontal speed limit [m/s]"),
     ParamSpec("MPC_Z_VEL_MAX_UP", REAL32, 3.0, 0.5, 8.0, doc="climb rate limit [m/s]"),
     ParamSpec("MPC_Z_VEL_MAX_DN", REAL32, 1.5, 0.5, 4.0, doc="descent rate limit [m/s]"),

@@ -36,11 +36,13 @@ from pymavlink.dialects.v20 import common as m
 
 from protocol.geodesy import GeoOrigin
 from protocol.payloads import ZoomState
+from protocol.simfaults import ALL, FaultSpec, parse_what
 
 from . import handlers, messages
 from .camera import CameraBank
 from .control import ControlServer
-from .fleet import Fleet
+from .faults import WIND_DRAG, Impairments, LinkFaults, battery_failsafe
+from .fleet import Fleet, ModeEvent
 from .link import Link, LinkBase, RateLimitedLog, SerialLink, VehicleSigning
 from .mission import SimMission
 from .params import ParamTable
@@ -58,9 +60,22 @@ USB_LINK_ID = 1  # the signing link id of the USB link (the network link is 0)
 
 @dataclass
 class Fault:
+    """A fault at sim time `at` [s] (protocol.simfaults): vehicle `sysid` (0: every vehicle; not for silence
+    and remove), `kind` "silence" | "remove" | "clear" | "set" (`settings`, protocol.simfaults names)."""
+
     sysid: int
-    kind: str  # "silence" | "remove"
-    at: float  # sim time [s]
+    kind: str
+    at: float
+    settings: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_spec(cls, spec: FaultSpec, at: float | None = None) -> Fault:
+        return cls(spec.who, spec.action, spec.at if at is None else at, spec.as_dict())
+
+    def describe(self) -> str:
+        who = "every vehicle" if self.sysid == ALL else f"vehicle {self.sysid}"
+        what = {"silence": "silenced", "remove": "removed", "clear": "faults cleared"}.get(self.kind)
+        return f"{who} {what or ', '.join(f'{k}={v}' for k, v in self.settings.items())}"
 
 
 @dataclass(frozen=True)
@@ -102,6 +117,7 @@ class SimConfig:
     # Several frames per UDP datagram (link.DATAGRAM_MAX): True, False, or None = in lockstep only (in real
     # time every frame is its own datagram, as PX4 sends them).
     coalesce: bool | None = None
+    fault_seed: int = 0  # seeds every random fault (agent_sim.faults): the same seed, the same lockstep run
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed_up) and 0 < self.speed_up <= 1000):
@@ -126,8 +142,10 @@ class SimConfig:
         if self.control_token is not None and not 16 <= len(self.control_token) <= 256:
             raise ValueError("the control token must be 16 to 256 characters")
         for f in self.faults:
-            if not 1 <= f.sysid <= n:
+            if not (1 <= f.sysid <= n or (f.sysid == ALL and f.kind in ("set", "clear"))):
                 raise ValueError(f"fault for sysid {f.sysid}: there are vehicles 1..{n}")
+        if not 0 <= self.fault_seed < 2**63:
+            raise ValueError(f"fault seed {self.fault_seed} outside 0..2**63-1")
         for sysid in self.serial:
             if not 1 <= sysid <= n:
                 raise ValueError(f"serial link for sysid {sysid}: there are vehicles 1..{n}")
@@ -161,6 +179,9 @@ class Simulator:
         self.pending_after_ack: list[Callable[[], None]] = []
         self._home_lla: list | None = None
         self.silenced = np.zeros(n, dtype=bool)
+        self.imp = Impairments(n, cfg.fault_seed)
+        self.fleet.wind = self.imp.wind_enu  # the same array: the wind the physics feels
+        self._impaired: list[Link] = []  # the links with loss or delay (LinkFaults)
         self.faults = sorted(cfg.faults, key=lambda f: f.at)
         self.cam_hb_due = np.zeros(n)
         self.cam_pub_due = np.zeros(n)
@@ -254,7 +275,8 @@ class Simulator:
     def snapshot(self) -> messages.Snapshot:
         if self._home_lla is None:
             self._home_lla = messages.Snapshot.take(self.fleet, self.origin, self.t).home_lla
-        return messages.Snapshot.take(self.fleet, self.origin, self.t, self._home_lla)
+        return messages.Snapshot.take(self.fleet, self.origin, self.t, self._home_lla,
+                                      err=self.imp.err if self.imp.any_noise else None, imp=self.imp)
 
     def send_heartbeat(self, i: int) -> None:
         f = self.fleet
@@ -318,16 +340,42 @@ class Simulator:
 
     # ----- faults -----------------------------------------------------------------------------------
     def apply_fault(self, f: Fault) -> None:
+        log.warning("fault at t=%.3f s: %s", self.t, f.describe())
+        if f.kind in ("set", "clear"):
+            self._impair(f)
+            return
         i = f.sysid - 1
-        log.warning("fault at t=%.3f s: vehicle %d %s", self.t, f.sysid,
-                    "removed" if f.kind == "remove" else "silenced")
         self.silenced[i] = True
         self.links[i].flush()  # what it sent before the fault goes out
         self.links[i].enabled = False
+        lf = getattr(self.links[i], "faults", None)
+        if lf is not None:
+            lf.drop_queued()
         if f.kind == "remove":
             self.fleet.frozen[i] = True
         if self.zenoh:
             self.zenoh.set_alive(i, False)
+
+    def _impair(self, f: Fault) -> None:
+        """A `set` or `clear` fault (agent_sim.faults) on one vehicle or all."""
+        idx = list(range(self.n)) if f.sysid == ALL else [f.sysid - 1]
+        link_settings = {k: v for k, v in f.settings.items() if k in ("loss", "latency", "jitter")}
+        if f.kind == "clear":
+            self.imp.clear(idx)
+            link_settings = {"loss": 0.0, "latency": 0.0, "jitter": 0.0}
+        else:
+            self.imp.apply(idx, f.settings)
+        if self.imp.any_wind:
+            self.fleet.drag = WIND_DRAG
+        for i in idx:
+            link = self.links[i]
+            if not isinstance(link, Link) or not link_settings:
+                continue  # (serial links model their radio's byte budget, not loss or delay)
+            if link.faults is None:
+                link.faults = LinkFaults(self.cfg.fault_seed, i + 1, self._now)
+                self._impaired.append(link)
+            for k, v in link_settings.items():
+                setattr(link.faults, k, float(v))
 
     def restore(self, sysid: int) -> None:
         i = sysid - 1
@@ -412,11 +460,19 @@ class Simulator:
         t0 = time.perf_counter()
         while self.faults and self.faults[0].at <= self.t + 1e-9:
             self.apply_fault(self.faults.pop(0))
+        for imp_link in self._impaired:  # datagrams delayed by a link fault that are due now
+            if imp_link.faults is not None and imp_link.faults.pending("in", self.t):
+                self._read_link(imp_link.sysid - 1, imp_link)
         dt = self.dt
         fleet = self.fleet
+        imp = self.imp
+        if imp.any_noise or imp.any_wind or imp.any_battery:
+            imp.tick(dt, fleet.armed)
         events = fleet.step(self.t, dt)
         self.t = t = (self.ticks + 1) * dt
         self.ticks += 1
+        if imp.any_battery:
+            events += self._battery(t)
         if fleet.notices:
             notices, fleet.notices = fleet.notices, []
             for k, severity, text in notices:
@@ -445,6 +501,8 @@ class Simulator:
                     usb[i].send(msg)
         if self._params_streaming:
             self._stream_params()
+        for imp_link in self._impaired:  # frames delayed by a link fault that are due now
+            imp_link.release_due(t)
         if t >= self.peers_due:
             self.peers_due = t + PEER_CHECK_PERIOD
             for lk in self.links + self.usb:
@@ -466,6 +524,23 @@ class Simulator:
             for i in np.flatnonzero(live & (self.cam_pub_due <= t + 1e-9)):
                 self.publish_zoom(int(i))
         self.tick_cost.append(time.perf_counter() - t0)
+
+    def _battery(self, t: float) -> list[ModeEvent]:
+        """PX4's low-battery warnings and failsafe (agent_sim.faults.battery_failsafe) at this tick."""
+        f = self.fleet
+        ev: list[ModeEvent] = []
+        for i, mode, severity, text in battery_failsafe(self.imp, self.params, f.armed, f.landed(), f.mode_of, t):
+            f.notices.append((i, severity, text))
+            if mode is not None:
+                f.notices.append((i, severity, f"Failsafe activated: battery, switching to {mode.label}"))
+                f.set_mode(i, mode, t)
+                ev.append(ModeEvent(i, mode, f"{text} (COM_LOW_BAT_ACT {int(self.params['COM_LOW_BAT_ACT'][i])})"))
+        if f.notices:
+            notices, f.notices = f.notices, []
+            for k, severity, text in notices:
+                log.info("t=%.2f s vehicle %d: %s", t, k + 1, text)
+                self.send_statustext(k, severity, text)
+        return ev
 
     def request_param_list(self, i: int) -> None:
         """PARAM_REQUEST_LIST: stream vehicle i's parameters at PARAM_STREAM_RATE (PX4 also rate-limits its
@@ -516,14 +591,16 @@ class Simulator:
                 {"sysid": i + 1, "id": self.cfg.mission.agent_ids[i], "position": f.pos[i].tolist(),
                  "velocity": f.vel[i].tolist(), "yaw": float(enu_yaw[i]), "focal_length": float(c.focal[i]),
                  "mode": f.mode_of(i).label, "armed": bool(f.armed[i]),
-                 "link": "removed" if f.frozen[i] else ("silenced" if self.silenced[i] else "up")}
+                 "link": "removed" if f.frozen[i] else ("silenced" if self.silenced[i] else "up"),
+                 **self.imp.truth(i)}
                 for i in range(self.n)]}
         if op == "fault":
             sysid = req["sysid"]
-            if not 1 <= sysid <= self.n:
-                raise ValueError(f"fault: no vehicle with sysid {sysid} (1..{self.n})")
+            kind, settings = parse_what(req["kind"])  # (the request was checked with the same grammar)
+            if not (1 <= sysid <= self.n or (sysid == ALL and kind in ("set", "clear"))):
+                raise ValueError(f"fault: no vehicle with sysid {sysid} (1..{self.n}; 0: all, not for {kind})")
             at = self.t if req.get("at") is None else max(req["at"], self.t)
-            self.faults.append(Fault(sysid, req["kind"], at))
+            self.faults.append(Fault(sysid, kind, at, dict(settings)))
             self.faults.sort(key=lambda x: x.at)
             return {"t": self.t, "at": at}
         if op == "restore":
@@ -558,7 +635,8 @@ class Simulator:
                 "signing": sum(sg.active for sg in self.signing),
                 "rejected": dict(sum((sg.rejected for sg in self.signing), Counter())),
                 "control_refused": self.control.refused if self.control else 0,
-                "serial": [lk.stats(self.t) for lk in self.serial_links] or None}
+                "serial": [lk.stats(self.t) for lk in self.serial_links] or None,
+                "link_faults": {str(lk.sysid): lk.faults.stats() for lk in self._impaired if lk.faults} or None}
 
     # ----- main loop -------------------------------------------------------------------------------
     def request_stop(self, *_: object) -> None:

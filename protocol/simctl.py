@@ -15,7 +15,10 @@ Request  `{"v": 1, "id": <int>, "op": <op>, ...}`; reply `{"v": 1, "id": <same>,
     fault    sysid, kind, at (sim s|null) -> scheduled. kind "silence": the vehicle's link goes dead (no
                                              MAVLink in or out, no zenoh), the vehicle flies on and runs
                                              its own failsafe; "remove": it vanishes (link dead and its
-                                             motion frozen). at null = now.
+                                             motion frozen); "clear", or settings "loss=0.2,latency=0.1"
+                                             (protocol.simfaults' WHAT: loss, latency, jitter, noise,
+                                             bias, wind, gust, battery, ...). sysid 0: every vehicle (not
+                                             for silence and remove). at null = now.
     restore  sysid                        -> the link of a silenced vehicle comes back.
 
 The server remembers the last reply per client address, so a request re-sent with the same id after a
@@ -45,6 +48,7 @@ import time
 from typing import Any
 
 from . import _checks as c
+from .simfaults import FaultSyntaxError, parse_what
 
 __all__ = ["FAULT_KINDS", "MAX_DATAGRAM", "OPS", "PROBE", "TOKEN_ENV", "SimControlClient", "SimControlError",
            "Unauthorized", "decode_reply", "decode_request", "encode_reply", "encode_request"]
@@ -52,7 +56,7 @@ __all__ = ["FAULT_KINDS", "MAX_DATAGRAM", "OPS", "PROBE", "TOKEN_ENV", "SimContr
 VERSION = 1
 MAX_DATAGRAM = 65000
 OPS = ("ping", "step", "status", "truth", "fault", "restore")
-FAULT_KINDS = ("silence", "remove")
+FAULT_KINDS = ("silence", "remove", "clear")  # and settings (protocol.simfaults)
 PROBE = 0.25  # [s] a request without a reply is re-sent this often
 REFUSED_LIMIT = 2  # "connection refused" this many times for one request: the simulator is gone
 TOKEN_ENV = "AGENT_SIM_CONTROL_TOKEN"  # the control token, passed in the environment (not visible in `ps`)
@@ -110,9 +114,15 @@ def decode_request(data: bytes, token: str | None = None) -> dict[str, Any]:
         c.finite(obj, "dt", _Malformed, what, positive=True, hi=3600.0)
     elif op == "fault":
         c.exact_keys(obj, base | {"sysid", "kind"}, {"at"}, _Malformed, what)
-        c.integer(obj, "sysid", _Malformed, what, lo=1, hi=254)
-        if obj["kind"] not in FAULT_KINDS:
-            raise _Malformed(f"fault kind must be one of {FAULT_KINDS}, got {obj['kind']!r}")
+        c.integer(obj, "sysid", _Malformed, what, lo=0, hi=254)
+        if not isinstance(obj["kind"], str) or len(obj["kind"]) > 1000:
+            raise _Malformed("fault kind must be a string (at most 1000 characters)")
+        try:
+            action, _ = parse_what(obj["kind"])
+        except FaultSyntaxError as e:
+            raise _Malformed(f"fault kind: {e}") from None
+        if obj["sysid"] == 0 and action in ("silence", "remove"):
+            raise _Malformed(f"fault {action}: one vehicle's sysid, not 0 (all)")
         if obj.get("at") is not None:
             c.finite(obj, "at", _Malformed, what, lo=0.0)
     elif op == "restore":
