@@ -12,8 +12,9 @@ import socket
 import numpy as np
 import pytest
 
+from protocol.px4 import Px4Mode
 from protocol.simfaults import FaultSyntaxError, parse_fault
-from tests.simtools.mav import split_frames
+from tests.simtools.mav import MavClient, split_frames
 from tests.simtools.process import SimProcess
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -178,3 +179,105 @@ def test_lockstep_with_faults_repeats_bit_for_bit():
     a, b, c = flight(7), flight(7), flight(8)
     assert len(a) > 500 and a == b
     assert a != c
+
+
+# ----- position noise and bias ---------------------------------------------------------------------------
+
+def test_position_noise_and_bias_in_what_the_vehicle_reports():
+    """Vehicle 1 on the ground at its spawn point (truth: local NED 0) reports truth + bias + noise: bias
+    (east 0.5, north -0.3, up 0.2) m, noise 0.1 m per axis, drawn every tick, so LOCAL_POSITION_NED's 30 Hz
+    samples are independent. The mean of each axis within 4.5 sigma / sqrt(n) of the bias; the sample variance
+    within the chi-square interval of n - 1 degrees of freedom at 1e-5 each side. Vehicle 2 reports 0."""
+    from scipy.stats import chi2
+
+    sigma, bias = 0.1, (0.5, -0.3, 0.2)
+    with SimProcess(2, lockstep=True, extra=["--fault", "1:noise=0.1,bias=0.5/-0.3/0.2@0"]) as sim:
+        lis = [Listener(sim.base_port), Listener(sim.base_port + 1)]
+        try:
+            _run(sim, lis, 40.0, dt=0.05)
+            lp = np.array([(msg.x, msg.y, msg.z) for _, msg in lis[0].of("LOCAL_POSITION_NED")])
+            n = len(lp)
+            assert n >= 1190
+            expect = np.array([bias[1], bias[0], -bias[2]])  # NED: north, east, down
+            assert np.all(np.abs(lp.mean(axis=0) - expect) <= 4.5 * sigma / math.sqrt(n))
+            var = lp.var(axis=0, ddof=1)
+            lo, hi = chi2.ppf(1e-5, n - 1) / (n - 1), chi2.ppf(1 - 1e-5, n - 1) / (n - 1)
+            assert np.all((lo * sigma ** 2 <= var) & (var <= hi * sigma ** 2)), (var, lo, hi)
+            # GLOBAL_POSITION_INT carries the same estimate: its relative altitude [mm] is bias up + noise.
+            rel = np.array([msg.relative_alt for _, msg in lis[0].of("GLOBAL_POSITION_INT")]) / 1000.0
+            assert abs(rel.mean() - bias[2]) <= 4.5 * sigma / math.sqrt(len(rel)) + 1e-3
+            clean = np.array([(msg.x, msg.y, msg.z) for _, msg in lis[1].of("LOCAL_POSITION_NED")])
+            assert np.all(clean == 0.0)
+            truth = sim.ctl.truth()["vehicles"]
+            assert truth[0]["position"][:2] == [0.0, 0.0] and len(truth[0]["position_error"]) == 3
+        finally:
+            for li in lis:
+                li.close()
+
+
+# ----- wind and gusts ------------------------------------------------------------------------------------
+
+def _airborne(sim: SimProcess, cli: MavClient, sysid: int, step) -> None:
+    def hb(msg):
+        return msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == sysid and msg.get_srcComponent() == 1
+
+    cli.wait(hb, 2, step)
+    assert cli.command(sysid, 1, 400, 1, step=step).result == 0
+    assert cli.command(sysid, 1, 22, 0, 0, 0, math.nan, math.nan, math.nan, math.nan, step=step).result == 0
+    cli.wait(lambda msg: hb(msg) and cli.mode_of(msg) is Px4Mode.AUTO_LOITER, 10, step)
+
+
+def test_steady_wind_offsets_a_hovering_vehicle_by_the_closed_form():
+    """A vehicle holding position (AUTO.LOITER, P gain KP_POS = 1 /s on position, first-order velocity loop
+    SIM_VEL_TAU = 0.15 s, no integrator) in a steady wind w acting as drag c (w - v), c = WIND_DRAG = 0.5 /s,
+    settles where KP (hold - x) / tau + c w = 0: x - hold = c tau w / KP = 0.5 * 0.15 * 2 / 1 = 0.15 m
+    downwind. The wind (2 m/s from the west: toward +x, east) is set through the control port."""
+    with SimProcess(1, lockstep=True) as sim:
+        cli = MavClient(sim.base_port)
+        try:
+            def step():
+                sim.ctl.step(0.05)
+
+            _airborne(sim, cli, 1, step)
+            hold = np.array(sim.ctl.truth()["vehicles"][0]["position"])
+            with pytest.raises(ValueError, match="wind=.x.: not a number"):  # checked before it is sent
+                sim.ctl.fault(1, "wind=x")
+            sim.ctl.fault(1, "wind=2,dir=270")
+            sim.ctl.advance(20.0, 0.05)
+            v = sim.ctl.truth()["vehicles"][0]
+            assert v["wind"] == pytest.approx([2.0, 0.0, 0.0], abs=1e-12)
+            offset = np.array(v["position"]) - hold
+            # the slowest pole of s^2 + (1/tau + c) s + KP/tau is -1.09 /s: after 20 s the transient is < 1e-9 m
+            assert offset[0] == pytest.approx(0.5 * 0.15 * 2.0 / 1.0, abs=1e-6)
+            assert abs(offset[1]) < 1e-6  # (z: the climb was still settling when `hold` was read)
+            sim.ctl.fault(1, "clear")
+            sim.ctl.advance(20.0, 0.05)
+            back = np.array(sim.ctl.truth()["vehicles"][0]["position"]) - hold
+            assert abs(back[0]) < 1e-6  # calm again: back on its hold point
+        finally:
+            cli.close()
+
+
+def test_gusts_have_the_declared_std_and_correlation_time():
+    """Gusts: each horizontal wind component a first-order Gauss-Markov process, std 1.5 m/s, correlation time
+    2 s, on 8 vehicles. Sampled 10 s (5 correlation times, correlation e^-5) apart: mean 0 within 4.5 sigma /
+    sqrt(n), variance within the chi-square interval at 1e-5 each side; pairs 2 s apart correlate by
+    e^-1 = 0.368, within 4.5 standard errors (1 - rho^2) / sqrt(n)."""
+    from scipy.stats import chi2
+
+    sigma, tau = 1.5, 2.0
+    with SimProcess(8, lockstep=True, extra=["--tick-hz", "20", "--fault", "all:gust=1.5,gust_tau=2@0"]) as sim:
+        first, later = [], []
+        for _ in range(50):
+            sim.ctl.advance(10.0 - tau, 0.5)
+            first += [v["wind"][:2] for v in sim.ctl.truth()["vehicles"]]
+            sim.ctl.advance(tau, 0.5)
+            later += [v["wind"][:2] for v in sim.ctl.truth()["vehicles"]]
+    a, b = np.array(first).ravel(), np.array(later).ravel()
+    n = len(a)
+    assert n == 800
+    assert abs(a.mean()) <= 4.5 * sigma / math.sqrt(n)
+    var = a.var(ddof=1)
+    assert chi2.ppf(1e-5, n - 1) / (n - 1) * sigma ** 2 <= var <= chi2.ppf(1 - 1e-5, n - 1) / (n - 1) * sigma ** 2
+    rho = np.corrcoef(a, b)[0, 1]
+    assert abs(rho - math.exp(-1.0)) <= 4.5 * (1 - math.exp(-2.0)) / math.sqrt(n), rho
