@@ -281,3 +281,59 @@ def test_gusts_have_the_declared_std_and_correlation_time():
     assert chi2.ppf(1e-5, n - 1) / (n - 1) * sigma ** 2 <= var <= chi2.ppf(1 - 1e-5, n - 1) / (n - 1) * sigma ** 2
     rho = np.corrcoef(a, b)[0, 1]
     assert abs(rho - math.exp(-1.0)) <= 4.5 * (1 - math.exp(-2.0)) / math.sqrt(n), rho
+
+
+# ----- battery and PX4's low-battery failsafe ------------------------------------------------------------
+
+def test_battery_drains_to_each_threshold_on_time_and_px4s_failsafe_acts():
+    """Two vehicles hovering, each set at t_b to 20 % remaining, draining 60 %/min (1 %/s) while armed:
+    BAT_LOW_THR 0.15 is crossed 5 s later, BAT_CRIT_THR 0.07 13 s later, BAT_EMERGEN_THR 0.05 15 s later (each
+    within a tick: the level is checked at the end of every tick). Vehicle 1 has COM_LOW_BAT_ACT 3: PX4's
+    commander (failsafe.cpp) takes Return at critical and Land at emergency. Vehicle 2 keeps PX4's default 0:
+    warnings only, it stays in Hold."""
+    import struct
+
+    with SimProcess(2, lockstep=True) as sim:
+        clis = [MavClient(sim.base_port), MavClient(sim.base_port + 1)]
+        try:
+            def step():
+                sim.ctl.step(0.05)
+
+            for k, cli in enumerate(clis):
+                _airborne(sim, cli, k + 1, step)
+            three = struct.unpack("<f", struct.pack("<i", 3))[0]  # INT32 travels as its bit pattern
+            clis[0].conn.mav.param_set_send(1, 1, b"COM_LOW_BAT_ACT", three, m.MAV_PARAM_TYPE_INT32)
+            clis[0].wait(lambda msg: msg.get_type() == "PARAM_VALUE" and msg.param_id == "COM_LOW_BAT_ACT", 2, step)
+            t_b = sim.ctl.ping()["t"]
+            sim.ctl.fault(0, "battery=20%,drain=60")
+            seen: dict[tuple[int, str], float] = {}
+            t = t_b
+            while t < t_b + 17.0:
+                t = sim.ctl.step(TICK)
+                for k, cli in enumerate(clis):
+                    for msg in cli.drain():
+                        if msg.get_type() == "STATUSTEXT":
+                            seen.setdefault((k + 1, msg.text.split(":")[0]), t)
+                        elif msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1:
+                            seen.setdefault((k + 1, cli.mode_of(msg).label), t)
+            for sysid in (1, 2):
+                for text, after in [("Low battery level", 5.0), ("Critical battery level", 13.0),
+                                    ("Emergency battery level", 15.0)]:
+                    assert seen[(sysid, text)] - t_b == pytest.approx(after + TICK / 2, abs=TICK / 2 + 1e-6), text
+            assert seen[(1, Px4Mode.AUTO_RTL.label)] == seen[(1, "Critical battery level")]
+            assert seen[(1, Px4Mode.AUTO_LAND.label)] == seen[(1, "Emergency battery level")]
+            assert (2, Px4Mode.AUTO_RTL.label) not in seen and (2, Px4Mode.AUTO_LAND.label) not in seen
+            truth = sim.ctl.truth()["vehicles"]
+            assert [v["mode"] for v in truth] == [Px4Mode.AUTO_LAND.label, Px4Mode.AUTO_LOITER.label]
+            assert truth[1]["battery"] == pytest.approx(0.2 - (t - t_b) / 100, abs=TICK / 100 + 1e-9)
+            assert truth[1]["battery_level"] == "emergency"
+            # What a ground station reads: SYS_STATUS's remaining %, BATTERY_STATUS's charge state.
+            sys_status = clis[1].wait(lambda msg: msg.get_type() == "SYS_STATUS", 2, step)
+            assert sys_status.battery_remaining in (2, 3)
+            ack = clis[1].command(2, 1, 512, m.MAVLINK_MSG_ID_BATTERY_STATUS, step=step)
+            assert ack.result == 0
+            bs = clis[1].wait(lambda msg: msg.get_type() == "BATTERY_STATUS", 2, step)
+            assert bs.charge_state == m.MAV_BATTERY_CHARGE_STATE_EMERGENCY and bs.battery_remaining <= 3
+        finally:
+            for cli in clis:
+                cli.close()
