@@ -15,6 +15,7 @@ from rich.table import Table
 
 from gcs.log import read_log
 from gcs.mission import MissionError
+from protocol.simfaults import FaultSyntaxError, parse_fault
 
 EXIT_BAD_INPUT = 2
 COMPUTING = {"simulate", "run", "agent", "replay"}  # the commands that run the core's compiled kernels
@@ -103,11 +104,14 @@ def _cmd_run(args: argparse.Namespace, console: Console) -> int:
     sim_args = [a for arg in (args.sim_arg or []) for a in shlex.split(arg)]
     faults = []
     for text in args.sim_fault or []:
-        mt = re.fullmatch(r"(\d+):(silence|remove)@([0-9.]+)", text.strip())
-        if not mt:
-            raise MissionError(f"--sim-fault = {text!r}: expected SYSID:silence@T or SYSID:remove@T "
-                               "(T: mission time, s)")
-        faults.append((int(mt.group(1)), mt.group(2), float(mt.group(3))))
+        try:  # the simulator's own grammar (protocol.simfaults); T is mission time here
+            spec = parse_fault(text)
+        except FaultSyntaxError as e:
+            raise MissionError(f"--sim-fault: {e}") from None
+        if spec.who > mission.n:
+            raise MissionError(f"--sim-fault = {text!r}: no vehicle with system id {spec.who} (the mission has "
+                               f"{mission.n}: 1..{mission.n}, or 'all')")
+        faults.append((spec.who, spec.kind, spec.at))  # who 0: every vehicle
     if faults and not args.sim:
         raise MissionError("--sim-fault needs --sim")
     if args.gcs_port is not None and not args.sim:
@@ -282,8 +286,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--gcs-port", type=int, default=None, metavar="PORT", help="with --sim: the simulated "
                      "vehicles also send to 127.0.0.1:PORT, where QGroundControl or MAVProxy listen (default 14550, "
                      "as PX4 SITL; 0: off)")
-    run.add_argument("--sim-fault", action="append", metavar="SYSID:KIND@T", help="with --sim: at mission time T "
-                     "[s] the simulator silences (KIND silence) or removes (remove) vehicle SYSID (repeatable)")
+    run.add_argument("--sim-fault", action="append", metavar="WHO:WHAT@T", help="with --sim: at mission time T "
+                     "[s] a fault for vehicle WHO (a system id, or 'all'): silence, remove, clear, or settings "
+                     "NAME=VALUE[,...]: loss=20%%, latency=0.1, jitter=0.02, noise=0.05, bias=E/N/U, wind=3, dir=270, "
+                     "gust=1, gust_tau=2, battery=50%%, drain=10 (%%/min); e.g. 2:loss=20%%@30, all:wind=2,gust=1@0 "
+                     "(agent_sim/README.md, Faults; repeatable)")
     run.add_argument("--duration", type=float, help="override [mission] duration [s]")
     run.add_argument("--log", help="log directory (mission.jsonl, mission.tlog; default runs/<mission>-run)")
     run.add_argument("--no-cbf", action="store_true", help="plain gradient ascent, no hole barrier")

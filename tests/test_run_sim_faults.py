@@ -1,0 +1,55 @@
+"""`gcs run --sim --sim-fault` with the simulator's realistic faults (protocol.simfaults' grammar), on a real
+agent-sim child: the faults reach the simulator at their mission times, and a bad one is refused before
+anything starts."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = str(ROOT / "missions" / "paper.toml")
+
+
+def _gcs(*args: str) -> list[str]:
+    return [sys.executable, "-m", "gcs.cli", *args]
+
+
+def _env() -> dict:
+    return dict(os.environ, PYTHONUNBUFFERED="1", COLUMNS="200", MAVLINK20="1")
+
+
+def test_bad_sim_fault_is_refused_with_the_reason(tmp_path):
+    for bad, why in [("2:loss=200%@1", "loss='200%': must be within 0..100 %"),
+                     ("9:loss=10%@1", "no vehicle with system id 9"), ("all:remove@1", "not all"),
+                     ("2:gale=3@1", "unknown fault setting 'gale'")]:
+        proc = subprocess.run(_gcs("run", PAPER, "--sim", "--log", str(tmp_path / "x"), "--quiet", "--sim-fault", bad),
+                              capture_output=True, text=True, timeout=60, cwd=ROOT, env=_env())
+        assert proc.returncode == 2 and why in proc.stdout + proc.stderr, (bad, proc.stdout, proc.stderr)
+        assert "Traceback" not in proc.stdout + proc.stderr
+        assert not (tmp_path / "x").exists()
+
+
+def test_sim_faults_reach_the_simulator_at_mission_time(tmp_path):
+    """Loss, latency and jitter, noise, wind with gusts and a draining battery, on every vehicle or one, through
+    --sim-fault, and the seed through --sim-arg: each scheduled (sim_fault events) and applied by agent-sim
+    (its log) at its mission time."""
+    log = tmp_path / "faulted"
+    faults = ["all:loss=5%,latency=0.05,jitter=0.01,noise=0.02@0", "all:wind=1,gust=0.5@1",
+              "3:battery=50%,drain=10@2"]
+    args = ["run", PAPER, "--sim", "--duration", "6", "--log", str(log), "--quiet", "--sim-arg=--fault-seed 3"]
+    for f in faults:
+        args += ["--sim-fault", f]
+    proc = subprocess.run(_gcs(*args), capture_output=True, text=True, timeout=240, cwd=ROOT, env=_env())
+    out = proc.stdout + proc.stderr
+    assert proc.returncode in (0, 1) and "Traceback" not in out, out
+    events = [json.loads(ln) for ln in (log / "mission.jsonl").read_text().splitlines()[1:]]
+    scheduled = [e for e in events if e.get("kind") == "sim_fault"]
+    assert [(e["sysid"], e["at"]) for e in scheduled] == [(0, 0.0), (0, 1.0), (3, 2.0)]
+    assert scheduled[0]["fault"] == "loss=0.05,latency=0.05,jitter=0.01,noise=0.02"
+    sim_log = (log / "agent-sim.log").read_text()
+    assert sim_log.count("every vehicle loss=0.05, latency=0.05, jitter=0.01, noise=0.02") == 1
+    assert "every vehicle wind=1.0, gust=0.5" in sim_log and "vehicle 3 battery=0.5, drain=10.0" in sim_log
