@@ -8,9 +8,11 @@ traffic cannot shift another's draws or the noise and the gusts.
 
 - Link (`LinkFaults`, on each UDP link): every frame the vehicle sends, and every datagram it receives, is
   lost with probability `loss`; the rest are delayed by latency + jitter * u, u uniform in [-1, 1] (never
-  below 0), each on its own, so with jitter frames may arrive out of order (as UDP may). A frame is sent,
-  and a datagram handled, at the first tick at or after its due time (in lockstep: sent with the step's
-  other frames, at the end of the step).
+  below 0), but kept in order: a frame waits at least until the one before it is due (a radio link does not
+  reorder, and a signed MAVLink stream would drop an overtaken frame as a replay), so the delay lies within
+  latency +- jitter and is sometimes a little longer than the draw. A frame is sent, and a datagram handled,
+  at the first tick at or after its due time (in lockstep: sent with the step's other frames, at the end of
+  the step).
 - Position estimate (`Impairments.err`, shape=(N, 3) world ENU [m]): bias + noise * n, n standard normal
   drawn every tick for the whole fleet. What the vehicle reports (LOCAL_POSITION_NED, GLOBAL_POSITION_INT,
   GPS_RAW_INT, CAMERA_FOV_STATUS) is truth + err; the vehicle itself flies on truth (its hold and landing
@@ -67,6 +69,7 @@ class LinkFaults:
         self._rng = {"out": _rng(seed, LINK_OUT_STREAM, sysid), "in": _rng(seed, LINK_IN_STREAM, sysid)}
         self._q: dict[str, list] = {"out": [], "in": []}
         self._seq = 0
+        self._last = {"out": -math.inf, "in": -math.inf}  # the latest due time given, each way
         self.lost = {"out": 0, "in": 0}
         self.delayed = {"out": 0, "in": 0}
 
@@ -80,11 +83,16 @@ class LinkFaults:
         if u[0] < self.loss:
             self.lost[way] += 1
             return False
-        delay = self.latency + self.jitter * (2.0 * u[1] - 1.0)
-        if delay <= 0.0:
+        now = self.clock()
+        # In order: a frame never overtakes an earlier one (as on a radio link; and a signed stream would
+        # reject an overtaken frame as a replay), so its due time is at least the previous one's.
+        due = max(now + max(self.latency + self.jitter * (2.0 * u[1] - 1.0), 0.0), self._last[way])
+        self._last[way] = due
+        q = self._q[way]
+        if due <= now and not q:
             return True
         self._seq += 1
-        heapq.heappush(self._q[way], (self.clock() + delay, self._seq, item))
+        heapq.heappush(q, (due, self._seq, item))
         self.delayed[way] += 1
         return False
 

@@ -130,8 +130,11 @@ def test_packet_loss_each_direction_within_binomial_bounds():
 def test_latency_and_jitter_measured_in_sim_time():
     """Vehicle 1: latency 0.1 s +- 0.02 s (uniform) each way; vehicle 2: 0.2 s flat. Stepping one tick at a
     time, a frame stamped t0 (time_boot_ms) arrives after the first tick at or after t0 + d: the delay seen is
-    d rounded up to the tick, in [0.08, 0.12 + tick), mean 0.1 + tick / 2 (d's mean, plus half a tick of
-    rounding), std sqrt(0.02^2 / 3 + tick^2 / 12). A command's round trip through vehicle 2: exactly 0.4 s."""
+    d rounded up to the tick, in [0.08, 0.12 + tick), frames in the order they were sent. The draw's mean is
+    0.1 s; keeping the order only lengthens delays (a frame waits for the one before it), and rounding up to
+    the tick adds half a tick on average, so the mean seen lies within [0.1 + tick / 2, 0.12 + tick] (less
+    4.5 standard errors of the uniform draw). Vehicle 2's delay is 0.2 s exactly (to the millisecond
+    stamp), and a command's round trip through it exactly 0.4 s."""
     with SimProcess(2, lockstep=True, extra=["--fault", "1:latency=0.1,jitter=0.02@0",
                                              "--fault", "2:latency=0.2@0"]) as sim:
         lis = [Listener(sim.base_port), Listener(sim.base_port + 1)]
@@ -142,8 +145,10 @@ def test_latency_and_jitter_measured_in_sim_time():
             ms = 1e-3 + 1e-9  # time_boot_ms is whole milliseconds (truncated)
             assert d.min() >= 0.08 - 1e-9 and d.max() <= 0.12 + TICK + ms
             sd = math.sqrt(0.02 ** 2 / 3 + TICK ** 2 / 12)
-            assert abs(d.mean() - (0.1 + TICK / 2)) <= 4.5 * sd / math.sqrt(len(d)) + ms / 2
-            assert d.std() == pytest.approx(sd, rel=0.1)
+            assert 0.1 + TICK / 2 - 4.5 * sd / math.sqrt(len(d)) <= d.mean() <= 0.12 + TICK + ms
+            assert d.std() > 0.005  # it varies (a flat 0.1 s would be 0.1 rounded up: std 0)
+            stamps = [msg.time_boot_ms for _, msg in lis[0].of("LOCAL_POSITION_NED")]
+            assert stamps == sorted(stamps)  # in order
             d2 = np.array([t - msg.time_boot_ms / 1000.0 for t, msg in lis[1].of("LOCAL_POSITION_NED")])
             assert d2.min() >= 0.2 - 1e-9 and d2.max() <= 0.2 + ms
             # The round trip of a command through vehicle 2: 0.2 s in, 0.2 s back for the ack.
