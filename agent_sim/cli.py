@@ -157,9 +157,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--remove", type=_fault, action="append", default=[], metavar="SYSID@T",
                     help="at sim time T, vehicle SYSID vanishes (link dead, motion frozen); repeatable")
     ap.add_argument("--fault", type=_fault_spec, action="append", default=[], metavar="WHO:WHAT@T",
-                    help="at sim time T, a fault for vehicle WHO (a system id, or 'all'): silence, remove, clear, or "
-                    "settings NAME=VALUE[,...]: loss=20%%, latency=0.1, jitter=0.02 [s], noise=0.05, bias=E/N/U [m], "
-                    "wind=3, dir=270 [deg from], gust=1, gust_tau=2, battery=50%%, drain=10 [%%/min]; e.g. "
+                    help="at sim time T, a fault for vehicle WHO (a system id, or 'all'): silence, restore, remove, "
+                    "clear, or settings NAME=VALUE[,...]: loss=20%%, latency=0.1, jitter=0.02 [s], noise=0.05, "
+                    "bias=E/N/U [m], wind=3, dir=270 [deg from], gust=1, gust_tau=2, battery=50%%, "
+                    "drain=10 [%%/min]; e.g. "
                     "'2:loss=20%%@30', 'all:wind=2,gust=1@0' (README: Faults); repeatable")
     ap.add_argument("--fault-seed", type=_seed, default=0, metavar="N",
                     help="seed of every random fault (default 0): the same seed, the same lockstep run")

@@ -61,7 +61,8 @@ USB_LINK_ID = 1  # the signing link id of the USB link (the network link is 0)
 @dataclass
 class Fault:
     """A fault at sim time `at` [s] (protocol.simfaults): vehicle `sysid` (0: every vehicle; not for silence
-    and remove), `kind` "silence" | "remove" | "clear" | "set" (`settings`, protocol.simfaults names)."""
+    and remove), `kind` "silence" | "remove" | "restore" | "clear" | "set" (`settings`, protocol.simfaults
+    names)."""
 
     sysid: int
     kind: str
@@ -74,7 +75,8 @@ class Fault:
 
     def describe(self) -> str:
         who = "every vehicle" if self.sysid == ALL else f"vehicle {self.sysid}"
-        what = {"silence": "silenced", "remove": "removed", "clear": "faults cleared"}.get(self.kind)
+        what = {"silence": "silenced", "remove": "removed", "restore": "link restored (if silenced)",
+                "clear": "faults cleared"}.get(self.kind)
         return f"{who} {what or ', '.join(f'{k}={v}' for k, v in self.settings.items())}"
 
 
@@ -142,7 +144,7 @@ class SimConfig:
         if self.control_token is not None and not 16 <= len(self.control_token) <= 256:
             raise ValueError("the control token must be 16 to 256 characters")
         for f in self.faults:
-            if not (1 <= f.sysid <= n or (f.sysid == ALL and f.kind in ("set", "clear"))):
+            if not (1 <= f.sysid <= n or (f.sysid == ALL and f.kind in ("set", "clear", "restore"))):
                 raise ValueError(f"fault for sysid {f.sysid}: there are vehicles 1..{n}")
         if not 0 <= self.fault_seed < 2**63:
             raise ValueError(f"fault seed {self.fault_seed} outside 0..2**63-1")
@@ -343,6 +345,11 @@ class Simulator:
         log.warning("fault at t=%.3f s: %s", self.t, f.describe())
         if f.kind in ("set", "clear"):
             self._impair(f)
+            return
+        if f.kind == "restore":
+            for i in range(self.n) if f.sysid == ALL else [f.sysid - 1]:
+                if self.silenced[i] and not self.fleet.frozen[i]:
+                    self.restore(i + 1)
             return
         i = f.sysid - 1
         self.silenced[i] = True
@@ -597,7 +604,7 @@ class Simulator:
         if op == "fault":
             sysid = req["sysid"]
             kind, settings = parse_what(req["kind"])  # (the request was checked with the same grammar)
-            if not (1 <= sysid <= self.n or (sysid == ALL and kind in ("set", "clear"))):
+            if not (1 <= sysid <= self.n or (sysid == ALL and kind in ("set", "clear", "restore"))):
                 raise ValueError(f"fault: no vehicle with sysid {sysid} (1..{self.n}; 0: all, not for {kind})")
             at = self.t if req.get("at") is None else max(req["at"], self.t)
             self.faults.append(Fault(sysid, kind, at, dict(settings)))

@@ -287,9 +287,10 @@ def build_parser() -> argparse.ArgumentParser:
                      "vehicles also send to 127.0.0.1:PORT, where QGroundControl or MAVProxy listen (default 14550, "
                      "as PX4 SITL; 0: off)")
     run.add_argument("--sim-fault", action="append", metavar="WHO:WHAT@T", help="with --sim: at mission time T "
-                     "[s] a fault for vehicle WHO (a system id, or 'all'): silence, remove, clear, or settings "
-                     "NAME=VALUE[,...]: loss=20%%, latency=0.1, jitter=0.02, noise=0.05, bias=E/N/U, wind=3, dir=270, "
-                     "gust=1, gust_tau=2, battery=50%%, drain=10 (%%/min); e.g. 2:loss=20%%@30, all:wind=2,gust=1@0 "
+                     "[s] a fault for vehicle WHO (a system id, or 'all'): silence, restore, remove, clear, or "
+                     "settings NAME=VALUE[,...]: loss=20%%, latency=0.1, jitter=0.02, noise=0.05, bias=E/N/U, wind=3, "
+                     "dir=270, gust=1, gust_tau=2, battery=50%%, drain=10 (%%/min); "
+                     "e.g. 2:loss=20%%@30, all:wind=2,gust=1@0 "
                      "(agent_sim/README.md, Faults; repeatable)")
     run.add_argument("--duration", type=float, help="override [mission] duration [s]")
     run.add_argument("--log", help="log directory (mission.jsonl, mission.tlog; default runs/<mission>-run)")

@@ -15,7 +15,8 @@ Request  `{"v": 1, "id": <int>, "op": <op>, ...}`; reply `{"v": 1, "id": <same>,
     fault    sysid, kind, at (sim s|null) -> scheduled. kind "silence": the vehicle's link goes dead (no
                                              MAVLink in or out, no zenoh), the vehicle flies on and runs
                                              its own failsafe; "remove": it vanishes (link dead and its
-                                             motion frozen); "clear", or settings "loss=0.2,latency=0.1"
+                                             motion frozen); "restore" (a silenced link back), "clear",
+                                             or settings "loss=0.2,latency=0.1"
                                              (protocol.simfaults' WHAT: loss, latency, jitter, noise,
                                              bias, wind, gust, battery, ...). sysid 0: every vehicle (not
                                              for silence and remove). at null = now.
@@ -56,7 +57,7 @@ __all__ = ["FAULT_KINDS", "MAX_DATAGRAM", "OPS", "PROBE", "TOKEN_ENV", "SimContr
 VERSION = 1
 MAX_DATAGRAM = 65000
 OPS = ("ping", "step", "status", "truth", "fault", "restore")
-FAULT_KINDS = ("silence", "remove", "clear")  # and settings (protocol.simfaults)
+FAULT_KINDS = ("silence", "remove", "restore", "clear")  # and settings (protocol.simfaults)
 PROBE = 0.25  # [s] a request without a reply is re-sent this often
 REFUSED_LIMIT = 2  # "connection refused" this many times for one request: the simulator is gone
 TOKEN_ENV = "AGENT_SIM_CONTROL_TOKEN"  # the control token, passed in the environment (not visible in `ps`)

@@ -2,12 +2,14 @@
 
     FAULT    = WHO ":" WHAT "@" T
     WHO      = SYSID (1..254) | "all"
-    WHAT     = "silence" | "remove" | "clear" | SETTING ("," SETTING)*
+    WHAT     = "silence" | "remove" | "restore" | "clear" | SETTING ("," SETTING)*
     SETTING  = NAME "=" VALUE
     T        = sim time (agent-sim) or mission time (gcs run) [s], >= 0
 
-Settings (each applies from T on to the vehicle, or to every vehicle with `all`, until set again; `clear`
-sets every one of them back to its default, the battery excepted):
+`silence`: the vehicle's link goes dead (it flies on and runs its own failsafe); `restore`: a silenced link
+comes back; `remove`: the vehicle vanishes (link dead, motion frozen). Settings (each applies from T on to
+the vehicle, or to every vehicle with `all`, until set again; `clear` sets every one of them back to its
+default, the battery excepted):
 
     loss=P        packet loss, each direction, P in [0, 100] % ("20%") or [0, 1] (0.2); default 0
     latency=S     one-way delay of every frame, each direction [s], 0..5; default 0
@@ -36,7 +38,7 @@ from dataclasses import dataclass
 __all__ = ["ACTIONS", "ALL", "SETTINGS", "FaultSpec", "FaultSyntaxError", "parse_fault", "parse_what"]
 
 ALL = 0  # WHO "all": every vehicle
-ACTIONS = ("silence", "remove", "clear")
+ACTIONS = ("silence", "remove", "restore", "clear")
 
 
 class FaultSyntaxError(ValueError):
@@ -75,13 +77,13 @@ SETTINGS: dict[str, tuple[Callable[[str], float | tuple[float, ...]], float, flo
     "battery": (_fraction, 0.0, 1.0, ""),
     "drain": (_drain, 0.0, 6000.0, "%/min"),
 }
-_FORMAT = "SYSID:WHAT@T or all:WHAT@T, WHAT = silence, remove, clear or NAME=VALUE[,NAME=VALUE...]"
+_FORMAT = "SYSID:WHAT@T or all:WHAT@T, WHAT = silence, remove, restore, clear or NAME=VALUE[,NAME=VALUE...]"
 
 
 @dataclass(frozen=True)
 class FaultSpec:
-    """One fault: `who` (a system id, or ALL), `action` ("silence", "remove", "clear", or "set" with
-    `settings`), at time `at` [s]."""
+    """One fault: `who` (a system id, or ALL), `action` ("silence", "remove", "restore", "clear", or "set"
+    with `settings`), at time `at` [s]."""
 
     who: int
     action: str
@@ -116,7 +118,7 @@ def parse_what(text: str) -> tuple[str, tuple[tuple[str, float | tuple[float, ..
         name, sep, value = item.strip().partition("=")
         name = name.strip().lower()
         if not sep:
-            raise FaultSyntaxError(f"{item.strip()!r}: expected silence, remove, clear or NAME=VALUE "
+            raise FaultSyntaxError(f"{item.strip()!r}: expected silence, remove, restore, clear or NAME=VALUE "
                                    f"(NAME one of {', '.join(SETTINGS)})")
         if name not in SETTINGS:
             raise FaultSyntaxError(f"unknown fault setting {name!r}; known: {', '.join(SETTINGS)}")

@@ -342,3 +342,20 @@ def test_battery_drains_to_each_threshold_on_time_and_px4s_failsafe_acts():
         finally:
             for cli in clis:
                 cli.close()
+
+
+def test_silence_drops_what_was_on_its_way_and_restore_brings_the_link_back():
+    """Latency 0.5 s from 0; silenced at 2 s, restored at 4 s (--fault 1:restore@4): the frames stamped
+    before 1.5 s arrived, those stamped 1.5..2 s were on their way when the link went dead and never arrive,
+    and from 4 s on frames come again, 0.5 s late."""
+    with SimProcess(1, lockstep=True, extra=["--fault", "1:latency=0.5@0", "--fault", "1:silence@2",
+                                             "--fault", "1:restore@4"]) as sim:
+        li = Listener(sim.base_port)
+        try:
+            _run(sim, [li], 6.0, dt=0.05)
+            stamps = np.array([msg.time_boot_ms for _, msg in li.of("LOCAL_POSITION_NED")]) / 1000.0
+            assert stamps.min() < 0.1 and 1.4 < stamps[stamps < 3].max() <= 1.5
+            assert 4.0 <= stamps[stamps > 3].min() < 4.1 and 5.4 < stamps.max() <= 5.5
+            assert sim.ctl.truth()["vehicles"][0]["link"] == "up"
+        finally:
+            li.close()
