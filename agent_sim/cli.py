@@ -18,6 +18,7 @@ from protocol.simfaults import FaultSpec, FaultSyntaxError, parse_fault
 
 from .link import Link
 from .mission import MissionError, default_mission, load_mission
+from .params import parse_override
 from .sim import Fault, SerialSpec, SimConfig, Simulator, install_signal_handlers
 
 __all__ = ["build_parser", "main"]
@@ -45,6 +46,13 @@ def _seed(text: str) -> int:
     if not text.isdigit() or int(text) >= 2**63:
         raise argparse.ArgumentTypeError(f"expected a whole number 0..2**63-1, got {text!r}")
     return int(text)
+
+
+def _param(text: str) -> tuple[str, float]:
+    try:
+        return parse_override(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _home(text: str) -> GeoOrigin:
@@ -164,6 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "'2:loss=20%%@30', 'all:wind=2,gust=1@0' (README: Faults); repeatable")
     ap.add_argument("--fault-seed", type=_seed, default=0, metavar="N",
                     help="seed of every random fault (default 0): the same seed, the same lockstep run")
+    ap.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
+                    help="a PX4 parameter's value at boot, every vehicle (e.g. COM_LOW_BAT_ACT=3, NAV_DLL_ACT=3), "
+                    "checked as a PARAM_SET; repeatable")
     ap.add_argument("--watch-fd", type=int, metavar="FD",
                     help="die with the parent: stop cleanly when FD (the read end of a pipe whose write end the "
                     "parent holds) reaches EOF; on Linux also SIGTERM when the parent dies (PR_SET_PDEATHSIG)")
@@ -242,7 +253,8 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
                      tick_hz=args.tick_hz, control_port=args.control_port, zenoh_port=args.zenoh_port,
                      zenoh_connect=args.zenoh_connect, origin=args.home, faults=faults, watch_fd=args.watch_fd,
                      signing_keys=signing_keys(args), usb_base_port=args.usb_base_port, control_token=token,
-                     coalesce=args.coalesce, fault_seed=args.fault_seed)
+                     coalesce=args.coalesce, fault_seed=args.fault_seed,
+                     params=dict(args.param))
 
 
 def main(argv: list[str] | None = None) -> int:

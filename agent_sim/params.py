@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["INT32", "PARAMS", "REAL32", "ParamSpec", "ParamTable", "float_bits_to_int", "int_to_float_bits"]
+__all__ = ["INT32", "PARAMS", "REAL32", "ParamSpec", "ParamTable", "float_bits_to_int", "int_to_float_bits",
+           "parse_override"]
 
 INT32 = 6  # MAV_PARAM_TYPE_INT32
 REAL32 = 9  # MAV_PARAM_TYPE_REAL32
@@ -94,6 +95,31 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("CAL_MAG0_ID", INT32, 197388, 0, 2**31 - 1, writable=False, doc="nonzero: calibrated"),
     ParamSpec("SIM_VEL_TAU", REAL32, 0.15, 0.02, 2.0, doc="(simulator) velocity response time constant [s]"),
 )
+
+
+def parse_override(text: str) -> tuple[str, float]:
+    """NAME=VALUE (agent-sim --param) -> (name, value), checked as a PARAM_SET would be: a known, writable
+    parameter, a finite value within its range (an INT32 whole and one of the values simulated). Raises
+    ValueError naming the parameter."""
+    name, sep, value = text.partition("=")
+    name = name.strip().upper()
+    specs = {s.name: s for s in PARAMS}
+    if not sep or name not in specs:
+        raise ValueError(f"{text!r}: expected NAME=VALUE with NAME one of the simulated parameters "
+                         f"({', '.join(s.name for s in PARAMS if s.writable)})")
+    spec = specs[name]
+    try:
+        v = float(value)
+    except ValueError:
+        raise ValueError(f"{name}={value.strip()!r}: not a number") from None
+    if not spec.writable:
+        raise ValueError(f"{name} is read-only")
+    if not (math.isfinite(v) and spec.lo <= v <= spec.hi):
+        raise ValueError(f"{name}={value.strip()}: outside [{spec.lo:g}, {spec.hi:g}]")
+    if spec.type == INT32 and (v != int(v) or (spec.values is not None and int(v) not in spec.values)):
+        allowed = list(spec.values) if spec.values is not None else "whole numbers"
+        raise ValueError(f"{name}={value.strip()}: must be one of {allowed}")
+    return name, v
 
 
 class ParamTable:

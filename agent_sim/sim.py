@@ -120,6 +120,7 @@ class SimConfig:
     # time every frame is its own datagram, as PX4 sends them).
     coalesce: bool | None = None
     fault_seed: int = 0  # seeds every random fault (agent_sim.faults): the same seed, the same lockstep run
+    params: dict[str, float] = field(default_factory=dict)  # PX4 parameters at boot, every vehicle (--param)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed_up) and 0 < self.speed_up <= 1000):
@@ -173,6 +174,7 @@ class Simulator:
             overrides["MPC_XY_VEL_MAX"] = min(mis.speed, 20.0)
         if mis.climb is not None and mis.climb > 3.0:
             overrides["MPC_Z_VEL_MAX_UP"] = min(mis.climb, 8.0)
+        overrides.update(cfg.params)  # --param: as a SITL's parameter file, after the mission's
         self.params = ParamTable(n, overrides)
         self.fleet = Fleet(mis.starts, self.params)
         self.fleet.warm_up()  # compile (or load) the physics before the first tick, not during it
