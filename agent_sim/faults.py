@@ -13,8 +13,10 @@ traffic cannot shift another's draws or the noise and the gusts.
   latency +- jitter and is sometimes a little longer than the draw. A frame is sent, and a datagram handled,
   at the first tick at or after its due time (in lockstep: sent with the step's other frames, at the end of
   the step).
-- Position estimate (`Impairments.err`, shape=(N, 3) world ENU [m]): bias + noise * n, n standard normal
-  drawn every tick for the whole fleet. What the vehicle reports (LOCAL_POSITION_NED, GLOBAL_POSITION_INT,
+- Position estimate (`Impairments.err`, shape=(N, 3) world ENU [m]): bias + e, e of standard deviation
+  `noise` per axis: white (n standard normal drawn every tick for the whole fleet), or with `noise_tau` > 0 a
+  first-order Gauss-Markov process of that correlation time (as a GPS error wanders), stepped exactly as the
+  gusts below. What the vehicle reports (LOCAL_POSITION_NED, GLOBAL_POSITION_INT,
   GPS_RAW_INT, CAMERA_FOV_STATUS) is truth + err; the vehicle itself flies on truth (its hold and landing
   control do not see the error).
 - Wind (`Impairments.wind_enu`, shape=(N, 3) [m/s]): the mean, `wind` from `dir` (meteorological), plus
@@ -131,6 +133,8 @@ class Impairments:
         self.n = n
         self.seed = seed
         self.noise = np.zeros(n)  # [m] std per axis
+        self.noise_tau = np.zeros(n)  # [s] correlation time; 0: white
+        self._noise_state = np.zeros((n, 3))
         self.bias = np.zeros((n, 3))  # [m] world ENU
         self.err = np.zeros((n, 3))  # [m] this tick's estimate error
         self.wind = np.zeros(n)  # [m/s] mean speed
@@ -151,6 +155,9 @@ class Impairments:
         for name, v in settings.items():
             if name == "noise":
                 self.noise[idx] = v
+                self._noise_state[idx] = v * self._noise_rng.standard_normal((len(idx), 3))  # stationary at once
+            elif name == "noise_tau":
+                self.noise_tau[idx] = v
             elif name == "bias":
                 self.bias[idx] = v
             elif name == "wind":
@@ -168,12 +175,14 @@ class Impairments:
             elif name == "drain":
                 self.drain[idx] = v / 100.0 / 60.0
         self._update_flags()
-        self.err[idx] = self.bias[idx]
+        self.err[idx] = self.bias[idx] + self._noise_state[idx]
         self._mean_wind()
 
     def clear(self, idx: list[int]) -> None:
         """Every setting but the battery back to its default."""
         self.noise[idx] = 0.0
+        self.noise_tau[idx] = 0.0
+        self._noise_state[idx] = 0.0
         self.bias[idx] = 0.0
         self.err[idx] = 0.0
         self.wind[idx] = 0.0
@@ -198,7 +207,11 @@ class Impairments:
     def tick(self, dt: float, armed: np.ndarray) -> None:
         """Advance by one tick dt [s]: new estimate noise, the gusts, the battery's drain (armed vehicles)."""
         if self.any_noise:
-            self.err = self.bias + self.noise[:, None] * self._noise_rng.standard_normal((self.n, 3))
+            # white where noise_tau is 0 (a = 0), Gauss-Markov elsewhere: e <- a e + noise sqrt(1 - a^2) n
+            a = np.exp(-dt / np.maximum(self.noise_tau, 1e-300))
+            self._noise_state = (a[:, None] * self._noise_state + (self.noise * np.sqrt(1.0 - a * a))[:, None]
+                                 * self._noise_rng.standard_normal((self.n, 3)))
+            self.err = self.bias + self._noise_state
         if self.any_wind:
             if (self.gust > 0).any():
                 a = np.exp(-dt / self.gust_tau)

@@ -14,7 +14,8 @@ default, the battery excepted):
     loss=P        packet loss, each direction, P in [0, 100] % ("20%") or [0, 1] (0.2); default 0
     latency=S     one-way delay of every frame, each direction [s], 0..5; default 0
     jitter=S      the delay varies uniformly within latency +- S [s], 0..5 (never below 0); default 0
-    noise=M       position estimate noise: std of each axis [m] (white, drawn every tick), 0..100
+    noise=M       position estimate noise: std of each axis [m], 0..100
+    noise_tau=S   its correlation time [s] (first-order Gauss-Markov), 0..600; default 0: white, drawn every tick
     bias=E/N[/U]  position estimate bias, world east/north/up [m], each within +-1000
     wind=V        mean wind speed [m/s], 0..50
     dir=DEG       where the wind blows from, degrees clockwise from north (meteorological); default 270 (west)
@@ -69,6 +70,7 @@ SETTINGS: dict[str, tuple[Callable[[str], float | tuple[float, ...]], float, flo
     "latency": (float, 0.0, 5.0, "s"),
     "jitter": (float, 0.0, 5.0, "s"),
     "noise": (float, 0.0, 100.0, "m"),
+    "noise_tau": (float, 0.0, 600.0, "s"),
     "bias": (_vector, -1000.0, 1000.0, "m"),
     "wind": (float, 0.0, 50.0, "m/s"),
     "dir": (float, 0.0, 360.0, "deg"),

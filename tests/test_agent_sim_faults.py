@@ -220,6 +220,29 @@ def test_position_noise_and_bias_in_what_the_vehicle_reports():
                 li.close()
 
 
+def test_correlated_position_noise_has_its_std_and_correlation_time():
+    """noise 0.2 m with noise_tau 5 s: each axis of the estimate's error a Gauss-Markov process. Sampled 25 s
+    (5 correlation times) apart on 8 vehicles: variance within the chi-square interval at 1e-5 each side;
+    pairs 5 s apart correlate by e^-1, within 4.5 standard errors."""
+    from scipy.stats import chi2
+
+    sigma, tau = 0.2, 5.0
+    with SimProcess(8, lockstep=True, extra=["--tick-hz", "20", "--fault", "all:noise=0.2,noise_tau=5@0"]) as sim:
+        first, later = [], []
+        for _ in range(40):
+            sim.ctl.advance(25.0 - tau, 1.0)
+            first += [v["position_error"] for v in sim.ctl.truth()["vehicles"]]
+            sim.ctl.advance(tau, 1.0)
+            later += [v["position_error"] for v in sim.ctl.truth()["vehicles"]]
+    a, b = np.array(first).ravel(), np.array(later).ravel()
+    n = len(a)
+    assert n == 960
+    var = a.var(ddof=1)
+    assert chi2.ppf(1e-5, n - 1) / (n - 1) * sigma ** 2 <= var <= chi2.ppf(1 - 1e-5, n - 1) / (n - 1) * sigma ** 2
+    rho = np.corrcoef(a, b)[0, 1]
+    assert abs(rho - math.exp(-1.0)) <= 4.5 * (1 - math.exp(-2.0)) / math.sqrt(n), rho
+
+
 # ----- wind and gusts ------------------------------------------------------------------------------------
 
 def _airborne(sim: SimProcess, cli: MavClient, sysid: int, step) -> None:
