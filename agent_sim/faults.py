@@ -55,6 +55,7 @@ NOISE_STREAM, GUST_STREAM, LINK_OUT_STREAM, LINK_IN_STREAM = 1, 2, 3, 4
 NONE, LOW, CRITICAL, EMERGENCY = 0, 1, 2, 3  # PX4's battery_status warning levels
 BATTERY_LEVELS = ("ok", "low", "critical", "emergency")
 LINK_KEYS = ("loss", "latency", "jitter")
+UNIFORM_BLOCK = 2048  # uniforms drawn at once for a link direction (an even number: two per frame)
 
 
 def _rng(*key: int) -> np.random.Generator:
@@ -71,6 +72,8 @@ class LinkFaults:
         self._rng = {"out": _rng(seed, LINK_OUT_STREAM, sysid), "in": _rng(seed, LINK_IN_STREAM, sysid)}
         self._q: dict[str, list] = {"out": [], "in": []}
         self._seq = 0
+        self._u: dict[str, list[float]] = {"out": [], "in": []}
+        self._k = {"out": 0, "in": 0}
         self._last = {"out": -math.inf, "in": -math.inf}  # the latest due time given, each way
         self.lost = {"out": 0, "in": 0}
         self.delayed = {"out": 0, "in": 0}
@@ -81,7 +84,7 @@ class LinkFaults:
 
     def _decide(self, way: str, item: object) -> bool:
         """True: pass `item` on now; False: lost or queued (it comes back from `due`)."""
-        u = self._rng[way].random(2)  # two numbers for every frame whatever the settings: streams stay aligned
+        u = self._uniforms(way)  # two numbers for every frame whatever the settings: streams stay aligned
         if u[0] < self.loss:
             self.lost[way] += 1
             return False
@@ -97,6 +100,17 @@ class LinkFaults:
         heapq.heappush(q, (due, self._seq, item))
         self.delayed[way] += 1
         return False
+
+    def _uniforms(self, way: str) -> tuple[float, float]:
+        """The next two uniforms of the direction's stream (drawn UNIFORM_BLOCK at a time: one numpy call per
+        thousand frames; the same numbers as drawn one by one)."""
+        k = self._k[way]
+        block = self._u[way]
+        if k + 2 > len(block):
+            block = self._u[way] = self._rng[way].random(UNIFORM_BLOCK).tolist()
+            k = 0
+        self._k[way] = k + 2
+        return block[k], block[k + 1]
 
     def out(self, buf: bytes) -> bool:
         return self._decide("out", buf)
@@ -149,6 +163,7 @@ class Impairments:
         self._noise_rng = _rng(seed, NOISE_STREAM)
         self._gust_rng = _rng(seed, GUST_STREAM)
         self.any_noise = self.any_wind = self.any_battery = False
+        self._coeffs_dt = -1.0
 
     def apply(self, idx: list[int], settings: dict) -> None:
         """Set `settings` (protocol.simfaults names) for the vehicles `idx` (0-based)."""
@@ -193,7 +208,18 @@ class Impairments:
         self._update_flags()
         self._mean_wind()
 
+    def _coeffs(self, dt: float) -> None:
+        """The Gauss-Markov steps' coefficients for tick dt, shape=(N, 1): a = exp(-dt / tau), s = std sqrt(1 - a^2)
+        (a = 0 where noise_tau is 0: white noise)."""
+        a = np.exp(-dt / np.maximum(self.noise_tau, 1e-300))
+        self._noise_a, self._noise_s = a[:, None], (self.noise * np.sqrt(1.0 - a * a))[:, None]
+        a = np.exp(-dt / self.gust_tau)
+        self._gust_a, self._gust_s = a[:, None], (self.gust * np.sqrt(1.0 - a * a))[:, None]
+        self._gusty = bool((self.gust > 0).any())
+        self._coeffs_dt = dt
+
     def _update_flags(self) -> None:
+        self._coeffs_dt = -1.0  # the settings changed: recompute the coefficients at the next tick
         self.any_noise = bool((self.noise > 0).any() or (self.bias != 0).any())
         self.any_wind = bool((self.wind > 0).any() or (self.gust > 0).any())
         self.any_battery = bool((self.drain > 0).any() or (self.battery < 1).any())
@@ -206,18 +232,17 @@ class Impairments:
 
     def tick(self, dt: float, armed: np.ndarray) -> None:
         """Advance by one tick dt [s]: new estimate noise, the gusts, the battery's drain (armed vehicles)."""
+        if self._coeffs_dt != dt:
+            self._coeffs(dt)
         if self.any_noise:
             # white where noise_tau is 0 (a = 0), Gauss-Markov elsewhere: e <- a e + noise sqrt(1 - a^2) n
-            a = np.exp(-dt / np.maximum(self.noise_tau, 1e-300))
-            self._noise_state = (a[:, None] * self._noise_state + (self.noise * np.sqrt(1.0 - a * a))[:, None]
-                                 * self._noise_rng.standard_normal((self.n, 3)))
+            self._noise_state = self._noise_a * self._noise_state + self._noise_s * self._noise_rng.standard_normal(
+                (self.n, 3))
             self.err = self.bias + self._noise_state
         if self.any_wind:
-            if (self.gust > 0).any():
-                a = np.exp(-dt / self.gust_tau)
-                self._gust_state = (a[:, None] * self._gust_state
-                                    + (self.gust * np.sqrt(1.0 - a * a))[:, None]
-                                    * self._gust_rng.standard_normal((self.n, 2)))
+            if self._gusty:
+                self._gust_state = self._gust_a * self._gust_state + self._gust_s * self._gust_rng.standard_normal(
+                    (self.n, 2))
             self._mean_wind()
         if self.any_battery:
             self.battery = np.where(armed, np.maximum(self.battery - self.drain * dt, 0.0), self.battery)
