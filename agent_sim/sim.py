@@ -12,6 +12,10 @@ Datagrams: in lockstep (or with `SimConfig.coalesce`) a vehicle's UDP links hold
 simulator flushes them at the end of every step (real time: every tick) and after answering what it read, so
 a step's frames to one destination travel in one datagram or a few (`link.DATAGRAM_MAX`), not one each.
 
+Faults (`SimConfig.faults`, `Fault`; the grammar protocol.simfaults'): silence and remove here; loss, latency
+and jitter on each UDP link (`link.Link.faults`), position noise and bias, wind and the battery with PX4's
+low-battery failsafe in `agent_sim.faults`, all in sim time and seeded (`SimConfig.fault_seed`).
+
 A vehicle in `SimConfig.serial` has its MAVLink link on a serial device instead of UDP (`link.SerialLink`:
 a pseudo-terminal made here, or an existing device), with the radio's byte budget in sim time; its file
 descriptor is waited on with the sockets and read without blocking, in lockstep too.
