@@ -30,18 +30,19 @@ class Limits:
 
 
 def step(pos: np.ndarray, vel: np.ndarray, v_cmd: np.ndarray, armed: np.ndarray, frozen: np.ndarray,
-         lim: Limits, dt: float, wind: np.ndarray | None = None, drag: float = 0.0
+         lim: Limits, dt: float, wind: np.ndarray | None = None, drag: float | np.ndarray = 0.0
          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Advance every vehicle by dt [s]. pos, vel, v_cmd: shape=(N, 3) world ENU [m], [m/s]; armed,
     frozen: shape=(N,) bool; wind: shape=(N, 3) world ENU [m/s] (None: calm), acting in the air as linear
-    drag, drag * (wind - vel) [m/s^2] horizontally (drag [1/s]). Returns (pos, vel, acc) new arrays; acc
-    [m/s^2] is what was applied."""
+    drag, drag * (wind - vel) [m/s^2] horizontally (drag [1/s], one for all or shape=(N,)). Returns (pos, vel,
+    acc) new arrays; acc [m/s^2] is what was applied."""
     f = np.ascontiguousarray
     wind = np.zeros((len(pos), 3)) if wind is None else f(wind, dtype=float)
     return _step(f(pos, dtype=float), f(vel, dtype=float), f(v_cmd, dtype=float), f(armed, dtype=np.bool_),
                  f(frozen, dtype=np.bool_), f(lim.v_xy, dtype=float), f(lim.v_up, dtype=float),
                  f(lim.v_dn, dtype=float), f(lim.a_hor, dtype=float), f(lim.a_up, dtype=float),
-                 f(lim.a_dn, dtype=float), f(lim.tau, dtype=float), float(dt), wind, float(drag))
+                 f(lim.a_dn, dtype=float), f(lim.tau, dtype=float), float(dt), wind,
+                 np.broadcast_to(np.asarray(drag, dtype=float), (len(pos),)).copy())
 
 
 def warm_up() -> None:
@@ -85,8 +86,8 @@ def _step(pos, vel, v_cmd, armed, frozen, v_xy, v_up, v_dn, a_hor, a_up, a_dn, t
             ax, ay, az = 0.0, 0.0, -GRAVITY
         # Wind: an external force on the airframe, after the controller's limits (on the ground the contact
         # below stops it).
-        ax += drag * (wind[i, 0] - vel[i, 0])
-        ay += drag * (wind[i, 1] - vel[i, 1])
+        ax += drag[i] * (wind[i, 0] - vel[i, 0])
+        ay += drag[i] * (wind[i, 1] - vel[i, 1])
         if frozen[i]:
             ax, ay, az = 0.0, 0.0, 0.0
             vx, vy, vz = 0.0, 0.0, 0.0

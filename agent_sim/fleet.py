@@ -91,7 +91,7 @@ class Fleet:
         self.flown = np.zeros(n, dtype=bool)  # took off since the last arming
         self.frozen = np.zeros(n, dtype=bool)  # removed by a fault: motion stops
         self.wind = np.zeros((n, 3))  # [m/s] world ENU, acting as drag (agent_sim.faults; written in place)
-        self.drag = 0.0  # [1/s] the airframe's linear drag in the wind
+        self.drag = np.zeros(n)  # [1/s] the airframe's linear drag in the wind (0: no wind set)
         self._was_landed = np.ones(n, dtype=bool)
         self._landed: np.ndarray | None = None
         # Latest valid offboard setpoint, already converted to world ENU; NaN where not given.

@@ -378,8 +378,8 @@ class Simulator:
             link_settings = {"loss": 0.0, "latency": 0.0, "jitter": 0.0}
         else:
             self.imp.apply(idx, f.settings)
-        if self.imp.any_wind:
-            self.fleet.drag = WIND_DRAG
+        # Drag only on a vehicle with some wind set (calm: the plain velocity loop, bit for bit as without faults).
+        self.fleet.drag[:] = np.where((self.imp.wind > 0) | (self.imp.gust > 0), WIND_DRAG, 0.0)
         for i in idx:
             link = self.links[i]
             if not isinstance(link, Link) or not link_settings:

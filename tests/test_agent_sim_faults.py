@@ -259,15 +259,19 @@ def test_steady_wind_offsets_a_hovering_vehicle_by_the_closed_form():
     """A vehicle holding position (AUTO.LOITER, P gain KP_POS = 1 /s on position, first-order velocity loop
     SIM_VEL_TAU = 0.15 s, no integrator) in a steady wind w acting as drag c (w - v), c = WIND_DRAG = 0.5 /s,
     settles where KP (hold - x) / tau + c w = 0: x - hold = c tau w / KP = 0.5 * 0.15 * 2 / 1 = 0.15 m
-    downwind. The wind (2 m/s from the west: toward +x, east) is set through the control port."""
-    with SimProcess(1, lockstep=True) as sim:
-        cli = MavClient(sim.base_port)
+    downwind. The wind (2 m/s from the west: toward +x, east) is set through the control port, on vehicle 1
+    only: vehicle 2, in calm air, stays on its hold point."""
+    with SimProcess(2, lockstep=True) as sim:
+        cli, cli2 = MavClient(sim.base_port), MavClient(sim.base_port + 1)
         try:
             def step():
                 sim.ctl.step(0.05)
 
             _airborne(sim, cli, 1, step)
+            _airborne(sim, cli2, 2, step)
+            sim.ctl.advance(5.0, 0.05)  # vehicle 2's climb settles
             hold = np.array(sim.ctl.truth()["vehicles"][0]["position"])
+            hold2 = np.array(sim.ctl.truth()["vehicles"][1]["position"])
             with pytest.raises(ValueError, match="wind=.x.: not a number"):  # checked before it is sent
                 sim.ctl.fault(1, "wind=x")
             sim.ctl.fault(1, "wind=2,dir=270")
@@ -278,12 +282,15 @@ def test_steady_wind_offsets_a_hovering_vehicle_by_the_closed_form():
             # the slowest pole of s^2 + (1/tau + c) s + KP/tau is -1.09 /s: after 20 s the transient is < 1e-9 m
             assert offset[0] == pytest.approx(0.5 * 0.15 * 2.0 / 1.0, abs=1e-6)
             assert abs(offset[1]) < 1e-6  # (z: the climb was still settling when `hold` was read)
+            calm = np.array(sim.ctl.truth()["vehicles"][1]["position"]) - hold2
+            assert np.all(np.abs(calm[:2]) < 1e-9) and sim.ctl.truth()["vehicles"][1]["wind"] == [0.0, 0.0, 0.0]
             sim.ctl.fault(1, "clear")
             sim.ctl.advance(20.0, 0.05)
             back = np.array(sim.ctl.truth()["vehicles"][0]["position"]) - hold
             assert abs(back[0]) < 1e-6  # calm again: back on its hold point
         finally:
             cli.close()
+            cli2.close()
 
 
 def test_gusts_have_the_declared_std_and_correlation_time():
