@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["INT32", "PARAMS", "REAL32", "ParamSpec", "ParamTable", "float_bits_to_int", "int_to_float_bits"]
+__all__ = ["INT32", "PARAMS", "REAL32", "ParamSpec", "ParamTable", "float_bits_to_int", "int_to_float_bits",
+           "parse_override"]
 
 INT32 = 6  # MAV_PARAM_TYPE_INT32
 REAL32 = 9  # MAV_PARAM_TYPE_REAL32
@@ -69,6 +70,14 @@ PARAMS: tuple[ParamSpec, ...] = (
               doc="max horizontal distance from home [m], 0 off (not simulated)"),
     ParamSpec("GF_MAX_VER_DIST", REAL32, 0.0, 0.0, 10000.0,
               doc="max vertical distance from home [m], 0 off (not simulated)"),
+    # The battery (agent_sim.faults, with a battery fault): PX4's warning thresholds (battery_params.c, remaining
+    # charge below each) and the commander's action (failsafe.cpp: 0 Warning, 1 Return (deprecated), 2 Land,
+    # 3 Return at critical, Land at emergency).
+    ParamSpec("BAT_LOW_THR", REAL32, 0.15, 0.12, 0.5, doc="low battery threshold [fraction]"),
+    ParamSpec("BAT_CRIT_THR", REAL32, 0.07, 0.05, 0.25, doc="critical battery threshold [fraction]"),
+    ParamSpec("BAT_EMERGEN_THR", REAL32, 0.05, 0.03, 0.1, doc="emergency battery threshold [fraction]"),
+    ParamSpec("COM_LOW_BAT_ACT", INT32, 0, 0, 3,
+              doc="battery failsafe: 0 warning, 1 Return, 2 Land, 3 Return at critical, Land at emergency"),
     ParamSpec("MPC_XY_VEL_MAX", REAL32, 12.0, 0.0, 20.0, doc="horizontal speed limit [m/s]"),
     ParamSpec("MPC_Z_VEL_MAX_UP", REAL32, 3.0, 0.5, 8.0, doc="climb rate limit [m/s]"),
     ParamSpec("MPC_Z_VEL_MAX_DN", REAL32, 1.5, 0.5, 4.0, doc="descent rate limit [m/s]"),
@@ -86,6 +95,31 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("CAL_MAG0_ID", INT32, 197388, 0, 2**31 - 1, writable=False, doc="nonzero: calibrated"),
     ParamSpec("SIM_VEL_TAU", REAL32, 0.15, 0.02, 2.0, doc="(simulator) velocity response time constant [s]"),
 )
+
+
+def parse_override(text: str) -> tuple[str, float]:
+    """NAME=VALUE (agent-sim --param) -> (name, value), checked as a PARAM_SET would be: a known, writable
+    parameter, a finite value within its range (an INT32 whole and one of the values simulated). Raises
+    ValueError naming the parameter."""
+    name, sep, value = text.partition("=")
+    name = name.strip().upper()
+    specs = {s.name: s for s in PARAMS}
+    if not sep or name not in specs:
+        raise ValueError(f"{text!r}: expected NAME=VALUE with NAME one of the simulated parameters "
+                         f"({', '.join(s.name for s in PARAMS if s.writable)})")
+    spec = specs[name]
+    try:
+        v = float(value)
+    except ValueError:
+        raise ValueError(f"{name}={value.strip()!r}: not a number") from None
+    if not spec.writable:
+        raise ValueError(f"{name} is read-only")
+    if not (math.isfinite(v) and spec.lo <= v <= spec.hi):
+        raise ValueError(f"{name}={value.strip()}: outside [{spec.lo:g}, {spec.hi:g}]")
+    if spec.type == INT32 and (v != int(v) or (spec.values is not None and int(v) not in spec.values)):
+        allowed = list(spec.values) if spec.values is not None else "whole numbers"
+        raise ValueError(f"{name}={value.strip()}: must be one of {allowed}")
+    return name, v
 
 
 class ParamTable:
