@@ -10,7 +10,8 @@ import pytest
 
 CORE = Path(__file__).resolve().parents[1] / "gcs" / "core"
 ALLOWED = {"numpy", "scipy", "numba", "osqp", "gcs", "__future__", "math", "dataclasses", "typing",
-           "functools", "collections", "itertools", "heapq", "enum"}
+           "functools", "collections", "itertools", "heapq", "enum",
+           "ctypes", "signal"}  # qp.py: a Ctrl-C taken by OSQP's own handler, delivered again
 
 
 def _imports(path: Path) -> list[str]:

@@ -44,7 +44,9 @@ more, the problem is badly scaled or degenerate, and the dual active-set method 
 
 from __future__ import annotations
 
+import ctypes
 import math
+import signal
 from typing import NamedTuple
 
 import numpy as np
@@ -56,6 +58,10 @@ from numba import njit
 # does not, the dual active-set method does (see the module docstring).
 SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5, "polishing": False, "max_iter": 200,
             "verbose": False, "warm_starting": True}
+# OSQP's C solve installs its own SIGINT handler for its length (ctrlc.c: it only sets a flag; the solve
+# stops with status OSQP_SIGINT, or finishes if the signal came after its last check): a Ctrl-C there
+# never reaches Python. `run` asks that flag after each solve and delivers the signal again (issue 18).
+_osqp_interrupted = getattr(ctypes.CDLL(osqp.ext_builtin.__file__), "osqp_is_interrupted", lambda: 0)
 TIGHT = {"eps_abs": 1e-9, "eps_rel": 1e-9}
 LOOSE = {"eps_abs": SETTINGS["eps_abs"], "eps_rel": SETTINGS["eps_rel"]}
 # The rows within these distances of a bound at OSQP's answer are tried in turn as the active set.
@@ -864,6 +870,8 @@ class _Solver:
         core = self.osqp._solver
         core.solve()
         info = core.info
+        if info.status_val == osqp.SolverStatus.OSQP_SIGINT or _osqp_interrupted():
+            signal.raise_signal(signal.SIGINT)  # to Python's handler, taken back from OSQP's (see above)
         x = np.asarray(core.solution.x, dtype=float)
         if info.status_val != osqp.SolverStatus.OSQP_SOLVED or not np.all(np.isfinite(x)):
             return None, str(info.status)
