@@ -146,10 +146,12 @@ def _cmd_run(args: argparse.Namespace, console: Console) -> int:
              ("envelope brakes", str(s.brakes))]
     # Every agent once: where it ended, and why when that is not simply landed.
     buckets = ((("watched", s.watched), ("lost", s.lost)) if s.shadow else
-               (("landed", s.landed), ("held", s.held), ("lost", s.lost), ("not landed", s.not_landed)))
+               (("landed", s.landed), ("held", s.held), ("lost", s.lost), ("not landed", s.not_landed),
+                ("not armed", s.not_armed)))
     for name, ids in buckets:
-        text = ", ".join(f"{a}" if name == "landed" and not s.inactive.get(a) else f"{a} ({s.outcome_why.get(a, '')})"
-                         for a in ids)
+        plain = {a for a in ids if name == "landed" and not s.inactive.get(a)
+                 and s.outcome_why.get(a) == "on the ground"}
+        text = ", ".join(f"{a}" if a in plain else f"{a} ({s.outcome_why.get(a, '')})" for a in ids)
         rows.append((name, text or "none"))
     for a, why in s.inactive.items():
         rows.append((f"agent {a} inactive", why))

@@ -22,10 +22,12 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections import Counter
+from pathlib import Path
 
 import pytest
 
-from tests.simtools.gcsrun import ROOT, _env
+from tests.simtools.gcsrun import PAPER, ROOT, GcsRun, _env
 
 # A process that runs the product's QP filter in a loop on problems that reach OSQP (the nominal input
 # is outside the constraints, so the compiled front end hands them over), under the run's own SIGINT
@@ -94,7 +96,7 @@ def test_every_sigint_during_qp_solves_is_a_keyboard_interrupt():
     tries, honoured = 60, 0
     try:
         assert lines.wait_for("ready", 300), proc.stderr.read().decode() if proc.poll() is not None else "no ready"
-        for k in range(tries):
+        for _ in range(tries):
             time.sleep(rnd.uniform(0.002, 0.03))
             os.kill(proc.pid, signal.SIGINT)
             # A handled SIGINT shows within milliseconds; a swallowed one never does (the bound only
@@ -108,3 +110,159 @@ def test_every_sigint_during_qp_solves_is_a_keyboard_interrupt():
     swallowed = sum("Solver interrupted" in ln for ln in lines.all)
     print(f"{honoured} of {tries} SIGINTs honoured; OSQP said 'Solver interrupted' {swallowed} time(s)")
     assert honoured == tries, f"{tries - honoured} of {tries} SIGINTs swallowed ({swallowed} 'Solver interrupted')"
+
+
+# --- `gcs run --sim` interrupted in each phase --------------------------------------------------------
+
+def _tlog(tlog: Path) -> dict:
+    """From the tlog: each system's last EXTENDED_SYS_STATE landed_state, and the COMMAND_LONGs sent
+    (target system, command) -> count."""
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    mlog = mavutil.mavlink_connection(str(tlog), dialect="common")
+    landed: dict[int, int] = {}
+    commands: Counter = Counter()
+    while (msg := mlog.recv_match()) is not None:
+        kind = msg.get_type()
+        if kind == "EXTENDED_SYS_STATE":
+            landed[msg.get_srcSystem()] = msg.landed_state
+        elif kind == "COMMAND_LONG":
+            commands[(msg.target_system, msg.command)] += 1
+    return {"landed": landed, "commands": commands}
+
+
+def _wait(run: GcsRun, pred, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return
+        assert run.proc.poll() is None, f"gcs run ended before {what} ({run.proc.returncode}):\n{run.text()}"
+        time.sleep(0.05)
+    raise AssertionError(f"no {what} within {timeout} s:\n{run.text()}")
+
+
+def _has_event(run: GcsRun, kind: str):
+    return lambda: any(e["kind"] == kind for e in run.events())
+
+
+def _signal(run: GcsRun, how: str) -> None:
+    if how == "ctrl_c":
+        run.ctrl_c()  # the terminal driver's SIGINT to the foreground group
+    else:
+        run.proc.send_signal(signal.SIGTERM)
+
+
+def _interrupted(run: GcsRun, rc: int, signame: str) -> tuple[dict, dict]:
+    """The checks every interrupted run passes; returns (the interrupted event, the outcome event)."""
+    out = run.text()
+    assert "Traceback" not in out, out
+    events = run.events()
+    stops = [e for e in events if e["kind"] == "interrupted"]
+    assert len(stops) == 1, (rc, [e["kind"] for e in events], out)  # logged, once
+    assert stops[0]["signal"] == signame and signame in stops[0]["message"], stops[0]
+    outcome = [e for e in events if e["kind"] == "outcome"]
+    assert len(outcome) == 1, out
+    assert "interrupted" in out  # the closing table's title
+    return stops[0], outcome[0]
+
+
+@pytest.fixture
+def runs():
+    started: list[GcsRun] = []
+    yield started
+    for r in started:
+        r.kill()
+
+
+@pytest.mark.timeout(300)
+def test_ctrl_c_while_connecting_arms_nothing_and_says_so(tmp_path, runs):
+    """System 4 never answers (removed at 0 s), so connect waits (connect_timeout 60 s); a Ctrl-C there:
+    the `interrupted` event in phase connect, nothing armed, every agent `not armed` in the table and the
+    outcome (none of them landed or lost: they never left the ground, and 3 never answered), exit 130.
+    On main: no `interrupted` event, agent 3 `lost`, 0-2 `landed`, exit 1."""
+    mission = tmp_path / "m.toml"
+    mission.write_text(Path(PAPER).read_text() + "\n[vehicles]\nconnect_timeout = 60.0\n")
+    run = GcsRun(tmp_path / "run", "--speed-up", "1", "--sim-arg=--remove 4@0", tty=True, mission=str(mission))
+    runs.append(run)
+    tlog = run.log / "mission.tlog"
+    # The links are read only while connecting: three vehicles' telemetry in the tlog says we are there.
+    _wait(run, lambda: tlog.exists() and tlog.stat().st_size > 4000, 200, "telemetry in the tlog")
+    run.ctrl_c()
+    rc = run.wait(timeout=120)
+    stop, outcome = _interrupted(run, rc, "SIGINT")
+    assert stop["phase"] == "connect", stop
+    assert rc == 130, run.text()
+    assert outcome["not_armed"] == [0, 1, 2, 3] and not (outcome["landed"] or outcome["lost"]), outcome
+    assert outcome["why"]["3"] == "never answered" and outcome["why"]["0"] == "on the ground, never armed"
+    assert "not armed" in run.text() and "never answered" in run.text()
+    scan = _tlog(tlog)
+    assert not [c for c in scan["commands"] if c[1] in (400, 22, 21)], scan["commands"]  # no arm, take-off, land
+
+
+@pytest.mark.timeout(400)
+@pytest.mark.parametrize("how", ["ctrl_c", "sigterm"])
+def test_interrupt_during_takeoff_lands_the_armed(tmp_path, runs, how):
+    """A Ctrl-C (in a real terminal) or SIGTERM once every take-off command was accepted, the simulator
+    at a quarter of real time so that the climb lasts ~10 s: the `interrupted` event in phase takeoff,
+    every vehicle (all armed, all climbing) held and landed, `landed` in the outcome, exit 130.
+    On main: no `interrupted` event (the closing table said interrupted)."""
+    run = GcsRun(tmp_path / "run", "--speed-up", "0.25", tty=how == "ctrl_c")
+    runs.append(run)
+    _wait(run, _has_event(run, "takeoff_agent_3"), 200, "the last take-off command accepted")
+    _signal(run, how)
+    rc = run.wait(timeout=200)
+    stop, outcome = _interrupted(run, rc, "SIGINT" if how == "ctrl_c" else "SIGTERM")
+    assert stop["phase"] == "takeoff", stop
+    assert rc == 130, run.text()
+    assert outcome["landed"] == [0, 1, 2, 3] and not (outcome["lost"] or outcome["not_armed"]), outcome
+    assert not [r for r in run.records() if r.get("type") == "step"]  # the mission never started
+    kinds = [e["kind"] for e in run.events()]
+    assert kinds.index("interrupted") < kinds.index("hold") < kinds.index("land") < kinds.index("landed"), kinds
+    scan = _tlog(run.log / "mission.tlog")
+    assert scan["landed"] == {1: 1, 2: 1, 3: 1, 4: 1}
+    assert all(scan["commands"][(k, 21)] >= 1 for k in (1, 2, 3, 4)), scan["commands"]
+
+
+@pytest.mark.timeout(300)
+def test_sigterm_while_waiting_for_external_agents(tmp_path, runs):
+    """`--external-agents` and no agent comes: SIGTERM while the run waits for them (before it listened
+    to any vehicle): the `interrupted` event in phase agents, nothing armed, every agent `not armed`
+    (not connected), exit 130. On main: no `interrupted` event, every agent `lost`, exit 1."""
+    run = GcsRun(tmp_path / "run", "--speed-up", "1", "--external-agents")
+    runs.append(run)
+    _wait(run, _has_event(run, "zenoh_up"), 200, "the zenoh router")
+    time.sleep(0.5)  # zenoh_up is the last event of the setup; the wait for the agents follows at once
+    run.proc.send_signal(signal.SIGTERM)
+    rc = run.wait(timeout=120)
+    stop, outcome = _interrupted(run, rc, "SIGTERM")
+    assert stop["phase"] == "agents", stop
+    assert rc == 130, run.text()
+    assert outcome["not_armed"] == [0, 1, 2, 3] and not outcome["lost"], outcome
+    assert not [c for c in _tlog(run.log / "mission.tlog")["commands"] if c[1] in (400, 22)]
+
+
+@pytest.mark.timeout(300)
+def test_a_vehicle_silenced_during_takeoff_is_lost_within_the_link_timeout(tmp_path, runs):
+    """System 2 goes silent at sim time 1.0 s, in the middle of the take-off (lockstep: 0.11-2.7 s):
+    the run ends within the link timeout (3 s, run clock) with the reason "link lost" naming it, the
+    others are landed, agent 1 is `lost`, exit 1. On main: 60 s (the take-off timeout) later, "did not
+    reach their start altitude"."""
+    run = GcsRun(tmp_path / "run", "--sim-arg=--silence 2@1.0")
+    runs.append(run)
+    rc = run.wait(timeout=240)
+    out = run.text()
+    assert rc == 1, out
+    assert "Traceback" not in out and "start altitude" not in out, out
+    errors = [e for e in run.events() if e["kind"] == "error"]
+    assert len(errors) == 1 and "link lost" in errors[0]["message"] and "system 2" in errors[0]["message"], errors
+    assert errors[0]["phase"] == "takeoff", errors[0]
+    took = errors[0]["clock"] - 1.0  # run clock = the simulator's time in lockstep
+    print(f"silenced at 1.0 s, lost at {errors[0]['clock']:.2f} s: {took:.2f} s")
+    assert took <= 3.0 + 0.5, errors[0]  # link_timeout, plus the last heartbeat's period and a poll
+    outcome = next(e for e in run.events() if e["kind"] == "outcome")
+    assert outcome["lost"] == [1] and "link lost" in outcome["why"]["1"], outcome
+    assert outcome["landed"] == [0, 2, 3], outcome
+    assert "link lost" in out
+    scan = _tlog(run.log / "mission.tlog")
+    assert scan["landed"][1] == 1 and scan["landed"][3] == 1 and scan["landed"][4] == 1

@@ -34,11 +34,11 @@ RATE_BURST = 20  # events of one kind that always pass
 RATE_PER_S = 5.0  # then at most this many per wall second
 # The run's own life: bounded by construction (once per run, per phase or per agent), never held back.
 LIFECYCLE_KINDS = frozenset({
-    "sim_started", "sim_stopped", "sim_fault", "zenoh_up", "agents_up", "connected", "camera_mismatch",
+    "phase", "sim_started", "sim_stopped", "sim_fault", "zenoh_up", "agents_up", "connected", "camera_mismatch",
     "camera_information_request", "stream_rate", "link_budget", "arm", "takeoff_done", "offboard", "at_start",
     "mission_start",
     "mission_end", "no_vehicle", "vehicle_lost", "link_back", "held", "hold_failed",
-    "interrupted", "error", "hold", "land", "landed", "land_timeout", "land_error", "not_landed", "outcome",
+    "interrupted", "error", "hold", "land", "landed", "land_timeout", "land_error", "lost", "release", "outcome",
     "suppressed", "agent_ready", "agent_done", "agent_timeout", "shadow", "readmitted", "admit_failed"})
 
 
@@ -48,9 +48,12 @@ class Interrupted(Exception):
 
 @dataclass
 class RunSummary:
-    """The closing summary. Each agent ends in exactly one of landed, held, lost, not_landed (set at the
-    end of the run; in shadow mode: watched or lost); `inactive` says which were marked inactive during
-    the mission, when and why."""
+    """The closing summary. Each agent ends in exactly one of landed, held, lost, not_landed, not_armed
+    (set at the end of the run; in shadow mode: watched or lost); `inactive` says which were marked
+    inactive during the mission, when and why. The same five names in the closing table, the `outcome`
+    event and the README: lost = its link is dead at the end (or it was disarmed in the air, taken over,
+    or its simulator died); not_landed = reachable but still flying; not_armed = never armed during
+    the run (never answered, or left on the ground)."""
 
     mission: str
     exit_code: int
@@ -75,6 +78,7 @@ class RunSummary:
     held: list[int] = field(default_factory=list)
     lost: list[int] = field(default_factory=list)
     not_landed: list[int] = field(default_factory=list)
+    not_armed: list[int] = field(default_factory=list)
     watched: list[int] = field(default_factory=list)  # shadow mode: heard to the end (flown by someone else)
     readmitted: list[int] = field(default_factory=list)  # agents the operator re-admitted (in order)
     shadow: bool = False

@@ -3,7 +3,11 @@
 connect (HEARTBEAT, health, position, camera, stream rates) -> arm -> take off to the start altitude ->
 approach (OFFBOARD after streaming setpoints, then fly to the start positions and focal lengths) ->
 ... the mission (`step`) ... -> land (hold, land, wait until landed). Every wait polls the links on the
-run's clock and honours the stop request, except the landing's.
+run's clock and honours the stop request (before every command too), except the landing's; every wait
+before the mission also watches each heard vehicle's HEARTBEAT: a link silent for `[network]
+link_timeout` is a LinkError ("link lost") at once, whatever the phase's own timeout. `Armed` records
+which vehicles this run armed and sent off the ground, so that a stop at any phase lands (in the air)
+or releases (disarms, still on the ground) exactly those.
 """
 
 from __future__ import annotations
@@ -32,46 +36,95 @@ ALTITUDE_MARGIN = 0.3  # [m] take-off is done this close below the start altitud
 
 @dataclass
 class Landing:
-    """Who the landing phase saw on the ground, and who it could not land (lost links included)."""
+    """What the landing phase did, per agent: landed (on the ground at the end; `released` among them:
+    disarmed on the ground, never sent off it), not_landed (still flying after `land_timeout`), lost
+    (its link dead: it cannot be commanded)."""
 
     landed: list[int] = field(default_factory=list)
     not_landed: list[int] = field(default_factory=list)
+    lost: list[int] = field(default_factory=list)
+    released: list[int] = field(default_factory=list)
+
+
+@dataclass
+class Armed:
+    """Which agents were armed during the run (their arm command accepted, or armed in a HEARTBEAT we
+    read), and which this run sent off the ground (their take-off command accepted)."""
+
+    acked: set[int] = field(default_factory=set)
+    seen: set[int] = field(default_factory=set)  # armed in a HEARTBEAT read by the flight procedure
+    took_off: set[int] = field(default_factory=set)
+
+    def ever(self, agent: int) -> bool:
+        return agent in self.acked or agent in self.seen
+
+    def note(self, vehicles: list[Vehicle]) -> None:
+        for v in vehicles:
+            if v.tel.armed:
+                self.seen.add(v.agent_id)
 
 
 class Flight:
     """The flight procedure on `links`; each method is one phase and raises LinkError naming the vehicle
     that does not answer or refuses (Interrupted when a stop is requested)."""
 
-    def __init__(self, m: Mission, settings: RunSettings, links: Links, clock, events: RunEvents, stop: StopRequest):
+    def __init__(self, m: Mission, settings: RunSettings, links: Links, clock, events: RunEvents, stop: StopRequest,
+                 armed: Armed | None = None):
         self.m, self.settings, self.links, self.clock = m, settings, links, clock
         self.events, self.stop = events, stop
+        self.armed = Armed() if armed is None else armed
 
     # --- waiting and commanding -------------------------------------------------------------------------
     def _poll(self) -> None:
         self.links.poll(self.clock.now())
+        self.armed.note(self.links.vehicles)
 
-    def _wait_until(self, pred, timeout: float, step: float = 0.05) -> bool:
+    def _silent(self, v: Vehicle, now: float) -> bool:
+        """Heard once, and no HEARTBEAT since for longer than the link timeout."""
+        return v.tel.heartbeat_t is not None and v.heartbeat_age(now) > self.settings.link_timeout
+
+    def _check_links(self) -> None:
+        """LinkError for the first heard vehicle whose HEARTBEAT stopped for the link timeout."""
+        now = self.clock.now()
+        for v in self.links.vehicles:
+            if self._silent(v, now):
+                raise LinkError(f"agent {v.agent_id} (system {v.sysid} on {v.url}): link lost (no HEARTBEAT for "
+                                f"{v.heartbeat_age(now):.1f} s, [network] link_timeout = "
+                                f"{self.settings.link_timeout} s) during {self.events.phase}")
+
+    def _wait_until(self, pred, timeout: float, step: float = 0.05, watch_links: bool = True) -> bool:
         end = self.clock.now() + timeout
         while True:
             self._poll()
             if pred():
                 return True
             self.stop.check()
+            if watch_links:
+                self._check_links()
             if self.clock.now() >= end:
                 return False
             self.clock.wait(step)
 
     def _command(self, vehicles: list[Vehicle], cmd: int, params, what: str, compid: int | None = None,
-                 accept=(MavResult.ACCEPTED,)) -> None:
+                 accept=(MavResult.ACCEPTED,)) -> dict[int, int | None]:
+        """Send and wait for the acks; a stop request is honoured before anything is sent. Returns
+        sysid -> MAV_RESULT after raising LinkError if any vehicle did not accept."""
         s = self.settings
+        self.stop.check()
         res = command_all(self.links, self.clock, vehicles, cmd, params, compid=compid, timeout=s.command_timeout,
                           retries=s.command_retries, accept=accept)
+        self.armed.note(self.links.vehicles)
+        if cmd == MavCmd.COMPONENT_ARM_DISARM and tuple(params) == ARM:
+            self.armed.acked.update(v.agent_id for v in vehicles if res[v.sysid] in accept)
+        elif cmd == MavCmd.NAV_TAKEOFF:
+            self.armed.took_off.update(v.agent_id for v in vehicles if res[v.sysid] in accept)
         bad = {sysid: r for sysid, r in res.items() if r not in accept}
         if bad:
             names = ", ".join(f"system {k}: " + ("no COMMAND_ACK" if r is None else MavResult(r).name)
                               for k, r in bad.items())
             raise LinkError(f"{what} failed after {s.command_retries} attempts ({names})")
         self.events(what.replace(" ", "_"), f"{what}: accepted by {len(vehicles)} vehicle(s)")
+        return res
 
     # --- before the mission -----------------------------------------------------------------------------
     def connect(self, shadow: bool = False) -> None:
@@ -206,6 +259,8 @@ class Flight:
 
         for _ in range(max(3, int(math.ceil(0.3 / m.dt)))):
             self._poll()
+            self.stop.check()
+            self._check_links()
             stream()
             self.clock.wait(m.dt)
         # OFFBOARD needs setpoints streaming while the command is handled: keep streaming while waiting.
@@ -218,6 +273,8 @@ class Flight:
             for _ in range(max(2, int(math.ceil(s.command_timeout / m.dt)))):
                 self.clock.wait(m.dt)
                 self._poll()
+                self.stop.check()
+                self._check_links()
                 stream()
                 if all(v.tel.mode is Px4Mode.OFFBOARD for v in vs):
                     break
@@ -229,6 +286,7 @@ class Flight:
         while True:
             self._poll()
             self.stop.check()
+            self._check_links()
             errs = stream()
             if max(errs) <= 1.0:
                 break
@@ -241,33 +299,70 @@ class Flight:
         return {v.agent_id: float(p[3]) for v, p in zip(vs, starts, strict=True)}
 
     # --- after the mission ------------------------------------------------------------------------------
+    def to_land(self) -> list[Vehicle]:
+        """The vehicles a landing must command: reachable, and armed (by us: its arm accepted, even if no
+        HEARTBEAT has said so yet; or by anyone: an armed vehicle is never left to itself)."""
+        now = self.clock.now()
+        return [v for v in self.links.vehicles if not self._silent(v, now) and v.tel.heartbeat_t is not None
+                and (v.tel.armed or (v.agent_id in self.armed.acked and v.agent_id not in self.armed.seen))]
+
     def land(self) -> Landing:
-        """Hold, then land, every vehicle still reachable; wait until they report landed."""
+        """Release (disarm) every armed vehicle we never sent off the ground; hold, then land, every other
+        one still reachable; wait until they report landed (or their link is lost). A stop request (the
+        Ctrl-C that led here, or a second one) does not cut it short."""
+        with self.stop.suspended():
+            return self._land()
+
+    def _land(self) -> Landing:
         s = self.settings
         out = Landing()
         now = self.clock.now()
-        vs = [v for v in self.links.vehicles if v.heartbeat_age(now) <= s.link_timeout and v.tel.armed]
-        gone = [v for v in self.links.vehicles if v.heartbeat_age(now) > s.link_timeout and v.tel.heartbeat_t]
-        for v in gone:
-            self.events("not_landed", f"agent {v.agent_id}: link lost, cannot command a landing (its own failsafe "
-                        "acts)", agent=v.agent_id)
-            out.not_landed.append(v.agent_id)
+        vs = self.to_land()
+        for v in self.links.vehicles:
+            if self._silent(v, now) and self.armed.ever(v.agent_id):
+                self.events("lost", f"agent {v.agent_id}: link lost (no HEARTBEAT for {v.heartbeat_age(now):.1f} s), "
+                            "cannot command a landing (its own failsafe acts)", agent=v.agent_id)
+                out.lost.append(v.agent_id)
         if not vs:
             return out
+        ground = [v for v in vs if v.agent_id not in self.armed.took_off and v.tel.landed_state == LANDED_ON_GROUND]
+        air = [v for v in vs if v not in ground]
+        if ground:
+            try:
+                self._command(ground, MavCmd.COMPONENT_ARM_DISARM, (0,), "release")
+            except LinkError as exc:
+                self.events("land_error", str(exc))
         for what, cmd, params in (("hold", MavCmd.DO_SET_MODE, set_mode_params(Px4Mode.AUTO_LOITER)),
                                   ("land", MavCmd.NAV_LAND, (0, 0, 0, math.nan, math.nan, math.nan, math.nan))):
+            if not air:
+                break
             try:
-                self._command(vs, cmd, params, what)
+                self._command(air, cmd, params, what)
             except LinkError as exc:
                 self.events("land_error", str(exc))
 
         def landed(v: Vehicle) -> bool:
             return v.tel.landed_state == LANDED_ON_GROUND or not v.tel.armed
 
-        with self.stop.suspended():  # the Ctrl-C that led here must not cut the landing short
-            ok = self._wait_until(lambda: all(landed(v) for v in vs), s.land_timeout, step=self.m.dt)
+        def done() -> bool:
+            t = self.clock.now()
+            return all(landed(v) or self._silent(v, t) for v in vs)
+
+        ok = self._wait_until(done, s.land_timeout, step=self.m.dt, watch_links=False)
+        now = self.clock.now()
         for v in vs:
-            (out.landed if landed(v) else out.not_landed).append(v.agent_id)
-        self.events("landed" if ok else "land_timeout",
-                    f"landed: {out.landed}" + ("" if ok else f"; still flying: {out.not_landed}"))
+            if landed(v):
+                out.landed.append(v.agent_id)
+                if v in ground:
+                    out.released.append(v.agent_id)
+            elif self._silent(v, now):
+                self.events("lost", f"agent {v.agent_id}: link lost during the landing (no HEARTBEAT for "
+                            f"{v.heartbeat_age(now):.1f} s)", agent=v.agent_id)
+                out.lost.append(v.agent_id)
+            else:
+                out.not_landed.append(v.agent_id)
+        self.events("landed" if ok and not out.not_landed else "land_timeout",
+                    f"landed: {out.landed}" + (f" (released on the ground: {out.released})" if out.released else "")
+                    + (f"; link lost: {out.lost}" if out.lost else "")
+                    + (f"; still flying: {out.not_landed}" if out.not_landed else ""))
         return out

@@ -5,7 +5,10 @@ field-of-view triangle's barrier positive) -> connect (HEARTBEAT, health, positi
 take off to the start altitude -> OFFBOARD (setpoints streamed first) and fly to the start position
 and focal length -> the mission: every control period each active agent's newest telemetry goes out
 on zenoh, its controller's command comes back, and one velocity setpoint and one zoom command go to
-the vehicle -> hold, land, wait until landed. Ctrl-C, SIGTERM and errors jump to hold-and-land.
+the vehicle -> hold, land, wait until landed. Ctrl-C, SIGTERM and errors jump to hold-and-land: in
+every phase (setup, connect, arm, take-off, approach, the mission) the signal is logged once as an
+`interrupted` event naming the phase, and exactly the vehicles that were armed are landed (released,
+i.e. disarmed, when never sent off the ground); the others are `not_armed`.
 
 Every step the supervisor watches each vehicle (`step`): a vehicle whose HEARTBEAT stops for
 `network.link_timeout`, that is disarmed, leaves OFFBOARD (its offboard-loss failsafe, or taken over by
@@ -13,8 +16,10 @@ someone else), whose position stream stops, that leaves the envelope (altitude r
 `vehicles.envelope_margin`) or does not follow its setpoints becomes inactive at once: logged with the
 reason, published as inactive (its neighbours drop it), no setpoints any more, held where the reason
 allows it. It is never re-admitted during the run; if its link comes back that is logged and it is
-landed with the others at the end (a taken-over vehicle is left to whoever took it). At the end each
-agent is in exactly one of landed, held, lost, not landed (`_outcome`), and the exit status says it.
+landed with the others at the end (a taken-over vehicle is left to whoever took it). Before the mission
+a heard vehicle whose HEARTBEAT stops for the link timeout ends the phase at once ("link lost"). At the
+end each agent is in exactly one of landed, held, lost, not_landed, not_armed (`_outcome`), and the exit
+status says it.
 
 This module opens the run's resources (log, tlog, simulator, clock, links, zenoh, controllers), runs the
 phases in order and closes everything; the flight procedure is `flight`, one control step `step`, the
@@ -47,7 +52,7 @@ from .agent import SUPERVISOR_TOKEN, AgentController, Inbox, warm_up
 from .bus import Bus, router_config
 from .clock import LockstepClock, RealClock
 from .events import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_SETUP, Interrupted, RunEvents, RunSummary, StopRequest
-from .flight import Flight, Landing
+from .flight import Armed, Flight, Landing
 from .keys import AGENTS_FILE, RunCredentials, run_credentials
 from .link import LANDED_ON_GROUND, LinkError, Links, signing_keys_for
 from .operator import OperatorInput
@@ -148,12 +153,13 @@ class MissionRunner:
         self.bus: Bus | None = None
         self.inbox: CommandInbox | None = None
         self.controllers: list[AgentController] = []
+        self.entered: list[str] = []  # the phases entered, in order (`_enter`)
 
     def run(self) -> RunSummary:
-        if not self.opts.shadow:  # a shadow starts where the vehicles are, not at the mission's start
-            preflight(self.m, self.cfg)
         sm = self.summary
-        with self.stop.installed():
+        with self.stop.installed():  # from here on a signal is a request, logged in the phase it came
+            if not self.opts.shadow:  # a shadow starts where the vehicles are, not at the mission's start
+                preflight(self.m, self.cfg)
             try:
                 try:
                     self._open()
@@ -167,16 +173,19 @@ class MissionRunner:
                     sm.exit_code, sm.reason = EXIT_OK, "mission complete"
                 except Interrupted as exc:
                     sm.exit_code, sm.reason = EXIT_INTERRUPTED, f"interrupted ({exc})"
+                    ev = self.events
+                    where = f" at t = {ev.mission_t():.2f} s" if ev.phase == "mission" else ""
+                    ev("interrupted", f"{exc} during {ev.phase}{where}", signal=str(exc), clock=self._clock_now())
                 except LinkError as exc:
                     sm.exit_code, sm.reason = EXIT_FAILED, str(exc)
-                    self.events("error", str(exc))
+                    self.events("error", str(exc), clock=self._clock_now())
                 except Exception as exc:
                     sm.exit_code, sm.reason = EXIT_FAILED, f"{type(exc).__name__}: {exc}"
                     self.events("error", sm.reason)
                     raise
                 finally:
                     landing = None
-                    armed = self.links is not None and any(v.tel.armed for v in self.links.vehicles)
+                    armed = self.flight is not None and bool(self.flight.to_land())
                     if armed and not self._sim_dead() and not self.opts.shadow:
                         try:
                             landing = self._land()
@@ -189,36 +198,46 @@ class MissionRunner:
 
     # --- the truth at the end ----------------------------------------------------------------------------
     def _outcome(self, landing: Landing | None) -> None:
-        """Each agent in exactly one of landed, held, lost, not_landed, from what its vehicle reports at the
-        end; the exit status: 0 only if every step of the mission was flown, no vehicle was marked
-        inactive and all landed; 1 if a vehicle was lost, held or not landed (whatever else happened)."""
+        """Each agent in exactly one of landed, held, lost, not_landed, not_armed, from what its vehicle
+        reports at the end and whether it was armed during the run; the exit status: 0 only if every step
+        of the mission was flown, no vehicle was marked inactive and all landed; 1 if a vehicle was lost,
+        held or not landed (whatever else happened). A vehicle never armed is not_armed (never answered,
+        or on the ground): nothing to land, it counts against nothing."""
         sm, s = self.summary, self.settings
-        sm.landed, sm.held, sm.lost, sm.not_landed, sm.watched = [], [], [], [], []
+        sm.landed, sm.held, sm.lost, sm.not_landed, sm.not_armed, sm.watched = [], [], [], [], [], []
         if self.opts.shadow and self.links is not None:
             self._shadow_outcome()
             return
         if self.links is None:  # nothing was reached
             for a in self.m.agents:
-                sm.lost.append(int(a.id))
+                sm.not_armed.append(int(a.id))
                 sm.outcome_why[int(a.id)] = "never connected"
         else:
             now = self.clock.now() if self.clock is not None else 0.0
             tried = set(landing.landed + landing.not_landed) if landing is not None else set()
+            released = set(landing.released) if landing is not None else set()
+            armed = self.flight.armed if self.flight is not None else Armed()
+            armed.note(self.links.vehicles)
             for v in self.links.vehicles:
                 aid, kind, tel = v.agent_id, sm.inactive_kind.get(v.agent_id), v.tel
                 reachable = tel.heartbeat_t is not None and v.heartbeat_age(now) <= s.link_timeout
                 on_ground = tel.landed_state == LANDED_ON_GROUND or not tel.armed
                 if tel.heartbeat_t is None:
-                    where, why = sm.lost, "never answered"
+                    where, why = sm.not_armed, ("never answered" if "connect" in self.entered else
+                                                "not connected (the run ended before connecting)")
+                elif not armed.ever(aid):
+                    where, why = sm.not_armed, ("on the ground, never armed" if reachable else "never armed; link "
+                                                f"lost (no HEARTBEAT for {v.heartbeat_age(now):.1f} s)")
                 elif self._sim_dead():
                     where, why = sm.lost, self._sim_dead() or "the simulator died"
                 elif kind == "disarmed":
                     where, why = sm.lost, "disarmed in the air"
                 elif not reachable:
-                    where, why = sm.lost, f"no HEARTBEAT for {v.heartbeat_age(now):.1f} s at the end"
+                    where, why = sm.lost, f"link lost (no HEARTBEAT for {v.heartbeat_age(now):.1f} s at the end)"
                 elif on_ground:
-                    where, why = sm.landed, "on the ground" + (" (landed by whoever took it over)"
-                                                               if kind == "taken_over" else "")
+                    where, why = sm.landed, ("released: disarmed on the ground, never took off" if aid in released
+                                             else "on the ground" + (" (landed by whoever took it over)"
+                                                                     if kind == "taken_over" else ""))
                 elif kind == "taken_over":
                     where, why = sm.lost, "taken over, left to whoever took it"
                 elif tel.mode is Px4Mode.AUTO_LOITER:
@@ -230,7 +249,8 @@ class MissionRunner:
                 where.append(aid)
                 sm.outcome_why[aid] = why
             self.events("outcome", f"landed {sm.landed}, held {sm.held}, lost {sm.lost}, not landed "
-                        f"{sm.not_landed}", landed=sm.landed, held=sm.held, lost=sm.lost, not_landed=sm.not_landed,
+                        f"{sm.not_landed}, not armed {sm.not_armed}", landed=sm.landed, held=sm.held, lost=sm.lost,
+                        not_landed=sm.not_landed, not_armed=sm.not_armed,
                         why={str(k): v for k, v in sm.outcome_why.items()})
         bad = sorted(sm.lost + sm.held + sm.not_landed)
         if bad:
@@ -283,28 +303,36 @@ class MissionRunner:
     def _phases(self) -> None:
         ev, flight, links = self.events, self.flight, self.links
         assert flight is not None and links is not None  # opened by _open
+        self.stop.check()  # a signal during preflight or setup: "interrupted during setup"
         if self.opts.external_agents:
-            ev.phase = "agents"
+            self._enter("agents")
             self._wait_agents()
-        ev.phase = "connect"
+        self._enter("connect")
         flight.connect(shadow=self.opts.shadow)
         if self.opts.shadow:
             ev("shadow", "shadow mode: the vehicles are flown by someone else; the controllers run on their "
                "telemetry and the log holds what they would command; nothing is sent to any vehicle (no "
                "heartbeat, no command, no setpoint)")
             starts = {int(a.id): float(a.focal_length) for a in self.m.agents}
-            ev.phase = "mission"
+            self._enter("mission")
             self._mission({v.agent_id: v.tel.camera_focal if v.tel.camera_focal is not None else starts[v.agent_id]
                            for v in links.vehicles})
             return
-        ev.phase = "arm"
+        self._enter("arm")
         flight.arm()
-        ev.phase = "takeoff"
+        self._enter("takeoff")
         flight.take_off()
-        ev.phase = "approach"
+        self._enter("approach")
         focal = flight.approach()
-        ev.phase = "mission"
+        self._enter("mission")
         self._mission(focal)
+
+    def _enter(self, phase: str) -> None:
+        """The next phase: a signal that came before it is honoured in the one it came in; logged."""
+        self.stop.check()
+        self.entered.append(phase)
+        self.events.phase = phase
+        self.events("phase", f"{phase} (run clock {self.clock.now():.2f} s)", clock=self.clock.now())
 
     def _wait_agents(self) -> None:
         want = {int(i) for i in self.m.ids}
@@ -342,9 +370,7 @@ class MissionRunner:
                 self.clock.wait_until(ev.t0 + t)
             loop_start = time.monotonic()
             self.links.poll(self.clock.now())
-            if self.stop.reason is not None:
-                ev("interrupted", f"{self.stop.reason} at t = {t:.2f} s")
-                raise Interrupted(self.stop.reason)
+            self.stop.check()  # logged by `run`, with the phase and the mission time
             if not step.control(k, t, self.clock.now()):
                 break
             if k + 1 < steps:  # lockstep: the simulator steps while this step's cost and log line are computed
@@ -363,6 +389,10 @@ class MissionRunner:
            loop_ms_max=float(loop.max()), commands_refused=sm.commands_refused,
            setpoints_clamped=sm.setpoints_clamped, brakes=sm.brakes, tracking_max=sm.tracking_max)
 
+    def _clock_now(self) -> float | None:
+        """The run clock [s] (lockstep: the simulator's time), None before it exists."""
+        return self.clock.now() if self.clock is not None else None
+
     def _sim_dead(self) -> str | None:
         """How the simulator child ended, if it died during the run: its vehicles are gone with it."""
         return self.sim.dead if self.sim is not None else None
@@ -375,7 +405,7 @@ class MissionRunner:
         mine = [v for v in links.vehicles if self.summary.inactive_kind.get(v.agent_id) != "taken_over"]
         if len(mine) < len(links.vehicles):
             flight = Flight(self.m, self.settings, cast(Links, _LinksView(links, mine)), self.clock, self.events,
-                            self.stop)
+                            self.stop, armed=flight.armed)
         return flight.land()
 
     # --- resources ---------------------------------------------------------------------------------------
