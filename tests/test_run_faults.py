@@ -65,7 +65,13 @@ def test_vehicle_lost_mid_mission(tmp_path):
     k_lost = int(np.argmax(~run.active[:, 1]))
     assert run.active[:k_lost].all() and not run.active[k_lost:, 1].any() and run.active[:, [0, 2, 3]].all()
     assert np.all(run.u[k_lost:, 1] == 0)  # no command for the lost agent
-    assert any(e["kind"] == "not_landed" and e["agent"] == 1 for e in run.events)
+    # One name for a dead link at the end, in the log's events, the outcome and the closing table: lost.
+    assert any(e["kind"] == "lost" and e["agent"] == 1 and "link lost" in e["message"] for e in run.events)
+    outcome = next(e for e in run.events if e["kind"] == "outcome")
+    assert outcome["lost"] == [1] and "link lost" in outcome["why"]["1"] and outcome["landed"] == [0, 2, 3]
+    assert not outcome["not_landed"], outcome
+    row = next(ln for ln in proc.stdout.splitlines() if "│ lost" in ln)
+    assert "1 (link lost" in row, proc.stdout
     scan = tlog_scan(log / "mission.tlog")
     assert scan["landed"][1] == 1 and scan["landed"][3] == 1 and scan["landed"][4] == 1
     assert scan["commands"][(1, 21)] >= 1 and scan["commands"][(2, 21)] == 0  # land sent to the reachable only
@@ -132,7 +138,8 @@ def test_a_busy_zenoh_port_is_a_setup_failure_with_the_closing_table(tmp_path):
     out = proc.stdout + proc.stderr
     assert proc.returncode == 2, out
     assert "setup failed" in out and "Address already in use" in out and "Traceback" not in out, out
-    assert "lost" in out and "never answered" in out, out  # every agent in the closing table, with why
+    # every agent in the closing table, with why: never armed (the run ended before connecting)
+    assert "not armed" in out and "not connected" in out, out
     log = tmp_path / "run" / "mission.jsonl"
     kinds = [json.loads(line).get("kind") for line in log.read_text().splitlines()] if log.exists() else []
     assert "error" in kinds and "arm" not in kinds, kinds
