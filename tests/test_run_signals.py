@@ -266,3 +266,143 @@ def test_a_vehicle_silenced_during_takeoff_is_lost_within_the_link_timeout(tmp_p
     assert "link lost" in out
     scan = _tlog(run.log / "mission.tlog")
     assert scan["landed"][1] == 1 and scan["landed"][3] == 1 and scan["landed"][4] == 1
+
+
+def _tlog_truth(tlog: Path) -> dict:
+    """Per system, from the tlog alone: ever armed, armed at its last HEARTBEAT, its last landed_state,
+    take-off commands and disarm commands sent to it."""
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    mlog = mavutil.mavlink_connection(str(tlog), dialect="common")
+    ever, last_armed, landed = set(), {}, {}
+    takeoff, disarm = Counter(), Counter()
+    while (msg := mlog.recv_match()) is not None:
+        kind = msg.get_type()
+        if kind == "HEARTBEAT" and msg.get_srcComponent() == 1 and msg.get_srcSystem() != 255:
+            armed = bool(msg.base_mode & 128)  # MAV_MODE_FLAG_SAFETY_ARMED
+            last_armed[msg.get_srcSystem()] = armed
+            if armed:
+                ever.add(msg.get_srcSystem())
+        elif kind == "EXTENDED_SYS_STATE":
+            landed[msg.get_srcSystem()] = msg.landed_state
+        elif kind == "COMMAND_LONG" and msg.command == 22:
+            takeoff[msg.target_system] += 1
+        elif kind == "COMMAND_LONG" and msg.command == 400 and msg.param1 == 0:
+            disarm[msg.target_system] += 1
+    return {"ever": ever, "last_armed": last_armed, "landed": landed, "takeoff": takeoff, "disarm": disarm}
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("after", ["sim_started", "connected", "arm", "takeoff_agent_1", "offboard", "mission_start"])
+def test_sigint_at_any_phase_is_logged_and_lands_exactly_the_armed(tmp_path, runs, after):
+    """SIGINT to the run's process group as soon as the log shows `after` (lockstep: the phase it lands
+    in varies; the log says which): logged once, exit 130, and judged from the tlog alone, every vehicle
+    that was ever armed is on the ground or disarmed at the end (released, i.e. disarmed, if no take-off
+    was sent to it) and is `landed` in the outcome; every other one is `not_armed`."""
+    run = GcsRun(tmp_path / "run")
+    runs.append(run)
+    _wait(run, _has_event(run, after), 200, f"the {after} event")
+    os.killpg(run.proc.pid, signal.SIGINT)  # the run is its own session: only gcs run gets it
+    rc = run.wait(timeout=150)
+    stop, outcome = _interrupted(run, rc, "SIGINT")
+    print(f"SIGINT after {after}: honoured during {stop['phase']}, exit {rc}, outcome {outcome['message']}")
+    assert rc == 130, run.text()
+    truth = _tlog_truth(run.log / "mission.tlog")
+    armed = sorted(s - 1 for s in truth["ever"])  # agent k is system k + 1
+    assert outcome["landed"] == armed, (outcome, truth)
+    assert outcome["not_armed"] == sorted(set(range(4)) - set(armed)), (outcome, truth)
+    assert not (outcome["lost"] or outcome["held"] or outcome["not_landed"]), outcome
+    for s in truth["ever"]:
+        assert not truth["last_armed"][s] or truth["landed"].get(s) == 1, (s, truth)
+        if not truth["takeoff"][s]:
+            assert truth["disarm"][s] >= 1 and not truth["last_armed"][s], (s, truth)  # released
+    if stop["phase"] != "mission":
+        assert not [r for r in run.records() if r.get("type") == "step"]
+
+
+# --- the landing after a stop, on fake vehicles: which are released, landed, left alone, lost ------------
+
+class _FakeVehicle:
+    """What `Flight.land` reads of a vehicle; it accepts every command at once (a silent one hears none)."""
+
+    def __init__(self, agent_id: int, armed: bool, on_ground: bool, silent: bool = False):
+        from types import SimpleNamespace
+
+        from gcs.run.link import LANDED_ON_GROUND
+
+        self.ground = LANDED_ON_GROUND
+        self.agent_id, self.sysid, self.url, self.autopilot, self.silent = agent_id, agent_id + 1, "fake", 1, silent
+        self.tel = SimpleNamespace(armed=armed, landed_state=LANDED_ON_GROUND if on_ground else 2, heartbeat_t=0.0)
+        self.acks: dict = {}
+        self.sent: list[tuple[int, tuple]] = []
+
+    def heartbeat_age(self, t: float) -> float:
+        return 99.0 if self.silent else 0.1
+
+    def ack_marker(self, compid: int, cmd: int) -> int:
+        return self.acks.get((compid, cmd), (0, 0))[1]
+
+    def send_command(self, cmd, params=(), compid=None, confirmation=0) -> None:
+        params = tuple(float(p) for p in params)
+        self.sent.append((int(cmd), params))
+        if self.silent:
+            return
+        c = self.autopilot if compid is None else compid
+        self.acks[(c, int(cmd))] = (0, self.ack_marker(c, int(cmd)) + 1)  # MAV_RESULT_ACCEPTED
+        if int(cmd) == 400 and params[0] == 0:
+            self.tel.armed = False
+        elif int(cmd) == 21:
+            self.tel.landed_state = self.ground
+
+
+class _FakeLinks:
+    def __init__(self, vehicles):
+        self.vehicles = vehicles
+
+    def poll(self, t: float) -> int:
+        return 0
+
+
+class _FakeClock:
+    lockstep = False
+
+    def __init__(self):
+        self.t = 100.0
+
+    def now(self) -> float:
+        return self.t
+
+    def wait(self, dt: float) -> None:
+        self.t += max(dt, 0.0)
+
+
+def test_landing_releases_the_armed_on_the_ground_and_leaves_the_never_armed_alone():
+    """Agents 0 and 2 were armed (2's HEARTBEAT does not say so yet: a stop right after the arm's ack)
+    and never sent off the ground: released (disarmed), no hold or land. Agent 1 climbs: held, then
+    landed. Agent 3 was never armed: nothing is sent to it. Agent 4 took off and its link is dead: lost,
+    nothing sent. The stop request that led to the landing does not cut it short, and stays."""
+    from gcs.mission import load_mission
+    from gcs.run.events import RunEvents, StopRequest
+    from gcs.run.flight import Armed, Flight
+    from gcs.run.settings import run_settings
+
+    m = load_mission(PAPER)
+    vs = [_FakeVehicle(0, True, True), _FakeVehicle(1, True, False), _FakeVehicle(2, False, True),
+          _FakeVehicle(3, False, True), _FakeVehicle(4, True, False, silent=True)]
+    stop = StopRequest()
+    stop.reason = "SIGINT"
+    seen: list[str] = []
+    events = RunEvents(say=seen.append)
+    flight = Flight(m, run_settings(m), _FakeLinks(vs), _FakeClock(), events, stop,
+                    armed=Armed(acked={0, 1, 2, 4}, took_off={1, 4}))
+    landing = flight.land()
+    events.close()
+    assert stop.reason == "SIGINT"
+    assert landing.released == [0, 2] and sorted(landing.landed) == [0, 1, 2], landing
+    assert landing.lost == [4] and not landing.not_landed, landing
+    assert [c for c, _ in vs[0].sent] == [400] and vs[0].sent[0][1][0] == 0 and not vs[0].tel.armed
+    assert [c for c, _ in vs[2].sent] == [400] and not vs[2].tel.armed
+    assert [c for c, _ in vs[1].sent] == [176, 21], vs[1].sent  # hold (DO_SET_MODE), then land
+    assert vs[3].sent == [] and vs[4].sent == []
+    assert any("link lost" in s for s in seen), seen
