@@ -406,3 +406,26 @@ def test_landing_releases_the_armed_on_the_ground_and_leaves_the_never_armed_alo
     assert [c for c, _ in vs[1].sent] == [176, 21], vs[1].sent  # hold (DO_SET_MODE), then land
     assert vs[3].sent == [] and vs[4].sent == []
     assert any("link lost" in s for s in seen), seen
+
+
+@pytest.mark.timeout(300)
+def test_a_second_ctrl_c_during_the_landing_is_logged_and_does_not_cut_it_short(tmp_path, runs):
+    """Ctrl-C mid-mission, then another once the land command was accepted (real time: the descent takes
+    seconds): both logged (`interrupted` in phase mission, then in phase landing, saying the landing went
+    on), every vehicle on the ground, exit 130. On main the second one cut the landing's wait short: an
+    `Interrupted` traceback, exit 1, no outcome (the README said a second Ctrl-C does not interrupt it)."""
+    run = GcsRun(tmp_path / "run", "--speed-up", "1", tty=True)
+    runs.append(run)
+    run.wait_steps(10)
+    run.ctrl_c()
+    _wait(run, _has_event(run, "land"), 120, "the land command accepted")
+    run.ctrl_c()
+    rc = run.wait(timeout=150)
+    out = run.text()
+    assert rc == 130 and "Traceback" not in out, out
+    stops = [e for e in run.events() if e["kind"] == "interrupted"]
+    assert [e["phase"] for e in stops] == ["mission", "landing"], stops
+    assert "landing went on" in stops[1]["message"], stops[1]
+    outcome = next(e for e in run.events() if e["kind"] == "outcome")
+    assert outcome["landed"] == [0, 1, 2, 3], outcome
+    assert _tlog(run.log / "mission.tlog")["landed"] == {1: 1, 2: 1, 3: 1, 4: 1}

@@ -223,10 +223,15 @@ class StopRequest:
 
     def __init__(self):
         self.reason: str | None = None
+        self.late: str | None = None  # a signal that came inside the last `suspended` block (the landing)
+        self._suspended = False
 
     def on_signal(self, signum, frame) -> None:
-        if self.reason is None:
-            self.reason = signal.Signals(signum).name
+        name = signal.Signals(signum).name
+        if self._suspended:
+            self.late = self.late or name
+        elif self.reason is None:
+            self.reason = name
 
     def check(self) -> None:
         if self.reason is not None:
@@ -234,13 +239,15 @@ class StopRequest:
 
     @contextmanager
     def suspended(self) -> Iterator[None]:
-        """Set aside the request made so far inside the block (the stop that led to a landing must not cut it
-        short), and restore it after."""
-        saved, self.reason = self.reason, None
+        """Inside the block no request raises (the stop that led to a landing, or a second Ctrl-C during
+        it, must not cut it short): a signal that comes is kept in `late` for the caller to log, and stands
+        as the request after the block when there was none before."""
+        saved, self._suspended, self.late, self.reason = self.reason, True, None, None
         try:
             yield
         finally:
-            self.reason = saved
+            self._suspended = False
+            self.reason = saved if saved is not None else self.late
 
     @contextmanager
     def installed(self) -> Iterator[None]:

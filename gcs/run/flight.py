@@ -311,7 +311,11 @@ class Flight:
         one still reachable; wait until they report landed (or their link is lost). A stop request (the
         Ctrl-C that led here, or a second one) does not cut it short."""
         with self.stop.suspended():
-            return self._land()
+            out = self._land()
+        if self.stop.late is not None:  # honoured: the landing it asks for was under way, and went on
+            self.events("interrupted", f"{self.stop.late} during the landing: the landing went on to its end",
+                        signal=self.stop.late, clock=self.clock.now())
+        return out
 
     def _land(self) -> Landing:
         s = self.settings
