@@ -189,27 +189,33 @@ def test_the_supervisor_rejects_unsigned_badly_signed_and_replayed_frames():
         check = packer(255, 1, signing_key=key)
         for f in got:  # verifies with the key (and would not with another)
             assert check.parse_buffer(f)[0].get_type() == "HEARTBEAT"
-        # A replay of the vehicle's signed heartbeat is rejected, from any address.
+        # From now on the link is pinned to the vehicle's address: the forger's datagrams are dropped
+        # unparsed and counted as strangers' (issue 18), not rejected one by one.
+        assert links.guards[f"udpin:127.0.0.1:{port}"].peer == vehicle.sock.getsockname()
+        assert links.strangers == 0
+        # A replay of the vehicle's signed heartbeat is rejected, from its own address; from any other one it
+        # is not even parsed.
         v.tel.heartbeat_t = None
         vehicle.send(hb)
         forger.send(hb)
         _poll(links)
-        assert v.tel.heartbeat_t is None and links.rejected == 152
-        # A copy with a far-future timestamp and the old signature: rejected, and it does not block the
-        # genuine stream (pymavlink's own check would have recorded its timestamp before the signature).
+        assert v.tel.heartbeat_t is None and links.rejected == 151 and links.strangers == 1
+        # A copy with a far-future timestamp and the old signature (from the vehicle's address: one who can
+        # write from it): rejected, and it does not block the genuine stream (pymavlink's own check would
+        # have recorded its timestamp before the signature).
         forged = bytearray(_hb_frame(S))
         forged[-12:-6] = (2**48 - 1).to_bytes(8, "little")[:6]
-        forger.send(bytes(forged))
+        vehicle.send(bytes(forged))
         _poll(links)
-        assert links.rejected == 153
+        assert links.rejected == 152
         vehicle.send(_hb_frame(S, armed=False))
         _poll(links)
         assert v.tel.heartbeat_t == 0.0 and not v.tel.armed
         # RADIO_STATUS, which a telemetry radio sends and cannot sign, is let through unsigned.
         R = packer(ord("3"), ord("D"))
-        forger.send(frame(R, R.radio_status_encode(200, 190, 50, 40, 30, 0, 0)))
+        vehicle.send(frame(R, R.radio_status_encode(200, 190, 50, 40, 30, 0, 0)))
         _poll(links)
-        assert links.rejected == 153
+        assert links.rejected == 152 and links.strangers == 1
     finally:
         links.close()
         vehicle.close()
@@ -386,6 +392,7 @@ def test_a_signed_sim_flight_ignores_an_unsigned_client(tmp_path):
            "frames_to_supervisor": sum(a.sent for a in attacker.supervisor), "attacker_heard": heard,
            "mode_or_arming_changes": sum(len(c) for c in changed.values()), "fastest_m_s": round(fastest, 3),
            "limit_m_s": limit, "supervisor_rejected_events": kinds["mavlink_rejected"],
+           "supervisor_strangers_events": kinds["mavlink_strangers"],
            "vehicle_frames_unsigned": unsigned_from_vehicles, "exit": proc.returncode}
     print("SIGNING " + json.dumps(fig))
     assert attacker.rounds >= 20 and fig["frames_to_vehicles"] >= 20 * 7 * 4, fig  # the attack did happen
@@ -393,7 +400,10 @@ def test_a_signed_sim_flight_ignores_an_unsigned_client(tmp_path):
     assert fastest <= limit + 0.15, fig  # no 4.6 m/s hijack
     assert heard == 0, fig  # neither the vehicles nor the supervisor answered the attacker
     assert unsigned_from_vehicles == 0, fig  # every frame the vehicles sent was signed
-    assert kinds["mavlink_rejected"] >= 1 and kinds["vehicle_lost"] == 0 and kinds["error"] == 0, dict(kinds)
+    # The attacker's frames to the supervisor: rejected (unsigned) before its links are pinned to their
+    # vehicles, dropped unparsed as strangers' after (issue 18).
+    assert kinds["mavlink_rejected"] + kinds["mavlink_strangers"] >= 1, dict(kinds)
+    assert kinds["vehicle_lost"] == 0 and kinds["error"] == 0, dict(kinds)
     assert kinds["signing"] == 1 and "signing on" in next(e for e in events if e["kind"] == "signing")["message"]
     sim_log = (log / "agent-sim.log").read_text()
     assert "unsigned COMMAND_LONG" in sim_log and "unsigned SET_POSITION_TARGET_LOCAL_NED" in sim_log

@@ -31,6 +31,17 @@ a `mavlink_rejected` event at most every REJECT_EVENT_PERIOD s per link. A `udpi
 addresses from which a valid frame of one of its vehicles has come (pymavlink answers any sender), so a
 stranger who writes to the supervisor's port gets nothing back. The keys come from `[vehicles]
 signing_key` / `signing_keys` files (`signing_keys_for`); they are never logged.
+
+A UDP link takes frames only from its vehicle (`UdpGuard`, issue 18): once every vehicle of a udpin or
+udpout link has sent a valid frame (signed, with signing on) from one address, the link is pinned to it
+(a `mavlink_pinned` event): the vehicle's datagrams arrive on a socket of their own, `connect()`ed to
+that address, drained within their own budget (MAX_DATAGRAMS_PER_POLL a poll); everyone else's land on
+the connection's socket, where at most STRANGER_READS_PER_POLL a poll are read and dropped unparsed, the
+rest dropped by the kernel, all counted (`Links.strangers`, `mavlink_strangers` events at most every
+REJECT_EVENT_PERIOD s per link, and one when the links close). A flood at the supervisor's ports so
+costs each poll a bounded, small amount of work and cannot crowd the vehicle's own datagrams out of a
+full buffer. A vehicle silent for RELEARN_AFTER s is looked for again (a restart on a new port). TCP and
+serial links are point to point; their frames have the same per-poll budget (MAX_FRAMES_PER_POLL).
 """
 
 from __future__ import annotations
@@ -39,6 +50,9 @@ import errno
 import math
 import os
 import secrets
+import socket
+import struct
+import sys
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
@@ -85,7 +99,12 @@ REQUIRED_SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSO
 
 EventSink = Callable[..., None]  # (kind, message, agent=None, **extra)
 REJECT_EVENT_PERIOD = 5.0  # [s wall] at most one mavlink_rejected event per link this often
-MAX_DATAGRAMS_PER_POLL = 1000  # per UDP connection and poll: a flood cannot hold the run in poll()
+MAX_DATAGRAMS_PER_POLL = 1000  # the vehicle's datagrams read per UDP connection and poll (its own budget)
+MAX_FRAMES_PER_POLL = 2000  # messages read per TCP or serial connection and poll
+STRANGER_READS_PER_POLL = 256  # datagrams from other addresses read (unparsed, counted) per pinned link and poll
+RELEARN_AFTER = 2.0  # [s run clock] a pinned link whose vehicle is silent this long looks for it at a new address
+PINNED_RCVBUF = 1 << 20  # [bytes] asked for the pinned socket's receive buffer (the kernel caps it at rmem_max)
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # Linux: each datagram carries the socket's count of drops
 ACCEPT_UNSIGNED = frozenset({mav.MAVLINK_MSG_ID_RADIO_STATUS})  # what a radio sends and cannot sign
 SERIAL_QUEUE_MAX = 4096  # [bytes] queued per serial link while the device takes no more; beyond: frames dropped
 SERIAL_EVENT_PERIOD = 5.0  # [s wall] at most one serial_dropped event per link this often
@@ -157,6 +176,99 @@ class SerialConnection(mavutil.mavserial):
             if self._queue_off >= len(head):
                 self._queue.popleft()
                 self._queue_off = 0
+
+
+class UdpGuard:
+    """Who a UDP connection hears: until every vehicle of the link has sent a valid frame (signed with its
+    key when signing is on) from one address, every datagram is parsed (at most MAX_DATAGRAMS_PER_POLL a
+    poll); from then on the link is pinned to that address: a second socket bound to the same local
+    address and `connect()`ed to the vehicle's, to which the kernel hands the vehicle's datagrams only.
+    Whatever anyone else sends lands on the connection's own socket, where at most
+    STRANGER_READS_PER_POLL datagrams a poll are read, counted and dropped unparsed (`strangers`), and the
+    rest are dropped by the kernel when its buffer is full (`overflow`, the socket's SO_RXQ_OVFL count).
+    So a flood costs a poll a bounded, small amount of work and cannot crowd the vehicle's datagrams out
+    of a full buffer. A pinned link whose vehicle has been silent RELEARN_AFTER s (a vehicle restarted
+    on a new port) parses what lands on the connection's socket again (within the strangers' budget) and
+    moves the pin to the address a valid frame of its vehicles comes from. Sends go out of the
+    connection's socket as before (same local address: the vehicle sees one peer)."""
+
+    def __init__(self, conn: Any, sysids: Iterable[int]):
+        self.conn = conn
+        self.sysids = set(sysids)
+        self.heard: dict[int, tuple[str, int]] = {}  # sysid -> address of its last valid frame (before the pin)
+        self.peer: tuple[str, int] | None = None  # the vehicle's address once pinned
+        self.pinned: socket.socket | None = None
+        self.last_genuine = -math.inf  # [s run clock] the last valid frame of the vehicle from the peer
+        self.strangers = 0  # datagrams from other addresses read and dropped unparsed
+        self.overflow = 0  # datagrams the kernel dropped on the connection's socket (its buffer full)
+        self.moves = 0  # times the pin moved to a new address
+        self.reported = (0, -math.inf)  # (strangers + overflow at the last event, wall time of it)
+        if sys.platform.startswith("linux"):
+            try:
+                conn.port.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+            except OSError:
+                pass
+        # (pymavlink sets SO_REUSEADDR on a udpin socket; a udpout one needs it before its first send
+        # binds it, so that the pinned socket can share its port)
+        conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+
+    @property
+    def dropped(self) -> int:
+        return self.strangers + self.overflow
+
+    def heard_valid(self, sysid: int, addr: tuple[str, int], t: float) -> bool:
+        """A valid frame of sysid (one of the link's) came from addr (on the connection's socket). True
+        when the link is to be pinned (or moved) to addr now: every vehicle of the link heard from it."""
+        self.heard[sysid] = addr
+        return self.sysids <= set(self.heard) and set(self.heard.values()) == {addr} and addr != self.peer
+
+    def pin(self, addr: tuple[str, int], t: float) -> None:
+        """From now on the vehicle's datagrams come from addr only, on a socket of their own."""
+        local = self.conn.port.getsockname()
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, PINNED_RCVBUF)
+            except OSError:
+                pass
+            s.bind(local)
+            s.connect(addr)
+            s.setblocking(False)
+        except BaseException:
+            s.close()
+            raise
+        os.set_inheritable(s.fileno(), False)
+        if self.pinned is not None:
+            self.pinned.close()
+            self.moves += 1
+        self.pinned, self.peer, self.last_genuine = s, addr, t
+        self.heard = {}
+        if self.conn.udp_server:  # answer the vehicle only
+            self.conn.clients = {addr}
+            self.conn.clients_last_alive = {addr: time.time()}
+
+    def relearning(self, t: float) -> bool:
+        """Pinned, and the vehicle silent so long that it may have moved."""
+        return self.pinned is not None and t - self.last_genuine > RELEARN_AFTER
+
+    def read_stranger(self) -> tuple[bytes, tuple[str, int]] | None:
+        """One datagram from the connection's own socket (its drop count noted), or None."""
+        try:
+            data, anc, _flags, addr = self.conn.port.recvmsg(65535, socket.CMSG_SPACE(4))
+        except (BlockingIOError, InterruptedError):
+            return None
+        except OSError:  # ICMP port unreachable for an earlier send
+            return b"", ("", 0)
+        for level, kind, value in anc:
+            if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(value) >= 4:
+                self.overflow = max(self.overflow, struct.unpack("=I", value[:4])[0])
+        return data, addr
+
+    def close(self) -> None:
+        if self.pinned is not None:
+            self.pinned.close()
+            self.pinned = None
 
 
 def connection_key(url: str) -> str:
@@ -439,6 +551,7 @@ class Links:
         self.rejected = 0  # frames dropped for want of a valid signature, all connections
         self._rejects: dict[str, list] = {}  # link string -> [count, count at the last event, wall time of it]
         self._serial_seen: dict[str, list] = {}  # serial link -> [dropped at the last event, wall time of it, error]
+        self.guards: dict[str, UdpGuard] = {}  # UDP link string -> who its connection hears
         if signing_keys is not None and len(signing_keys) != len(specs):
             raise LinkError(f"{len(signing_keys)} signing keys for {len(specs)} agents")
         try:
@@ -465,6 +578,8 @@ class Links:
                     v.tlog_held = tlog.held
                 self.by_conn[url][sysid] = v
                 self.vehicles.append(v)
+            self.guards = {url: UdpGuard(conn, self.by_conn[url]) for url, conn in self.conns.items()
+                           if isinstance(conn, mavutil.mavudp)}
         except BaseException:
             self.close()
             raise
@@ -503,7 +618,7 @@ class Links:
             serial = isinstance(conn, SerialConnection)
             if serial:
                 conn.flush()
-            while True:
+            for _ in range(MAX_FRAMES_PER_POLL):  # the vehicle's own budget: a chatty one cannot hold the run
                 try:
                     msg = conn.recv_msg()
                 except (OSError, ValueError) as exc:  # a refused datagram, a garbled frame, a device gone
@@ -563,41 +678,116 @@ class Links:
 
     def _poll_udp(self, url: str, conn, table: dict[int, Vehicle], t: float) -> int:
         """A UDP connection, one datagram at a time (pymavlink's recv_msg cannot say which address a message
-        came from): a udpin link answers only the addresses that delivered a valid frame of its vehicles."""
+        came from), through its `UdpGuard`: before the pin every datagram is parsed (at most
+        MAX_DATAGRAMS_PER_POLL); once pinned, the vehicle's socket is drained within that budget and at most
+        STRANGER_READS_PER_POLL datagrams of others are read and dropped unparsed, counted."""
+        g = self.guards[url]
         n = 0
+        if g.pinned is None:
+            for _ in range(MAX_DATAGRAMS_PER_POLL):
+                got = g.read_stranger()
+                if got is None:
+                    break
+                if got[0]:
+                    n += self._datagram(url, conn, table, g, *got, t)
+            self._report_strangers(url, g)
+            return n
         for _ in range(MAX_DATAGRAMS_PER_POLL):
+            sock = g.pinned
+            if sock is None:
+                break
             try:
-                data, addr = conn.port.recvfrom(65535)
+                data = sock.recv(65535)
             except (BlockingIOError, InterruptedError):
                 break
-            except ConnectionRefusedError:  # ICMP port unreachable for an earlier send: nobody there yet
+            except ConnectionRefusedError:  # ICMP port unreachable for an earlier send: nobody there now
                 continue
             except OSError as exc:
                 self.events("link_error", f"{url}: {exc}")
                 break
-            if conn.first_byte:
-                conn.auto_mavlink_version(data)
-            mav_ = conn.mav
-            try:
-                msgs = parse_datagram(mav_, data)
-            except Exception as exc:  # pymavlink raises a variety of errors on hostile input
-                msgs = []
-                self.events("link_error", f"{url}: unparseable datagram from {addr}: {exc}")
-            # A datagram holds whole frames: whatever is left of one does not continue in the next.
-            mav_.buf, mav_.buf_index, mav_.expected_length = bytearray(), 0, 8
-            ours = False
-            # (not pymavlink's post_message: its per-system message table and loss counts are read by nobody
-            # here; 2.6 us a message, about 0.4 ms of a 32-vehicle control step)
-            for msg in msgs:
-                if self._use(url, conn, table, msg, t):
-                    n += 1
-                    ours = ours or msg.get_srcSystem() in table
-            if conn.udp_server:
-                if ours and addr not in conn.clients:
-                    conn.clients.add(addr)
-                if ours:
-                    conn.clients_last_alive[addr] = time.time()
+            assert g.peer is not None
+            n += self._datagram(url, conn, table, g, data, g.peer, t)
+        relearn = g.relearning(t)
+        for _ in range(STRANGER_READS_PER_POLL):
+            got = g.read_stranger()
+            if got is None:
+                break
+            data, addr = got
+            if not data:
+                continue
+            if addr == g.peer or relearn:  # the vehicle's, queued before the pin; or a vehicle gone quiet
+                n += self._datagram(url, conn, table, g, data, addr, t)
+            else:
+                g.strangers += 1
+        self._report_strangers(url, g)
         return n
+
+    def _datagram(self, url: str, conn, table: dict[int, Vehicle], g: UdpGuard, data: bytes, addr: tuple[str, int],
+                  t: float) -> int:
+        """One datagram from addr, parsed: its valid frames used; a valid frame of one of the link's vehicles
+        from an address it is not pinned to may pin (or move) it there. Returns the valid messages."""
+        if conn.first_byte:
+            conn.auto_mavlink_version(data)
+        mav_ = conn.mav
+        try:
+            msgs = parse_datagram(mav_, data)
+        except Exception as exc:  # pymavlink raises a variety of errors on hostile input
+            msgs = []
+            self.events("link_error", f"{url}: unparseable datagram from {addr}: {exc}")
+        # A datagram holds whole frames: whatever is left of one does not continue in the next.
+        mav_.buf, mav_.buf_index, mav_.expected_length = bytearray(), 0, 8
+        n = 0
+        ours: int | None = None
+        # (not pymavlink's post_message: its per-system message table and loss counts are read by nobody
+        # here; 2.6 us a message, about 0.4 ms of a 32-vehicle control step)
+        for msg in msgs:
+            if self._use(url, conn, table, msg, t):
+                n += 1
+                if msg.get_srcSystem() in table:
+                    ours = msg.get_srcSystem()
+        if ours is None:
+            return n
+        if addr == g.peer:
+            g.last_genuine = t
+        elif g.heard_valid(ours, addr, t):
+            moved = g.pinned is not None
+            try:
+                g.pin(addr, t)
+            except OSError as exc:
+                self.events("link_error", f"{url}: cannot listen to {addr[0]}:{addr[1]} alone: {exc}")
+                return n
+            agent = next(iter(table.values())).agent_id if len(table) == 1 else None
+            self.events("mavlink_pinned", f"{url}: system(s) {', '.join(map(str, sorted(table)))} "
+                        + ("moved to" if moved else "heard at") + f" {addr[0]}:{addr[1]}: from now on only that "
+                        "address's datagrams are parsed; others are counted and dropped unread", agent=agent,
+                        peer=f"{addr[0]}:{addr[1]}", moved=moved)
+        if conn.udp_server and g.pinned is None:
+            conn.clients.add(addr)
+            conn.clients_last_alive[addr] = time.time()
+        return n
+
+    @property
+    def strangers(self) -> int:
+        """Datagrams from addresses other than their vehicle's, dropped unparsed (all links; with the kernel's
+        drops on the links' sockets)."""
+        return sum(g.dropped for g in self.guards.values())
+
+    def _report_strangers(self, url: str, g: UdpGuard, force: bool = False) -> None:
+        """A `mavlink_strangers` event when datagrams from other addresses were dropped: at once for the
+        first, then at most every REJECT_EVENT_PERIOD s per link (`force`: now, if any are new)."""
+        total = g.dropped
+        last, when = g.reported
+        now = time.monotonic()
+        if total <= last or not (force or now - when >= REJECT_EVENT_PERIOD):
+            return
+        g.reported = (total, now)
+        table = self.by_conn.get(url, {})
+        agent = next(iter(table.values())).agent_id if len(table) == 1 else None
+        peer = f"{g.peer[0]}:{g.peer[1]}" if g.peer else "not heard yet"
+        self.events("mavlink_strangers", f"{url}: {total - last} datagram(s) from addresses other than the "
+                    f"vehicle's ({peer}) dropped unparsed; {total} so far on this link ({g.strangers} read and "
+                    f"counted, {g.overflow} dropped by the kernel with the socket's buffer full)", agent=agent,
+                    count=total, read=g.strangers, overflow=g.overflow, peer=peer)
 
     def _rejected(self, url: str, conn, msg) -> None:
         self.rejected += 1
@@ -639,6 +829,14 @@ class Links:
         return n
 
     def close(self) -> None:
+        for url, g in self.guards.items():
+            try:
+                g.read_stranger()  # (the kernel's drop count comes with a datagram)
+                self._report_strangers(url, g, force=True)
+            except Exception:
+                pass
+            g.close()
+        self.guards = {}
         for conn in self.conns.values():
             try:
                 conn.close()
