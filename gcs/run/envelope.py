@@ -11,6 +11,14 @@ mission's limits:
   to the boundary, nothing at or beyond it). Non-finite input is refused (None).
 - `check_state(position, env)`: None inside the envelope (altitude range and geofence, each widened by
   `margin`), else the reason. The supervisor holds a vehicle outside it.
+- Separation (`env.separation` [m], `[vehicles] separation`, 0 = off): with the other vehicles' world
+  positions (`clamp_command(..., others=...)`, shape=(k, 3) [m]), the velocity closing on any of them is
+  limited to SEPARATION_GAIN x the distance left above the separation distance (3-D, nothing at or
+  within it); the cut is reported in `Clamped.separation` (the other's index, the distance, the closing
+  speed commanded), for which the supervisor holds the vehicle. `separation_breach(position, others,
+  env)`: the nearest other vehicle closer than the separation distance, if any (the last resort: the
+  supervisor holds a vehicle found there). The controller's own separation barrier (`[limits]
+  min_separation`, the QP's soft rows) stays: this is the supervisor's, whatever the controller commands.
 
 The brake is looser than the controller's own barriers (limits_gain 1/s in the paper's mission): a
 correct controller is never braked, only a wrong one.
@@ -25,9 +33,13 @@ import numpy as np
 
 from gcs.core.controller import Limits
 
-__all__ = ["BRAKE_GAIN", "Clamped", "Envelope", "check_state", "clamp_command", "fence_distance"]
+__all__ = ["BRAKE_GAIN", "SEPARATION_GAIN", "Clamped", "Envelope", "SeparationCut", "check_state", "clamp_command",
+           "fence_distance", "separation_breach"]
 
 BRAKE_GAIN = 4.0  # [1/s] outward velocity allowed per metre left to the envelope's boundary
+# [1/s] closing velocity allowed per metre left above the separation distance: at the speed limit v the cut
+# starts v / SEPARATION_GAIN above it (1 m at 1 m/s), room enough for a held vehicle to stop before it
+SEPARATION_GAIN = 1.0
 _TOL = 1e-6  # relative excess below which a clamp is numerical noise (the QP's tolerance), not reported
 
 
@@ -41,6 +53,7 @@ class Envelope:
     polygon: np.ndarray
     margin: float
     dt: float
+    separation: float = 0.0  # [m] no two vehicles closer than this (0: off)
 
     def __post_init__(self) -> None:
         # The polygon's edge lines as plain floats (a0, a1, n0, n1: a point on the line and the outward unit
@@ -52,11 +65,21 @@ class Envelope:
         object.__setattr__(self, "_fence_lines", _lines(ccw))
 
     @classmethod
-    def of(cls, limits: Limits, polygon: np.ndarray, margin: float, dt: float) -> Envelope:
+    def of(cls, limits: Limits, polygon: np.ndarray, margin: float, dt: float, separation: float = 0.0) -> Envelope:
         poly = np.asarray(polygon, dtype=float).reshape(-1, 2)
         if _signed_area(poly) < 0:
             poly = poly[::-1].copy()
-        return cls(limits, poly, float(margin), float(dt))
+        return cls(limits, poly, float(margin), float(dt), float(separation))
+
+
+@dataclass(frozen=True)
+class SeparationCut:
+    """The separation brake acted: the command closed on `other` (its index in `others`) at `closing` [m/s]
+    at `distance` [m] (3-D), more than SEPARATION_GAIN x (distance - separation) allows."""
+
+    other: int
+    distance: float
+    closing: float
 
 
 @dataclass(frozen=True)
@@ -70,6 +93,7 @@ class Clamped:
     focal: float
     notes: tuple[str, ...]
     braked: tuple[str, ...] = ()
+    separation: SeparationCut | None = None  # the separation brake acted (the nearest such other vehicle)
 
     @property
     def u(self) -> np.ndarray:
@@ -198,14 +222,72 @@ def _brake(v: np.ndarray, position: np.ndarray, env: Envelope, notes: list[str])
     return v
 
 
-def clamp_command(u, focal: float, env: Envelope, position=None) -> Clamped | None:
+def _finite_rows(others) -> np.ndarray:
+    o = np.asarray(others, dtype=float).reshape(-1, 3)
+    return o[np.isfinite(o).all(axis=1)]
+
+
+def separation_breach(position, others, env: Envelope) -> tuple[int, float] | None:
+    """(index in others, distance [m]) of the nearest other vehicle closer than env.separation to the
+    vehicle at `position` (world x, y, z [m]); others: shape=(k, 3) world positions [m]; None if there is
+    none (or separation is off)."""
+    if env.separation <= 0 or others is None:
+        return None
+    o = np.asarray(others, dtype=float).reshape(-1, 3)
+    if not len(o):
+        return None
+    d = np.linalg.norm(o - np.asarray(position, dtype=float)[None, :3], axis=1)
+    d[~np.isfinite(d)] = math.inf
+    k = int(np.argmin(d))
+    return (k, float(d[k])) if d[k] < env.separation else None
+
+
+def _separate(v: np.ndarray, position: np.ndarray, others, env: Envelope, notes: list[str]
+              ) -> tuple[np.ndarray, SeparationCut | None]:
+    """The velocity closing on each other vehicle limited to SEPARATION_GAIN x (distance - separation), 0 at
+    or within it; the cut of the nearest vehicle it acted for."""
+    o = np.asarray(others, dtype=float).reshape(-1, 3)
+    if env.separation <= 0 or not len(o):
+        return v, None
+    rel = o - position[None, :]
+    d = np.linalg.norm(rel, axis=1)
+    band = env.separation + float(np.linalg.norm(v)) / SEPARATION_GAIN
+    near = np.flatnonzero(np.isfinite(d) & (d < band) & (d > 0))
+    if not len(near):
+        return v, None
+    v = v.copy()
+    cut: SeparationCut | None = None
+    for _ in range(3):  # removing the closing part toward one can add some toward another
+        changed = False
+        for k in near[np.argsort(d[near])].tolist():
+            unit = rel[k] / d[k]
+            closing = float(v @ unit)
+            allowed = SEPARATION_GAIN * max(float(d[k]) - env.separation, 0.0)
+            if closing > allowed + 1e-12:
+                if cut is None or d[k] < cut.distance:
+                    cut = SeparationCut(k, float(d[k]), closing)
+                v = v - (closing - allowed) * unit
+                changed = True
+        if not changed:
+            break
+    else:
+        v = np.zeros(3)  # several vehicles all around: stop rather than close on one
+    if cut is not None:
+        notes.append(f"closing {cut.closing:.2f} m/s on a vehicle {cut.distance:.2f} m away braked (separation "
+                     f"{env.separation:g} m)")
+    return v, cut
+
+
+def clamp_command(u, focal: float, env: Envelope, position=None, others=None) -> Clamped | None:
     """u = (vx, vy, vz, dlambda/dt) -> the command the vehicle may get; focal: the focal length last
     commanded (where the zoom target starts); position: the vehicle's world (x, y, z) for the brake, or
-    None. None (refused) if u or focal are not finite."""
+    None; others: the other vehicles' world positions, shape=(k, 3) [m], for the separation brake (None:
+    none). None (refused) if u or focal are not finite."""
     uu = np.asarray(u, dtype=float)
     if uu.shape != (4,) or not all(map(math.isfinite, uu.tolist())) or not math.isfinite(focal):
         return None
     notes: list[str] = []
+    cut: SeparationCut | None = None
     v = uu[:3].copy()
     h = float(np.hypot(v[0], v[1]))
     if h > env.limits.speed:
@@ -224,8 +306,13 @@ def clamp_command(u, focal: float, env: Envelope, position=None) -> Clamped | No
     before = len(notes)
     if position is not None:
         p = np.asarray(position, dtype=float)
-        if p.shape == (3,) and all(map(math.isfinite, p.tolist())) and not _brake_idle(v, p, env):
+        finite = p.shape == (3,) and all(map(math.isfinite, p.tolist()))
+        if finite and not _brake_idle(v, p, env):
             v = _brake(v, p, env, notes)
+        if finite and others is not None and env.separation > 0:
+            v, cut = _separate(v, p, _finite_rows(others), env, notes)
+            if cut is not None:  # (what the separation brake left never leaves the fence: it only slows)
+                v = _brake(v, p, env, notes) if not _brake_idle(v, p, env) else v
     braked = tuple(notes[before:])
     target = focal + rate * env.dt
     lo, hi = env.limits.focal_min, env.limits.focal_max
@@ -234,4 +321,4 @@ def clamp_command(u, focal: float, env: Envelope, position=None) -> Clamped | No
             notes.append(f"focal length {target:.3g} outside the lens range [{lo:g}, {hi:g}]")
         target = min(max(target, lo), hi)
         rate = (target - focal) / env.dt if env.dt > 0 else 0.0
-    return Clamped(v, float(rate), float(target), tuple(notes), braked)
+    return Clamped(v, float(rate), float(target), tuple(notes), braked, cut)

@@ -33,6 +33,12 @@
     connect_timeout = 10.0     # [s] first HEARTBEAT and valid telemetry of every vehicle
     envelope_margin = 0.5      # [m] a vehicle below z_min, above z_max or outside the geofence (the domain
                                #   polygon) by more than this is marked inactive and held
+    separation = 1.0           # [m] no two vehicles closer (3-D) than this, about twice a vehicle's size (an
+                               #   X500-class quad is 0.5 m across): the envelope brakes a vehicle commanded
+                               #   to close on another within it (SEPARATION_GAIN x the distance left) and
+                               #   holds it, and holds one found within it (0 = off). By default 1.0 m, or
+                               #   limits.min_separation when that is on and smaller; a value above an active
+                               #   limits.min_separation, or agents starting closer than it, are refused
     position_timeout = 1.0     # [s] LOCAL_POSITION_NED older than this while the HEARTBEAT still comes (one
                                #   0.25 s old, or two, since the last position): the vehicle is marked
                                #   inactive (stale) and held
@@ -53,6 +59,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from gcs.mission import Mission, check_value, key_error
 from protocol.geodesy import GeoOrigin
 from protocol.mavlink import AUTOPILOT_COMPID, CAMERA_COMPID
@@ -65,7 +73,8 @@ _VEHICLES: dict[str, Any] = {"sysids": [], "autopilot_compid": AUTOPILOT_COMPID,
                              "start_tolerance": 0.15, "focal_tolerance": 0.05, "takeoff_timeout": 60.0,
                              "land_timeout": 90.0, "connect_timeout": 10.0, "envelope_margin": 0.5,
                              "position_timeout": 1.0, "tracking_window": 1.0, "tracking_tolerance": 0.5,
-                             "signing_key": "", "signing_keys": []}
+                             "signing_key": "", "signing_keys": [], "separation": None}
+SEPARATION = 1.0  # [m] [vehicles] separation by default: about twice a vehicle's size
 
 
 # --- value checks: the mission loader's own (gcs.mission.check_value, key_error), plus ranges ------------
@@ -125,6 +134,7 @@ class RunSettings:
     connect_timeout: float = 10.0
     future_tolerance: float = 0.5
     envelope_margin: float = 0.5
+    separation: float = SEPARATION  # [m] 3-D, between any two vehicles (0: off)
     position_timeout: float = 1.0
     tracking_window: float = 1.0
     tracking_tolerance: float = 0.5
@@ -182,6 +192,7 @@ def run_settings(m: Mission) -> RunSettings:
                     "tls_certificate and tls_private_key go together (the router's certificate and its key)")
     if len(set(sysids)) != len(sysids):
         raise key_error("vehicles.sysids", sysids, "system ids must be unique")
+    separation = _separation(m, veh["separation"])
     return RunSettings(
         zenoh_port=_int("network.zenoh_port", net["zenoh_port"], 0, 65535), zenoh_host=host,
         link_timeout=_pos("network.link_timeout", net["link_timeout"]),
@@ -200,9 +211,33 @@ def run_settings(m: Mission) -> RunSettings:
         connect_timeout=_pos("vehicles.connect_timeout", veh["connect_timeout"]),
         future_tolerance=_within("network.future_tolerance", net["future_tolerance"], 0, 3600, "s"),
         envelope_margin=_within("vehicles.envelope_margin", veh["envelope_margin"], 0, 100, "m", positive=False),
+        separation=separation,
         position_timeout=_within("vehicles.position_timeout", veh["position_timeout"], 0, 60, "s"),
         tracking_window=_within("vehicles.tracking_window", veh["tracking_window"], 0, 60, "s"),
         tracking_tolerance=_within("vehicles.tracking_tolerance", veh["tracking_tolerance"], 0, 100, "m/s",
                                    positive=False),
         signing_key=key, signing_keys=tuple(keys), **paths,
     )
+
+
+def _separation(m: Mission, given: Any) -> float:
+    """[vehicles] separation: given, or the default (SEPARATION, or limits.min_separation when that is on and
+    smaller); refused above an active limits.min_separation (the controller's barrier lets them come that
+    close: the supervisor would hold honest vehicles) and when two agents start closer than it."""
+    qp = float(m.limits.min_separation)
+    if given is None:
+        sep = min(SEPARATION, qp) if qp > 0 else SEPARATION
+    else:
+        sep = _within("vehicles.separation", given, 0, 1e4, "m", positive=False)
+        if qp > 0 and sep > qp:
+            raise key_error("vehicles.separation", given, f"must be at most limits.min_separation = {qp:g} m (the "
+                            "controllers' own separation barrier)")
+    if sep > 0 and m.n > 1:
+        p = np.array([a.position for a in m.agents], dtype=float)
+        dist = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(len(p)) * 1e300
+        i, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
+        if dist[i, j] < sep:
+            raise key_error("vehicles.separation", sep if given is None else given,
+                            f"agents {m.agents[i].id} and {m.agents[j].id} start {dist[i, j]:.3g} m apart"
+                            + (" (the default; set it lower, or 0 for off)" if given is None else ""))
+    return sep

@@ -50,7 +50,7 @@ from protocol.zenoh_keys import agent_command_key, agent_state_key, alive_key, c
 
 from .agent import AgentController
 from .bus import EPS, Bus
-from .envelope import Envelope, check_state, clamp_command
+from .envelope import Envelope, check_state, clamp_command, separation_breach
 from .events import RunEvents, RunSummary, StopRequest
 from .link import LANDED_ON_GROUND, Vehicle
 from .operator import HELP, OperatorCommand, OperatorInput
@@ -65,7 +65,7 @@ OFFBOARD_GAP = 0.5  # [s] a vehicle that leaves OFFBOARD longer than this after 
 ADMIT_STREAM = 0.3  # [s] hold setpoints streamed to a vehicle being re-admitted before OFFBOARD (PX4 needs them)
 # What the supervisor does with a vehicle marked inactive, by reason.
 ACTIONS = {"link": "none", "disarmed": "none", "failsafe": "none", "taken_over": "leave", "stale": "hold",
-           "envelope": "hold", "not_following": "hold"}
+           "envelope": "hold", "not_following": "hold", "separation": "hold"}
 
 
 class CommandInbox:
@@ -207,7 +207,8 @@ class ControlStep:
         self.shadow = shadow
         self.operator = operator
         self._operator_dropped = 0
-        self.env = Envelope.of(m.limits, m.polygon, settings.envelope_margin, m.dt)
+        self.env = Envelope.of(m.limits, m.polygon, settings.envelope_margin, m.dt,
+                               separation=getattr(settings, "separation", 0.0))
         self.grid = m.grid()
         self.ids = m.ids
         # An agent's row keeps its last state once it is lost: the log still places it.
@@ -316,6 +317,13 @@ class ControlStep:
             return None
         if why is not None:
             return "envelope", f"outside the envelope: {why}"
+        ids, others = self._others(v) if self.env.separation > 0 else ([], None)
+        breach = separation_breach(pos, others, self.env)
+        if breach is not None:
+            j, d = ids[breach[0]], breach[1]
+            self._separation_event(v.agent_id, j, d)
+            return "separation", (f"{d:.2f} m from agent {j}, closer than the separation distance "
+                                  f"{self.env.separation:g} m")
         if len(w.sent) == w.sent.maxlen and s.tracking_tolerance > 0:  # after TRACKING_LAG of the mission
             vx, vy, vz = vel.tolist()
             w.errors.append(min(math.sqrt((vx - cx) ** 2 + (vy - cy) ** 2 + (vz - cz) ** 2) for cx, cy, cz in w.sent))
@@ -327,6 +335,27 @@ class ControlStep:
                                              f"average over {s.tracking_window:g} s (tracking_tolerance "
                                              f"{s.tracking_tolerance:g} m/s)")
         return None
+
+    def _others(self, v: Vehicle) -> tuple[list[int], np.ndarray]:
+        """The agent ids and world positions, shape=(k, 3) [m], of every other vehicle with a position that is
+        not on the ground (active or not: a held or lost vehicle is still in the air where it was last seen)."""
+        ids, rows = [], []
+        for o in self.vehicles:
+            if o is v or o.tel.landed_state == LANDED_ON_GROUND:
+                continue
+            world = o.world()
+            if world is not None:
+                ids.append(o.agent_id)
+                rows.append(world[0])
+        return ids, np.array(rows, dtype=float).reshape(-1, 3)
+
+    def _separation_event(self, aid: int, other: int, distance: float, closing: float | None = None) -> None:
+        """A `separation_hold` event: both agents, their distance [m], the closing speed commanded [m/s] (None:
+        found closer than the separation distance)."""
+        how = "closer than" if closing is None else f"commanded toward it at {closing:.2f} m/s, within the band of"
+        self.events("separation_hold", f"agent {aid}: {distance:.2f} m from agent {other}, {how} the separation "
+                    f"distance {self.env.separation:g} m: held", agent=aid, other=other, distance=round(distance, 4),
+                    closing=None if closing is None else round(closing, 4), separation=self.env.separation)
 
     def _check(self, t: float, now: float) -> None:
         for v in self.vehicles:
@@ -438,6 +467,11 @@ class ControlStep:
         why = None if world is None else check_state(world[0], self.env)
         if world is None or why is not None:
             return f"outside the envelope: {why}"
+        ids, others = self._others(v) if self.env.separation > 0 else ([], None)
+        breach = separation_breach(world[0], others, self.env)
+        if breach is not None:
+            return (f"{breach[1]:.2f} m from agent {ids[breach[0]]}, closer than the separation distance "
+                    f"{self.env.separation:g} m")
         return None
 
     def _admissions(self, t: float, now: float) -> None:
@@ -561,7 +595,8 @@ class ControlStep:
                 self.events("no_command", f"agent {aid}: no command for t = {t:.2f} s; no setpoint sent", agent=aid)
                 continue
             w = v.world()
-            out = clamp_command(c.u, self.focal[aid], self.env, None if w is None else w[0])
+            ids, others = self._others(v) if self.env.separation > 0 else ([], None)
+            out = clamp_command(c.u, self.focal[aid], self.env, None if w is None else w[0], others)
             if out is None:
                 self.inbox.refused += 1
                 self.events("command_refused", f"agent {aid}: command for t = {t:.2f} s not finite; no setpoint "
@@ -573,6 +608,17 @@ class ControlStep:
                             + "; ".join(out.notes) + f" ({sm.setpoints_clamped} so far)", agent=aid,
                             u=list(c.u), sent=out.u.tolist())
             self._brake_transition(aid, t, out.braked)
+            if out.separation is not None and not self.shadow:
+                # Commanded to close on another vehicle within the separation band: stopped (a zero setpoint at
+                # once) and held (AUTO.LOITER), whatever its controller says next.
+                j, cut = ids[out.separation.other], out.separation
+                v.send_setpoint(np.zeros(3), int(now * 1000), self.focal[aid])
+                self.watch[aid].last_setpoint = now
+                self._separation_event(aid, j, cut.distance, cut.closing)
+                self.lose(v, "separation", f"commanded toward agent {j} at {cut.closing:.2f} m/s {cut.distance:.2f} m "
+                          f"from it (separation {self.env.separation:g} m)", t=t, now=now)
+                grad[a], u_nom[a] = c.grad, c.u_nom
+                continue
             if not self.shadow:
                 v.send_setpoint(out.velocity, int(now * 1000), out.focal)
                 watch = self.watch[aid]
