@@ -8,10 +8,13 @@ each command through the envelope (`envelope.clamp_command`), then one velocity 
 command per vehicle -> the team's coverage cost and holes on the newest states, one log line.
 
 What the supervisor does with a vehicle it marks inactive depends on why (`ACTIONS`): a vehicle out of
-the envelope, with a stale position, or not following its setpoints is held (AUTO.LOITER, sent without
-blocking the loop and retried); a disarmed one or one without a link cannot be commanded; one in its
-own offboard-loss failsafe is left to it until the landing; one taken over (its mode changed by
-someone else while our setpoints streamed) is left to whoever took it, and not landed by us.
+the envelope, with a stale position, not following its setpoints, or too close to another (separation:
+its command closed on another vehicle within the envelope's separation band, when it is also sent a
+zero-velocity setpoint at once, or it was found closer than `[vehicles] separation`; a `separation_hold`
+event names both) is held (AUTO.LOITER, sent without blocking the loop and retried); a disarmed one or
+one without a link cannot be commanded; one in its own offboard-loss failsafe is left to it until the
+landing; one taken over (its mode changed by someone else while our setpoints streamed) is left to
+whoever took it, and not landed by us.
 
 Re-admission is the operator's act alone (`admit K` typed into the terminal, gcs/run/operator.py): an
 inactive vehicle that is armed, in the air, heard, with a fresh position and inside the envelope gets
