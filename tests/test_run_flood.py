@@ -1,15 +1,15 @@
 """A sender with no key floods the supervisor's own MAVLink ports while `gcs run --sim` flies (signed).
 
-A real `gcs run missions/paper.toml --sim` (agent-sim child, lockstep, signing on with a throw-away key)
-and a real flooding process: one Python process that writes unsigned HEARTBEAT + LOCAL_POSITION_NED
-frames for every system id of the team, as fast as it can, to each of the supervisor's client ports
-(`client_ports` of the `sim_started` event), from the moment the simulator is up until the run ends
-(bounded: FLOOD_FRAMES datagrams, FLOOD_SECONDS s). On main before issue 18 the supervisor parsed every
-one of them: at 23.6k datagrams/s one vehicle was lost, at 209k/s the run exited 1 ("lost (no HEARTBEAT
-for 3.5 s)").
+A real `gcs run missions/paper.toml --sim` (agent-sim child, lockstep and real time `--speed-up 1`,
+signing on with a throw-away key) and a real flooding process: one Python process that writes unsigned
+HEARTBEAT + LOCAL_POSITION_NED frames for every system id of the team, as fast as it can, to each of the
+supervisor's client ports (`client_ports` of the `sim_started` event), from the moment the simulator
+is up until the run ends (bounded: FLOOD_FRAMES datagrams, FLOOD_SECONDS s). On main before issue 18 the
+supervisor parsed every one of them: at 23.6k datagrams/s one vehicle was lost, at 209k/s the run
+exited 1 ("lost (no HEARTBEAT for 3.5 s)").
 
 What must hold: the mission completes, exit 0, every vehicle landed, none marked inactive; the flood is
-reported as datagrams from strangers dropped (a `mavlink_strangers` event, the summary's count), not
+reported as datagrams from strangers dropped (`mavlink_strangers` events with their count), not
 parsed. The test prints one `FLOOD_GCS {...}` line with the figures (datagrams sent, their rate, exit
 status, vehicles lost). Loopback only; no wall-time assertion.
 """
@@ -21,6 +21,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+import pytest
 
 from tests.simtools.gcsrun import GcsRun
 
@@ -57,8 +59,9 @@ print(json.dumps({"sent": sent, "seconds": took, "rate": sent / took if took > 0
 """
 
 
-def test_an_unsigned_flood_of_the_supervisors_ports_costs_the_team_nothing(tmp_path: Path):
-    run = GcsRun(tmp_path / "run", duration=8.0)
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_an_unsigned_flood_of_the_supervisors_ports_costs_the_team_nothing(tmp_path: Path, clock: str):
+    run = GcsRun(tmp_path / "run", *(["--speed-up", "1"] if clock == "realtime" else []), duration=8.0)
     flooder = None
     try:
         ev = None
@@ -84,8 +87,8 @@ def test_an_unsigned_flood_of_the_supervisors_ports_costs_the_team_nothing(tmp_p
     lost = sorted({e["agent"] for e in events if e.get("kind") == "vehicle_lost"})
     outcome = next(e for e in events if e.get("kind") == "outcome")
     strangers = [e for e in events if e.get("kind") == "mavlink_strangers"]
-    fig = {"sent": f["sent"], "rate_per_s": round(f["rate"]), "flood_s": round(f["seconds"], 1), "exit": rc,
-           "lost": lost, "landed": outcome["landed"],
+    fig = {"clock": clock, "sent": f["sent"], "rate_per_s": round(f["rate"]), "flood_s": round(f["seconds"], 1),
+           "exit": rc, "lost": lost, "landed": outcome["landed"],
            "strangers_dropped": strangers[-1]["count"] if strangers else 0}
     print("FLOOD_GCS " + json.dumps(fig))
     assert f["sent"] >= 100_000, fig  # a real flood
