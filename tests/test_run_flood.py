@@ -89,7 +89,8 @@ def test_an_unsigned_flood_of_the_supervisors_ports_costs_the_team_nothing(tmp_p
     strangers = [e for e in events if e.get("kind") == "mavlink_strangers"]
     fig = {"clock": clock, "sent": f["sent"], "rate_per_s": round(f["rate"]), "flood_s": round(f["seconds"], 1),
            "exit": rc, "lost": lost, "landed": outcome["landed"],
-           "strangers_dropped": strangers[-1]["count"] if strangers else 0}
+           "strangers_dropped": sum(max(e["count"] for e in strangers if e["agent"] == a)
+                                    for a in {e["agent"] for e in strangers})}
     print("FLOOD_GCS " + json.dumps(fig))
     assert f["sent"] >= 100_000, fig  # a real flood
     assert rc == 0, run.text()
