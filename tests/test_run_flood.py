@@ -41,19 +41,23 @@ for sysid in sysids:  # what each vehicle sends, unsigned, with its system id: t
     p = m.MAVLink(None, srcSystem=sysid, srcComponent=1)
     frames.append(p.heartbeat_encode(2, 12, 1 | 128, 6 << 16, 4).pack(p))
     frames.append(p.local_position_ned_encode(0, 50.0, 50.0, -100.0, 0.0, 0.0, 0.0).pack(p))
-s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-s.bind(("127.0.0.1", 0))
-dests = [("127.0.0.1", port) for port in ports]
+socks = []
+for port in ports:  # one connected socket per port: send() is the cheapest write Python has
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.connect(("127.0.0.1", port))
+    socks.append(s.send)
 sent = 0
 t0 = time.monotonic()
 while sent < count and not stop and time.monotonic() - t0 < seconds:
-    for d in dests:
-        for f in frames:
-            try:
-                s.sendto(f, d)
-                sent += 1
-            except OSError:
-                pass
+    for _ in range(50):
+        for send in socks:
+            for f in frames:
+                try:
+                    send(f)
+                    sent += 1
+                except OSError:  # ECONNREFUSED for an earlier datagram (the port closed at the end)
+                    pass
 took = time.monotonic() - t0
 print(json.dumps({"sent": sent, "seconds": took, "rate": sent / took if took > 0 else 0.0}), flush=True)
 """

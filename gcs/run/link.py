@@ -334,6 +334,13 @@ def signing_keys_for(settings: Any, n: int, *, sim: bool = False, unsigned: bool
     return keys
 
 
+def _lone_unsigned(data: bytes) -> bool:
+    """The datagram is one whole unsigned MAVLink 2 frame of a message that must be signed (not in
+    ACCEPT_UNSIGNED): what a signed link rejects, told from its header alone (a flood's usual datagram)."""
+    return (len(data) >= 12 and data[0] == 0xFD and not data[2] & 1 and len(data) == 12 + data[1]
+            and (data[7] | data[8] << 8 | data[9] << 16) not in ACCEPT_UNSIGNED)
+
+
 def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
@@ -726,6 +733,9 @@ class Links:
                   t: float) -> int:
         """One datagram from addr, parsed: its valid frames used; a valid frame of one of the link's vehicles
         from an address it is not pinned to may pin (or move) it there. Returns the valid messages."""
+        if self.signed and _lone_unsigned(data):  # what parsing would reject, for a fraction of its cost
+            self._rejected(url, conn, None, why="unsigned", src=data[5])
+            return 0
         if conn.first_byte:
             conn.auto_mavlink_version(data)
         mav_ = conn.mav
@@ -789,11 +799,14 @@ class Links:
                     f"counted, {g.overflow} dropped by the kernel with the socket's buffer full)", agent=agent,
                     count=total, read=g.strangers, overflow=g.overflow, peer=peer)
 
-    def _rejected(self, url: str, conn, msg) -> None:
+    def _rejected(self, url: str, conn, msg, why: str | None = None, src: int | None = None) -> None:
+        """One frame rejected for want of a valid signature: `msg` (a BAD_DATA), or `why` and `src` (system
+        id) of a frame refused before parsing."""
         self.rejected += 1
-        why = getattr(conn.mav, "signature_error", None) or "invalid signature"
-        data = bytes(getattr(msg, "data", b"") or b"")
-        src = data[5] if len(data) > 6 and data[0] == 0xFD else (data[3] if len(data) > 4 else None)
+        if why is None:
+            why = getattr(conn.mav, "signature_error", None) or "invalid signature"
+            data = bytes(getattr(msg, "data", b"") or b"")
+            src = data[5] if len(data) > 6 and data[0] == 0xFD else (data[3] if len(data) > 4 else None)
         rec = self._rejects.setdefault(url, [0, 0, -math.inf])
         rec[0] += 1
         now = time.monotonic()
