@@ -40,8 +40,10 @@ the connection's socket, where at most STRANGER_READS_PER_POLL a poll are read a
 rest dropped by the kernel, all counted (`Links.strangers`, `mavlink_strangers` events at most every
 REJECT_EVENT_PERIOD s per link, and one when the links close). A flood at the supervisor's ports so
 costs each poll a bounded, small amount of work and cannot crowd the vehicle's own datagrams out of a
-full buffer. A vehicle silent for RELEARN_AFTER s is looked for again (a restart on a new port). TCP and
-serial links are point to point; their frames have the same per-poll budget (MAX_FRAMES_PER_POLL).
+full buffer. A vehicle silent for RELEARN_AFTER s is looked for again (a restart on a new port). On a
+signed link a datagram that is one unsigned frame (not in ACCEPT_UNSIGNED) is rejected from its header,
+without parsing. TCP and serial links are point to point; their frames have the same per-poll budget
+(MAX_FRAMES_PER_POLL).
 """
 
 from __future__ import annotations
