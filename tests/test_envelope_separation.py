@@ -102,3 +102,11 @@ def test_the_separation_key_defaults_on_and_is_checked(tmp_path):
     # the paper's nearest agents start 3.80 m apart: a separation of 4 m is refused, naming them
     with pytest.raises(MissionError, match=r"agents \d and \d start 3.8 m apart"):
         _settings(tmp_path, "separation = 4.0\n")
+
+
+def test_the_cut_names_the_other_by_its_index_among_all_others():
+    # a row with a non-finite position before the near one: the index still points into `others` as given
+    others = np.array([[np.nan, 0.0, 3.0], [9.0, 9.0, 3.0], [1.5, 0.0, 3.0]])
+    out = clamp_command([1.0, 0.0, 0.0, 0.0], 4.0, ENV, P, others)
+    assert out is not None and out.separation is not None and out.separation.other == 2
+    assert separation_breach(P, np.array([[np.nan, 0.0, 3.0], [0.5, 0.0, 3.0]]), ENV) == (1, pytest.approx(0.5))

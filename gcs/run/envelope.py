@@ -222,11 +222,6 @@ def _brake(v: np.ndarray, position: np.ndarray, env: Envelope, notes: list[str])
     return v
 
 
-def _finite_rows(others) -> np.ndarray:
-    o = np.asarray(others, dtype=float).reshape(-1, 3)
-    return o[np.isfinite(o).all(axis=1)]
-
-
 def separation_breach(position, others, env: Envelope) -> tuple[int, float] | None:
     """(index in others, distance [m]) of the nearest other vehicle closer than env.separation to the
     vehicle at `position` (world x, y, z [m]); others: shape=(k, 3) world positions [m]; None if there is
@@ -310,7 +305,7 @@ def clamp_command(u, focal: float, env: Envelope, position=None, others=None) ->
         if finite and not _brake_idle(v, p, env):
             v = _brake(v, p, env, notes)
         if finite and others is not None and env.separation > 0:
-            v, cut = _separate(v, p, _finite_rows(others), env, notes)
+            v, cut = _separate(v, p, others, env, notes)  # (rows with a non-finite position are passed over)
             if cut is not None:  # (what the separation brake left never leaves the fence: it only slows)
                 v = _brake(v, p, env, notes) if not _brake_idle(v, p, env) else v
     braked = tuple(notes[before:])
