@@ -1,7 +1,7 @@
 """Separation (issue 18): whatever a controller commands, no two vehicles come closer than `[vehicles]
 separation` (1.0 m by default), and a vehicle that tries is held and the run says so.
 
-A real `gcs run --sim --external-agents` (agent-sim child, lockstep, signed), with this test playing the
+A real `gcs run --sim --external-agents` (agent-sim child, lockstep and real time, signed), with this test playing the
 controllers on the zenoh bus with their credentials (tests/test_run_hostile.py's `fly_external`): agents
 0, 2, 3 hover (u = 0), agent 1's "controller" is an impostor that commands agent 1 straight at agent 2's
 published position at the speed limit, every step. On main before issue 18 agent 1 came within 0.004 m
@@ -21,6 +21,7 @@ import json
 import math
 
 import numpy as np
+import pytest
 
 from protocol.geodesy import geodetic_to_enu
 from tests.test_run_hostile import (
@@ -65,7 +66,8 @@ def _min_distance(tlog) -> tuple[float, tuple[int, int]]:
     return best, pair
 
 
-def test_an_impostor_commanding_agent_1_into_agent_2_is_held_short_of_the_separation(tmp_path):
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_an_impostor_commanding_agent_1_into_agent_2_is_held_short_of_the_separation(tmp_path, clock):
     seen: dict[int, tuple[float, float, float]] = {}
 
     def record(j, s, put):
@@ -79,13 +81,14 @@ def test_an_impostor_commanding_agent_1_into_agent_2_is_held_short_of_the_separa
         u = d / n * SPEED if n > 1e-9 else np.zeros(3)
         return (float(u[0]), float(u[1]), float(u[2]), 0.0)
 
-    rc, sup, _truth = fly_external(tmp_path, 8.0, policy=policy, after=record)
+    rc, sup, _truth = fly_external(tmp_path, 8.0, policy=policy, after=record,
+                                   args=("--speed-up", "1") if clock == "realtime" else ())
     least, pair = _min_distance(sup.log / "mission.tlog")
     ev = sup.events()
     holds = [e for e in ev if e["kind"] == "separation_hold"]
     lost = {e["agent"]: e.get("reason") for e in ev if e["kind"] == "vehicle_lost"}
-    fig = {"min_distance_m": round(least, 4), "pair_sysids": pair, "separation_m": SEPARATION, "exit": rc,
-           "inactive": lost, "holds": [(e["agent"], e["other"], e["distance"]) for e in holds]}
+    fig = {"clock": clock, "min_distance_m": round(least, 4), "pair_sysids": pair, "separation_m": SEPARATION,
+           "exit": rc, "inactive": lost, "holds": [(e["agent"], e["other"], e["distance"]) for e in holds]}
     print("SEPARATION " + json.dumps(fig))
     assert least >= SEPARATION, fig  # no two vehicles closer than the separation distance, ever
     assert holds and holds[0]["agent"] == 1 and holds[0]["other"] == 2, fig
