@@ -336,26 +336,6 @@ def test_a_feasible_nominal_runs_no_solver(monkeypatch):
     np.testing.assert_array_equal(res.u, np.sqrt([1, 1, 1, 0.5]) * u_nom / np.sqrt([1, 1, 1, 0.5]))
 
 
-def test_compiled_sums_are_numpys_to_the_last_bit():
-    """The compiled set-up replaces numpy's einsum row norms and small matrix-vector products; the filter's
-    answers (and the offline log) stay bit for bit only if they sum in numpy's order. Rows as the filter
-    builds them: dense, and sparse with exact zeros (the relaxed problem's slack columns)."""
-    from gcs.core.qp import _einsum_sq, _matvec
-
-    rng = np.random.default_rng(12)
-    for n in range(1, 41):
-        R = rng.normal(size=(200, n)) * 10.0 ** rng.integers(-3, 4, size=(200, n))
-        R[rng.random((200, n)) < 0.4] = 0.0
-        want = np.einsum("ij,ij->i", R, R)
-        got = np.array([_einsum_sq(np.ascontiguousarray(r)) for r in R])
-        np.testing.assert_array_equal(got, want, err_msg=f"row length {n}")
-    for k in range(1, 41):
-        for _ in range(20):
-            A = rng.normal(size=(k, 4)) * 10.0 ** rng.integers(-3, 4, size=(k, 4))
-            u = rng.normal(size=4) * 10.0 ** rng.integers(-2, 3, size=4)
-            np.testing.assert_array_equal(_matvec(A, u), A @ u, err_msg=f"{k} rows")
-
-
 def _random_filter_problem(rng, p_request: float, nominal: float):
     """A random filter problem of 2-8 rows: the first hard, about half soft (with bounds of the kind the
     controller gives: hard rows boxed, soft rows bounded below), a soft row a request with probability

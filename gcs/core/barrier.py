@@ -109,21 +109,49 @@ def radical_center(p_i: np.ndarray, p_j: np.ndarray, p_k: np.ndarray, r: float) 
 SMOOTH_MAX = 0.02  # [m] temperature of the smooth maximum of the three radii in the shared barrier
 
 
-def smooth_max(d: np.ndarray) -> tuple[float, np.ndarray]:
-    """tau log sum exp(d / tau) (between max d and max d + tau log len(d)) and its weights (softmax)."""
-    vals = [float(x) for x in d]
-    top = max(vals)
-    e = [math.exp((x - top) / SMOOTH_MAX) for x in vals]
-    s = sum(e)
-    return top + SMOOTH_MAX * math.log(s), np.array(e) / s
-
-
+@njit(cache=True)
 def smooth_max3(a: float, b: float, c: float) -> tuple[float, float]:
-    """`smooth_max` of three numbers and the first one's weight (the controller's hot path)."""
+    """The smooth maximum tau log(e^(a/tau) + e^(b/tau) + e^(c/tau)), tau = SMOOTH_MAX [m] (between
+    max(a, b, c) and that + tau log 3), and the first one's weight (its softmax share, d smax / d a)."""
     top = max(a, b, c)
-    ea, eb, ec = (math.exp((x - top) / SMOOTH_MAX) for x in (a, b, c))
+    ea = math.exp((a - top) / SMOOTH_MAX)
+    eb = math.exp((b - top) / SMOOTH_MAX)
+    ec = math.exp((c - top) / SMOOTH_MAX)
     s = ea + eb + ec
     return top + SMOOTH_MAX * math.log(s), ea / s
+
+
+@njit(cache=True)
+def shared_barriers(p_i: np.ndarray, pj: np.ndarray, pk: np.ndarray, r: float, M: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The barrier the controller enforces for the triangles (i, pj[t], pk[t]), seen from agent i:
+    B_T (T,) [m^2], dB_T/dp_i (T, 4), h_ijk (T,) [m^2], the power of the radical centre (T,) [m^2] (< 0:
+    the three fields of view share it, the triangle is filled) and ok (T,) (False: collinear centres,
+    no radical centre; the other outputs are 0 there). p_i (4,), pj and pk (T, 4).
+
+    B_T = h_ijk + 2 M (Delta_i - smax(Delta_i, Delta_j, Delta_k)). With pi the power of the radical
+    centre (the same for the three circles), h_ijk = -pi - 2 M Delta_i + M^2, so B_T = -pi - 2 M smax(Delta)
+    + M^2 is the same function for the three members, and B_T <= min(h_ijk, h_jki, h_kij): B_T >= 0 keeps
+    every member's paper barrier (eq. 24) >= 0."""
+    T = pj.shape[0]
+    h, grad, v, ok = hole_barriers(p_i, pj, pk, r, M)
+    B = np.zeros(T)
+    power = np.zeros(T)
+    lam = p_i[3]
+    di = fov_radius(p_i[2], lam, r)
+    d2, d3 = r / lam, -r * p_i[2] / (lam * lam)  # dDelta_i / dp_i = (0, 0, d2, d3)
+    for t in range(T):
+        if not ok[t]:
+            h[t] = 0.0
+            continue
+        rx, ry = v[t, 0] - p_i[0], v[t, 1] - p_i[1]
+        power[t] = rx * rx + ry * ry - di * di
+        dmax, w_i = smooth_max3(di, fov_radius(pj[t, 2], pj[t, 3], r), fov_radius(pk[t, 2], pk[t, 3], r))
+        B[t] = h[t] + 2.0 * M * (di - dmax)
+        coef = 2.0 * M * (1.0 - w_i)
+        grad[t, 2] += coef * d2
+        grad[t, 3] += coef * d3
+    return B, grad, h, power, ok
 
 
 class SharedBarrier(NamedTuple):
@@ -137,17 +165,12 @@ class SharedBarrier(NamedTuple):
 
 
 def shared_barrier(p_i: np.ndarray, p_j: np.ndarray, p_k: np.ndarray, r: float, M: float) -> SharedBarrier:
-    """The triangle's shared barrier B_T = h_ijk + 2 M (Delta_i - smax(Delta_i, Delta_j, Delta_k)), seen
-    from agent i, and its gradient in p_i.
+    """`shared_barriers` of one triangle (i, j, k), states (4,) each.
 
-    h_ijk = -pi - 2 M Delta_i + M^2 with pi the power of the radical centre (the same for the three
-    circles), so B_T = -pi - 2 M smax(Delta) + M^2 is the same function for the three members, and
-    B_T <= min(h_ijk, h_jki, h_kij): B_T >= 0 keeps every member's paper barrier >= 0.
     Raises ValueError when the centres are collinear (Assumption 2 fails)."""
-    p_i = np.asarray(p_i, float).reshape(4)
-    b = h_ijk(p_i, p_j, p_k, r, M)
-    di = float(fov_radius(p_i[2], p_i[3], r))
-    dm, w = smooth_max(np.array([di, fov_radius(p_j[2], p_j[3], r), fov_radius(p_k[2], p_k[3], r)]))
-    d_delta = np.array([0.0, 0.0, r / p_i[3], -r * p_i[2] / p_i[3] ** 2])
-    power = float((b.v[0] - p_i[0]) ** 2 + (b.v[1] - p_i[1]) ** 2) - di * di
-    return SharedBarrier(b.h + 2.0 * M * (di - dm), b.grad + 2.0 * M * (1.0 - w[0]) * d_delta, b.h, power)
+    B, grad, h, power, ok = shared_barriers(np.ascontiguousarray(p_i, dtype=float).reshape(4),
+                                            np.ascontiguousarray(p_j, dtype=float).reshape(1, 4),
+                                            np.ascontiguousarray(p_k, dtype=float).reshape(1, 4), float(r), float(M))
+    if not ok[0]:
+        raise ValueError("radical centre undefined: the three field-of-view centres are collinear or coincide")
+    return SharedBarrier(float(B[0]), grad[0], float(h[0]), float(power[0]))

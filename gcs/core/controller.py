@@ -54,12 +54,11 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from gcs.core.barrier import SMOOTH_MAX, hole_barriers
+from gcs.core.barrier import shared_barriers
 from gcs.core.coverage import FieldCache, LocalCoverage, local_coverage
-from gcs.core.exact import py_hypot, smooth_max3_nb
 from gcs.core.grid import Grid
 from gcs.core.neighbours import _TOL, _power_spans, _power_vertices, tie_break
-from gcs.core.qp import _F_DONE, _F_OSQP, FilterQP, _after_first, _front, _matvec
+from gcs.core.qp import _F_DONE, FilterQP, _front, _matvec
 from gcs.core.sensing import SensingModel, fov_radius
 
 # Metres per lens unit: mission files give focal lengths (and r) in millimetres. The paper's w_lambda is
@@ -80,13 +79,12 @@ STATELESS_BAND = 0.1  # [m^2] without memory: a filled triangle is guarded when 
 POCKET_STEPS = 3.0  # a pocket is guarded once its gap is within this many steps of closing at full rates
 POCKET_BASE = 0.05  # [m] ... plus this
 POCKET_GAP = 0.02  # [m] how far apart a guarded pocket's two fields of view stay
-# The compiled kernels' parameters, one float64 array (`ControllerConfig.kernel_params`), by index.
-# P_TWO holds 2.0: `x ** 2` of a Python or numpy scalar is C's pow(x, 2.0), which is not always x * x; a
-# pow whose exponent is read at run time cannot be folded into x * x by the compiler.
-P_R, P_M, P_GAIN, P_METRIC, P_GAMMA, P_CLIMB, P_ZOOM, P_ZMIN, P_ZMAX, P_FMIN, P_FMAX, P_AIN, P_SMOOTH, P_DT = (
-    0, 1, 2, 3, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16)
-P_TWO, P_THREE, P_ALPHA, P_SPEED = 17, 18, 19, 20
-N_PARAMS = 21
+# The compiled kernels' parameters, one float64 array (`ControllerConfig.kernel_params`), by index
+# (P_METRIC: 4 entries).
+P_R, P_M, P_GAIN, P_METRIC, P_GAMMA, P_CLIMB, P_ZOOM, P_ZMIN, P_ZMAX, P_FMIN, P_FMAX, P_AIN, P_DT = (
+    0, 1, 2, 3, 7, 8, 9, 10, 11, 12, 13, 14, 15)
+P_ALPHA, P_SPEED = 16, 17
+N_PARAMS = 18
 _OCTAGON = np.array([[math.cos(a), math.sin(a)] for a in np.arange(4) * math.pi / 4])
 
 
@@ -216,8 +214,7 @@ class ControllerConfig:
         par[P_CLIMB], par[P_ZOOM] = lim.climb, lim.zoom_rate
         par[P_ZMIN], par[P_ZMAX], par[P_FMIN], par[P_FMAX] = lim.z_min, lim.z_max, lim.focal_min, lim.focal_max
         par[P_AIN] = lim.speed * math.cos(math.pi / 8)
-        par[P_SMOOTH], par[P_DT] = SMOOTH_MAX, self.dt
-        par[P_TWO], par[P_THREE], par[P_ALPHA] = 2.0, 3.0, self.cbf.alpha_gain
+        par[P_DT], par[P_ALPHA] = self.dt, self.cbf.alpha_gain
         par[P_SPEED] = lim.speed
         par.flags.writeable = False
         return par
@@ -227,27 +224,8 @@ class ControllerConfig:
         return FilterQP(self.rows, self.metric, soft_rows=self.soft_rows)
 
     def alpha(self, h: float) -> float:
-        """Extended class-K function of the hole barriers (discrete time, see the module docstring)."""
-        if h >= 0:
-            return min(self.cbf.alpha_gain * h**3, h / (2.0 * self.dt))
-        return h / self.dt
-
-    def alpha_gap(self, g: float) -> float:
-        """Extended class-K function of the pocket guards [m/s]."""
-        return g / (2.0 * self.dt) if g >= 0 else g / self.dt
-
-    def reach_rate(self, p: np.ndarray) -> np.ndarray:
-        """Fastest change of |c| + Delta of agents in states p (m, 4) [m/s]: how fast a field of view's
-        edge can move at the limits."""
-        p = np.asarray(p, float).reshape(-1, 4)
-        r, lim = self.model.r, self.limits
-        rate: np.ndarray = lim.speed + r / p[:, 3] * lim.climb + r * p[:, 2] / p[:, 3] ** 2 * lim.zoom_rate
-        return rate
-
-    def pocket_band(self, p_i: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """(m,) gap [m] below which the pocket of agent i and agents p (m, 4) is guarded."""
-        reach: np.ndarray = POCKET_STEPS * self.dt * (self.reach_rate(p_i)[0] + self.reach_rate(p)) + POCKET_BASE
-        return reach
+        """Extended class-K function of the hole barriers (`class_k`, see the module docstring)."""
+        return float(class_k(float(h), self.cbf.alpha_gain, self.dt))
 
 
 class Perception(NamedTuple):
@@ -302,7 +280,7 @@ def gaps(p_i: np.ndarray, nbr_states: np.ndarray, r: float) -> np.ndarray:
 @njit(cache=True)
 def _perceive_nb(p_i: np.ndarray, nbr: np.ndarray, tie_own: float, tie: np.ndarray, par: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """`perceive`'s geometry compiled (the same arithmetic as `reaching`, `gaps`, `pocket_band`,
+    """`perceive`'s geometry (as `reaching`, `gaps`, `_pocket_gaps_nb`, and gcs.core.neighbours'
     `power_edges`, `fov_overlap`, `regular_triangles` and `critical_power_edges`): from agent i's state and
     its neighbours' (m, 4) with their tie-break weights, (reach (m,), near (m,): the neighbours the
     triangulation uses, local index b = 1 + position among near; edge0 (q,): the b with a power edge
@@ -427,99 +405,96 @@ def perceive(own_id: int, p_i: np.ndarray, nbr_ids: np.ndarray, nbr_states: np.n
     return Perception(lc.grad, edges, tris, pockets)
 
 
-def _clip(x: float, bound: float) -> float:
-    return min(max(x, -bound), bound)
-
-
-def _nearest_in_polygon(p: np.ndarray, ccw: np.ndarray) -> np.ndarray:
-    """The point of the convex ccw polygon (V, 2) nearest p (2,) (p itself when inside)."""
-    e = np.roll(ccw, -1, axis=0) - ccw
-    cross = e[:, 0] * (p[1] - ccw[:, 1]) - e[:, 1] * (p[0] - ccw[:, 0])
-    if np.all(cross >= 0):
-        return p.copy()
-    t = np.clip(np.einsum("ij,ij->i", p - ccw, e) / np.einsum("ij,ij->i", e, e), 0.0, 1.0)
-    foot = ccw + t[:, None] * e
-    nearest: np.ndarray = foot[int(np.argmin(np.linalg.norm(foot - p, axis=1)))]
-    return nearest
-
-
-def _limit_rows(p_i: np.ndarray, cfg: ControllerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The hard rows A (k, 4) and bounds lo, hi (k,) of the speed, climb, zoom, altitude, focal-length and
-    geofence limits (row 4 is vz, row 5 dlambda/dt), and an input `safe` (4,) that satisfies all of them.
-
-    They are jointly feasible in every state: inside the envelope u = 0 satisfies them; outside the
-    altitude or focal range the vz / dlambda bounds become the climb / zoom rate towards it; outside the
-    geofence each edge's demand is capped by what u_f (towards the nearest point of Q, at most the speed
-    octagon's inscribed radius) gives along it, and `safe` holds u_f."""
-    gamma = min(cfg.cbf.limits_gain, 1.0 / cfg.dt)
-    A = cfg.static_rows
-    a = cfg.limits.speed * math.cos(math.pi / 8)  # octagon inscribed in the speed circle
-    z, lam = float(p_i[2]), float(p_i[3])
-    low_z = _clip(-gamma * (z - cfg.limits.z_min), cfg.limits.climb)
-    high_z = _clip(gamma * (cfg.limits.z_max - z), cfg.limits.climb)
-    low_l = _clip(-gamma * (lam - cfg.limits.focal_min), cfg.limits.zoom_rate)
-    high_l = _clip(gamma * (cfg.limits.focal_max - lam), cfg.limits.zoom_rate)
-    lo = [np.array([-a, -a, -a, -a, min(low_z, high_z), min(low_l, high_l)])]
-    hi = [np.array([a, a, a, a, high_z, high_l])]
-    u_f = np.zeros(2)
-    if cfg.fence is not None:
-        n_in = cfg.static_rows[6:, :2]
-        demand = -gamma * np.einsum("ij,ij->i", n_in, p_i[:2] - cfg.fence)
-        if np.any(demand > 0):  # outside Q: head for its nearest point, no faster than the octagon allows
-            e = _nearest_in_polygon(p_i[:2], cfg.fence) - p_i[:2]
-            dist = float(np.hypot(e[0], e[1]))
-            if dist > 0:
-                u_f = e * min(gamma, a / dist)
-            demand = np.minimum(demand, n_in @ u_f)
-        lo.append(demand)
-        hi.append(np.full(len(cfg.fence), math.inf))
-    lo_a, hi_a = np.concatenate(lo), np.concatenate(hi)
-    safe = np.array([u_f[0], u_f[1], min(max(0.0, lo_a[4]), hi_a[4]), min(max(0.0, lo_a[5]), hi_a[5])])
-    return A, lo_a, hi_a, safe
+@njit(cache=True)
+def _rate_limits(z: float, lam: float, par: np.ndarray) -> tuple[float, float, float, float]:
+    """The bounds (lo_z, hi_z, lo_l, hi_l) of vz [m/s] and dlambda/dt [lens unit/s] in a state of altitude z
+    and focal length lam: the climb and zoom rates, and the altitude and focal ranges as linear barriers
+    of gain gamma (outside a range, its bound is the rate towards it, at most the rate limit)."""
+    gamma, climb, zoom = par[P_GAMMA], par[P_CLIMB], par[P_ZOOM]
+    low_z = min(max(-gamma * (z - par[P_ZMIN]), -climb), climb)
+    high_z = min(max(gamma * (par[P_ZMAX] - z), -climb), climb)
+    low_l = min(max(-gamma * (lam - par[P_FMIN]), -zoom), zoom)
+    high_l = min(max(gamma * (par[P_FMAX] - lam), -zoom), zoom)
+    return min(low_z, high_z), high_z, min(low_l, high_l), high_l
 
 
 @njit(cache=True)
-def _limit_bounds_nb(p_i: np.ndarray, fence: np.ndarray, n_in: np.ndarray, par: np.ndarray
-                     ) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray]:
-    """`_limit_rows`'s bounds and `safe` compiled (the same arithmetic), for an agent inside the geofence:
-    (True, lo, hi, safe); (False, ...) when some fence row demands motion (outside Q: the caller uses
-    `_limit_rows`). fence: (V, 2) or (0, 2) without a geofence, n_in its inward normals."""
-    gamma, climb, zoom, a = par[P_GAMMA], par[P_CLIMB], par[P_ZOOM], par[P_AIN]
-    z, lam = p_i[2], p_i[3]
-    low_z = _pmin(_pmax(-gamma * (z - par[P_ZMIN]), -climb), climb)
-    high_z = _pmin(_pmax(gamma * (par[P_ZMAX] - z), -climb), climb)
-    low_l = _pmin(_pmax(-gamma * (lam - par[P_FMIN]), -zoom), zoom)
-    high_l = _pmin(_pmax(gamma * (par[P_FMAX] - lam), -zoom), zoom)
+def _nominal(grad: np.ndarray, par: np.ndarray) -> np.ndarray:
+    """u_nom = W^-1 K dH/dp_i (4,) (`ControllerConfig.nominal`)."""
+    u = np.empty(4)
+    for c in range(4):
+        u[c] = par[P_GAIN] * grad[c] / par[P_METRIC + c]
+    return u
+
+
+@njit(cache=True)
+def _nearest_in_polygon(px: float, py: float, ccw: np.ndarray) -> tuple[float, float]:
+    """The point of the convex ccw polygon (V, 2) nearest (px, py) (the point itself when inside)."""
+    V = ccw.shape[0]
+    inside = True
+    for v in range(V):
+        w = (v + 1) % V
+        ex, ey = ccw[w, 0] - ccw[v, 0], ccw[w, 1] - ccw[v, 1]
+        if ex * (py - ccw[v, 1]) - ey * (px - ccw[v, 0]) < 0:
+            inside = False
+    if inside:
+        return px, py
+    best, bx, by = math.inf, px, py
+    for v in range(V):
+        w = (v + 1) % V
+        ex, ey = ccw[w, 0] - ccw[v, 0], ccw[w, 1] - ccw[v, 1]
+        t = min(max(((px - ccw[v, 0]) * ex + (py - ccw[v, 1]) * ey) / (ex * ex + ey * ey), 0.0), 1.0)
+        fx, fy = ccw[v, 0] + t * ex, ccw[v, 1] + t * ey
+        dist = math.hypot(fx - px, fy - py)
+        if dist < best:
+            best, bx, by = dist, fx, fy
+    return bx, by
+
+
+@njit(cache=True)
+def _limit_bounds(p_i: np.ndarray, fence: np.ndarray, n_in: np.ndarray, par: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The bounds lo, hi (6 + V,) of the hard rows (`ControllerConfig.static_rows`: the speed octagon, vz,
+    dlambda/dt, the geofence's V edges) and an input `safe` (4,) that satisfies all of them.
+    fence: (V, 2) ccw, or (0, 2) without a geofence; n_in its inward unit normals.
+
+    They are jointly feasible in every state: inside the envelope u = 0 satisfies them; outside the
+    altitude or focal range the vz / dlambda bounds become the climb / zoom rate towards it (`_rate_limits`);
+    outside the geofence each edge's demand is capped by what u_f (towards the nearest point of Q, at
+    most the speed octagon's inscribed radius) gives along it, and `safe` holds u_f."""
+    gamma, a = par[P_GAMMA], par[P_AIN]
+    lz, hz, ll, hl = _rate_limits(p_i[2], p_i[3], par)
     V = fence.shape[0]
     lo = np.empty(6 + V)
     hi = np.empty(6 + V)
-    for c in range(4):
-        lo[c], hi[c] = -a, a
-    lo[4], hi[4] = _pmin(low_z, high_z), high_z
-    lo[5], hi[5] = _pmin(low_l, high_l), high_l
-    inside = True
+    lo[:4] = -a
+    hi[:4] = a
+    lo[4], hi[4], lo[5], hi[5] = lz, hz, ll, hl
+    outside = False
     for v in range(V):
         d = -gamma * (n_in[v, 0] * (p_i[0] - fence[v, 0]) + n_in[v, 1] * (p_i[1] - fence[v, 1]))
         lo[6 + v], hi[6 + v] = d, np.inf
-        if d > 0:
-            inside = False
-    safe = np.zeros(4)
-    safe[2] = _pmin(_pmax(0.0, lo[4]), hi[4])
-    safe[3] = _pmin(_pmax(0.0, lo[5]), hi[5])
-    return inside, lo, hi, safe
-
-
-def _limit_rows_fast(p_i: np.ndarray, cfg: ControllerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """`_limit_rows`, compiled for an agent inside the geofence (the common case; the same numbers)."""
-    inside, lo, hi, safe = _limit_bounds_nb(p_i, cfg.fence_points, cfg.fence_normals, cfg.kernel_params)
-    if not inside:
-        return _limit_rows(p_i, cfg)
-    return cfg.static_rows, lo, hi, safe
+        outside = outside or d > 0
+    ufx, ufy = 0.0, 0.0
+    if outside:  # outside Q: head for its nearest point, no faster than the octagon allows
+        nx, ny = _nearest_in_polygon(p_i[0], p_i[1], fence)
+        ex, ey = nx - p_i[0], ny - p_i[1]
+        dist = math.hypot(ex, ey)
+        if dist > 0:
+            f = min(gamma, a / dist)
+            ufx, ufy = ex * f, ey * f
+        for v in range(V):
+            lo[6 + v] = min(lo[6 + v], n_in[v, 0] * ufx + n_in[v, 1] * ufy)
+    safe = np.array([ufx, ufy, min(max(0.0, lz), hz), min(max(0.0, ll), hl)])
+    return lo, hi, safe
 
 
 @njit(cache=True)
 def _pocket_gaps_nb(p_i: np.ndarray, ps: np.ndarray, par: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`gaps(p_i, ps, r)` and `cfg.pocket_band(p_i, ps)` compiled (the same arithmetic)."""
+    """For agent i and agents ps (m, 4): the gaps |c_i - c_k| - Delta_i - Delta_k (m,) [m] (`gaps`) and the
+    pocket band (m,) [m]: the gap below which a pocket is guarded, POCKET_STEPS steps of the fastest
+    closing at the limits (each edge of a field of view moves at most speed + r / lambda climb +
+    r z / lambda^2 zoom_rate) plus POCKET_BASE."""
     r, dt = par[P_R], par[P_DT]
     speed, climb, zoom = par[P_SPEED], par[P_CLIMB], par[P_ZOOM]
     m = ps.shape[0]
@@ -548,32 +523,6 @@ def _separation_rows(p_i: np.ndarray, nbr_states: np.ndarray, cfg: ControllerCon
             -gamma * (dist2[near] - cfg.limits.min_separation**2))
 
 
-def _rate_bounds(p: np.ndarray, cfg: ControllerConfig) -> tuple[float, float, float, float]:
-    """The (lo, hi) bounds of vz and of dlambda/dt in state p (4,): rows 4 and 5 of `_limit_rows`."""
-    gamma = min(cfg.cbf.limits_gain, 1.0 / cfg.dt)
-    lim = cfg.limits
-    z, lam = float(p[2]), float(p[3])
-    low_z = _clip(-gamma * (z - lim.z_min), lim.climb)
-    high_z = _clip(gamma * (lim.z_max - z), lim.climb)
-    low_l = _clip(-gamma * (lam - lim.focal_min), lim.zoom_rate)
-    high_l = _clip(gamma * (lim.focal_max - lam), lim.zoom_rate)
-    return min(low_z, high_z), high_z, min(low_l, high_l), high_l
-
-
-def _limited(u: np.ndarray, p: np.ndarray, cfg: ControllerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """u (4,) of an agent in state p (4,) clipped to its input limits (horizontal speed to the octagon's
-    inscribed circle, vz and dlambda/dt to their bounds), and those bounds (lo, hi) of (vz, dlambda/dt)."""
-    lz, hz, ll, hl = _rate_bounds(p, cfg)
-    a = cfg.limits.speed * math.cos(math.pi / 8)
-    out = np.array(u, float)
-    sp = math.hypot(out[0], out[1])
-    if sp > a:
-        out[:2] *= a / sp
-    out[2] = min(max(out[2], lz), hz)
-    out[3] = min(max(out[3], ll), hl)
-    return out, np.array([lz, ll]), np.array([hz, hl])
-
-
 def _allocation(cfg: ControllerConfig, trio: np.ndarray, grads: np.ndarray, own_row: np.ndarray,
                 budget: float) -> tuple[np.ndarray, np.ndarray]:
     """The shares b (3,) of a triangle's decrease budget, sum(b) = -budget: member m keeps
@@ -593,98 +542,51 @@ def _allocation(cfg: ControllerConfig, trio: np.ndarray, grads: np.ndarray, own_
 
 
 @njit(cache=True)
-def _pmax(a: float, b: float) -> float:
-    """Python's max(a, b) (the first unless the second is larger)."""
-    return b if b > a else a
-
-
-@njit(cache=True)
-def _pmin(a: float, b: float) -> float:
-    """Python's min(a, b)."""
-    return b if b < a else a
-
-
-@njit(cache=True)
-def _seq_sum(x: np.ndarray) -> float:
-    """numpy's sum of a few float64 values (the first, then the others in order)."""
-    s: float = x[0]
-    for t in range(1, x.size):
-        s += x[t]
-    return s
-
-
-@njit(cache=True)
 def _limited_nb(g: np.ndarray, p: np.ndarray, par: np.ndarray) -> tuple[np.ndarray, float, float, float, float]:
-    """`_limited(cfg.nominal(g), p, cfg)` compiled: the clipped nominal input and (lo_z, lo_l, hi_z, hi_l)."""
-    gamma = par[P_GAMMA]
-    climb, zoom = par[P_CLIMB], par[P_ZOOM]
-    z, lam = p[2], p[3]
-    low_z = _pmin(_pmax(-gamma * (z - par[P_ZMIN]), -climb), climb)
-    high_z = _pmin(_pmax(gamma * (par[P_ZMAX] - z), -climb), climb)
-    low_l = _pmin(_pmax(-gamma * (lam - par[P_FMIN]), -zoom), zoom)
-    high_l = _pmin(_pmax(gamma * (par[P_FMAX] - lam), -zoom), zoom)
-    lz, hz, ll, hl = _pmin(low_z, high_z), high_z, _pmin(low_l, high_l), high_l
-    out = np.empty(4)
-    for c in range(4):
-        out[c] = par[P_GAIN] * g[c] / par[P_METRIC + c]
+    """The nominal input of gradient g (4,) in state p (4,) clipped to the input limits (horizontal speed
+    to the octagon's inscribed circle, vz and dlambda/dt to `_rate_limits`), and (lo_z, lo_l, hi_z, hi_l)."""
+    lz, hz, ll, hl = _rate_limits(p[2], p[3], par)
+    out = _nominal(g, par)
     a = par[P_AIN]
-    sp = py_hypot(out[0], out[1])
+    sp = math.hypot(out[0], out[1])
     if sp > a:
-        f = a / sp
-        out[0] = out[0] * f
-        out[1] = out[1] * f
-    out[2] = _pmin(_pmax(out[2], lz), hz)
-    out[3] = _pmin(_pmax(out[3], ll), hl)
+        out[0] *= a / sp
+        out[1] *= a / sp
+    out[2] = min(max(out[2], lz), hz)
+    out[3] = min(max(out[3], ll), hl)
     return out, lz, ll, hz, hl
 
 
 @njit(cache=True)
 def _allocation_nb(trio: np.ndarray, grads: np.ndarray, own_row: np.ndarray, budget: float,
                    par: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`_allocation` compiled, the same arithmetic in the same order (bit for bit; see gcs.core.exact)."""
+    """`_allocation` compiled (the members' rows are their `shared_barriers` gradients)."""
     r, M = par[P_R], par[P_M]
     a_rows = np.zeros((3, 4))
     a_rows[0] = own_row
-    d_all = np.empty(3)
-    for m in range(3):
-        d_all[m] = r * trio[m, 2] / trio[m, 3]
     for m in (1, 2):
         o1, o2 = (0, 2) if m == 1 else (0, 1)
-        _, g, _, _ = hole_barriers(trio[m], trio[o1:o1 + 1], trio[o2:o2 + 1], r, M)
-        _, w_m = smooth_max3_nb(d_all[m], d_all[o1], d_all[o2], par[P_SMOOTH])
-        lam = trio[m, 3]
-        dd2 = r / lam
-        dd3 = -r * trio[m, 2] / math.pow(lam, par[P_TWO])
-        coef = 2.0 * M * (1.0 - w_m)
-        a_rows[m, 0] = g[0, 0] + coef * 0.0
-        a_rows[m, 1] = g[0, 1] + coef * 0.0
-        a_rows[m, 2] = g[0, 2] + coef * dd2
-        a_rows[m, 3] = g[0, 3] + coef * dd3
+        _, g, _, _, _ = shared_barriers(trio[m], trio[o1:o1 + 1], trio[o2:o2 + 1], r, M)
+        a_rows[m] = g[0]
     d = np.zeros(3)
     cap = np.zeros(3)
+    q = np.zeros(3)
     a_in = par[P_AIN]
-    q = np.empty(3)
     finite = True
     for m in range(3):
         u, lo0, lo1, hi0, hi1 = _limited_nb(grads[m], trio[m], par)
         am = a_rows[m]
-        d[m] = am @ u
-        finite = finite and math.isfinite(d[m])
-        cap[m] = (py_hypot(am[0], am[1]) * a_in + _pmax(am[2] * lo0, am[2] * hi0)
-                  + _pmax(am[3] * lo1, am[3] * hi1))
-        s = 0.0
         for c in range(4):
-            s += am[c] * (1.0 / par[P_METRIC + c]) * am[c]
-        q[m] = s
-    qs = _seq_sum(q)
+            d[m] += am[c] * u[c]
+            q[m] += am[c] * am[c] / par[P_METRIC + c]
+        finite = finite and math.isfinite(d[m])
+        cap[m] = math.hypot(am[0], am[1]) * a_in + max(am[2] * lo0, am[2] * hi0) + max(am[3] * lo1, am[3] * hi1)
+    qs = q.sum()
     if not (finite and qs > 0):
         return np.full(3, -budget / 3.0), np.zeros(3)
-    surplus = _seq_sum(d) + budget
+    surplus = d.sum() + budget
     if surplus >= 0:
-        out = np.empty(3)
-        for m in range(3):
-            out[m] = d[m] - surplus * q[m] / qs
-        return out, np.zeros(3)
+        return d - surplus * q / qs, np.zeros(3)
     need = -surplus
     extra = np.zeros(3)
     room = np.empty(3)
@@ -695,119 +597,84 @@ def _allocation_nb(trio: np.ndarray, grads: np.ndarray, own_row: np.ndarray, bud
     for _ in range(3):
         if need <= 0 or not free.any():
             break
-        w = np.zeros(3)
-        for m in range(3):
-            if free[m]:
-                w[m] = q[m]
-        ws = _seq_sum(w)
+        w = np.where(free, q, 0.0)
+        ws = w.sum()
         if ws <= 0:
             break
-        add = np.empty(3)
-        over = np.zeros(3, dtype=np.bool_)
-        for m in range(3):
-            add[m] = need * w[m] / ws
-            over[m] = free[m] and extra[m] + add[m] > room[m]
+        add = need * w / ws
+        over = free & (extra + add > room)
         if not over.any():
-            for m in range(3):
-                extra[m] += add[m]
+            extra += add
             need = 0.0
             break
-        first, s = True, 0.0
         for m in range(3):
             if over[m]:
-                if first:
-                    s, first = room[m] - extra[m], False
-                else:
-                    s += room[m] - extra[m]
-        need -= s
-        for m in range(3):
-            if over[m]:
+                need -= room[m] - extra[m]
                 extra[m] = room[m]
                 free[m] = False
     if need > 0:
-        for m in range(3):
-            extra[m] += need * q[m] / qs
+        extra += need * q / qs
     lam_out = np.zeros(3)
     for m in range(3):
         if q[m] > 0:
             lam_out[m] = extra[m] / q[m]
-    out = np.empty(3)
-    for m in range(3):
-        out[m] = d[m] + extra[m]
-    return out, lam_out
+    return d + extra, lam_out
+
+
+@njit(cache=True)
+def class_k(h: float, gain: float, dt: float) -> float:
+    """The hole barriers' extended class-K function in discrete time: min(gain h^3, h / (2 dt)) for
+    h >= 0 (the paper's h^3, capped so that one step spends at most half the margin), h / dt below 0."""
+    if h >= 0:
+        return min(gain * h * h * h, h / (2.0 * dt))
+    return h / dt
 
 
 @njit(cache=True)
 def _triangle_guards(p_i: np.ndarray, pj: np.ndarray, pk: np.ndarray, mem_kind: np.ndarray, mem_old: np.ndarray,
                      grads3: np.ndarray, shared: np.ndarray, par: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """`decide`'s triangle guards, compiled (the Python's arithmetic in its order): for the triangles
-    (i, pj[t], pk[t]), whether each is guarded (its level, NaN if not) and h_ijk; and the guards, in
-    order (each guarded triangle's request, if it has one, then its own share): rows (G, 4), columns
-    (G, 6) lo, value (B_T - level), B_T, kind 2, tier, price, and partners (G, 2, 4).
-    mem_kind[t]: 0 no memory (stateless rule), 1 in memory at level mem_old[t], 2 not in memory;
-    grads3[t]: (3, 4) the members' gradients (this agent first), used where shared[t]."""
+    """`decide`'s triangle guards: for the triangles (i, pj[t], pk[t]), whether each is guarded (its level,
+    NaN if not) and h_ijk; and the guards, in order (each guarded triangle's request, if it has one, then
+    its own share): rows (G, 4), columns (G, 6) lo, value (B_T - level), B_T, kind 2, tier, price, and
+    partners (G, 2, 4). mem_kind[t]: 0 no memory (stateless rule), 1 in memory at level mem_old[t], 2 not
+    in memory; grads3[t]: (3, 4) the members' gradients (this agent first), used where shared[t]."""
     T = pj.shape[0]
     r, M, dt = par[P_R], par[P_M], par[P_DT]
     level = np.full(T, np.nan)
     B_out = np.zeros(T)
     h_out = np.zeros(T)
-    rows = np.zeros((T, 4))
     lo_main = np.zeros(T)
     lo_req = np.zeros(T)
     price = np.zeros(T)
-    hs, grads, vs, ok = hole_barriers(p_i, pj, pk, r, M)
-    di = r * p_i[2] / p_i[3]
-    dd2 = r / p_i[3]
-    dd3 = -r * p_i[2] / math.pow(p_i[3], par[P_TWO])
+    B_all, rows, hs, power, ok = shared_barriers(p_i, pj, pk, r, M)
     trio = np.empty((3, 4))
     for t in range(T):
         if not ok[t]:
             continue  # collinear centres: no radical centre (Assumption 2)
-        h = hs[t]
-        power = math.pow(vs[t, 0] - p_i[0], par[P_TWO]) + math.pow(vs[t, 1] - p_i[1], par[P_TWO]) - di * di
-        dmax, w_i = smooth_max3_nb(di, r * pj[t, 2] / pj[t, 3], r * pk[t, 2] / pk[t, 3], par[P_SMOOTH])
-        B = h + 2.0 * M * (di - dmax)
+        B = B_all[t]
         if mem_kind[t] == 0:
-            if not (power < 0 and B >= -STATELESS_BAND):
+            if not (power[t] < 0 and B >= -STATELESS_BAND):
                 continue
             lv = 0.0
         elif mem_kind[t] == 1:
-            if B >= 0:
-                lv = 0.0
-            else:
-                x = _pmax(mem_old[t], B - ENTRY_BAND)
-                lv = x if x < 0.0 else 0.0
+            lv = 0.0 if B >= 0 else min(max(mem_old[t], B - ENTRY_BAND), 0.0)
         else:
-            if not power < 0:
+            if not power[t] < 0:
                 continue
             lv = 0.0 if B >= 0 else B - ENTRY_BAND
-        level[t], B_out[t], h_out[t] = lv, B, h
-        coef = 2.0 * M * (1.0 - w_i)
-        rows[t, 0] = grads[t, 0] + coef * 0.0
-        rows[t, 1] = grads[t, 1] + coef * 0.0
-        rows[t, 2] = grads[t, 2] + coef * dd2
-        rows[t, 3] = grads[t, 3] + coef * dd3
+        level[t], B_out[t], h_out[t] = lv, B, hs[t]
         e = B - lv
-        if e >= 0:
-            budget = _pmin(par[P_ALPHA] * math.pow(e, par[P_THREE]), e / (2.0 * dt))
-        else:
-            budget = e / dt
+        budget = class_k(e, par[P_ALPHA], dt)
         share = -budget / 3.0
         if shared[t]:
             trio[0], trio[1], trio[2] = p_i, pj[t], pk[t]
             alloc, lam = _allocation_nb(trio, grads3[t], rows[t].copy(), budget, par)
-            trade = np.empty(3)
-            neg = np.empty(3)
-            for m in range(3):
-                trade[m] = alloc[m] - share
-                neg[m] = _pmax(-trade[m], 0.0)
-            sold = _seq_sum(neg)
-            cap = TRADE_CAP * _pmax(e, 0.0) / dt
+            trade = alloc - share
+            sold = np.maximum(-trade, 0.0).sum()
+            cap = TRADE_CAP * max(e, 0.0) / dt
             if sold > cap:
-                f = cap / sold
-                for m in range(3):
-                    trade[m] = trade[m] * f
+                trade *= cap / sold
             if trade[0] > 0 and lam[0] > 0:
                 lo_req[t], price[t] = share + trade[0], lam[0]
             elif trade[0] < 0:
@@ -845,7 +712,7 @@ def _triangle_guards(p_i: np.ndarray, pj: np.ndarray, pk: np.ndarray, mem_kind: 
 def _guard_changes(p_i: np.ndarray, u: np.ndarray, kinds: np.ndarray, partners: np.ndarray,
                    barriers: np.ndarray, par: np.ndarray) -> np.ndarray:
     """(G,) (the guard's barrier with agent i at p_i + dt u, its partners where they are, minus its value
-    now, barriers[g]) / dt for every guard, compiled (bit for bit with the former Python).
+    now, barriers[g]) / dt for every guard.
     kinds: (G,) 1 for a pocket (partner partners[g, 0]), 2 for a triangle (partners[g, 0:2])."""
     dt, r, M = par[P_DT], par[P_R], par[P_M]
     p = p_i + dt * u
@@ -856,14 +723,8 @@ def _guard_changes(p_i: np.ndarray, u: np.ndarray, kinds: np.ndarray, partners: 
             dx, dy = q[0] - p[0], q[1] - p[1]
             val = math.sqrt(dx * dx + dy * dy) - r * q[2] / q[3] - r * p[2] / p[3]
         else:
-            h, _, _, ok = hole_barriers(p, partners[g, 0:1], partners[g, 1:2], r, M)
-            if not ok[0]:
-                val = -math.inf
-            else:
-                di = r * p[2] / p[3]
-                pj, pk = partners[g, 0], partners[g, 1]
-                dmax, _ = smooth_max3_nb(di, r * pj[2] / pj[3], r * pk[2] / pk[3], par[P_SMOOTH])
-                val = h[0] + 2.0 * M * (di - dmax)
+            B, _, _, _, ok = shared_barriers(p, partners[g, 0:1], partners[g, 1:2], r, M)
+            val = B[0] if ok[0] else -math.inf
         out[g] = (val - barriers[g]) / dt
     return out
 
@@ -884,9 +745,7 @@ def _decide_rows(p_i: np.ndarray, grad: np.ndarray, nbr: np.ndarray, tri_idx: np
     with the separation rows, those closest to their boundary kept); the guards' lower bounds, kinds,
     partners (G, 2, 4), values (barrier minus level) and whether each is owed (not a request); and
     whether u = 0 satisfies every row."""
-    u_nom = np.empty(4)
-    for c in range(4):
-        u_nom[c] = par[P_GAIN] * grad[c] / par[P_METRIC + c]
+    u_nom = _nominal(grad, par)
     T = tri_idx.shape[0]
     pj = np.empty((T, 4))
     pk = np.empty((T, 4))
@@ -913,15 +772,14 @@ def _decide_rows(p_i: np.ndarray, grad: np.ndarray, nbr: np.ndarray, tri_idx: np
     part[:Gt] = part_t
     r, dt = par[P_R], par[P_DT]
     d2 = r / p_i[3]  # dDelta_i / dp_i = (0, 0, d2, d3)
-    d3 = -r * p_i[2] / math.pow(p_i[3], par[P_TWO])
+    d3 = -r * p_i[2] / (p_i[3] * p_i[3])
     g = Gt
     for q in range(P):
         if not chosen[q]:
             continue
         dx, dy = p_i[0] - ps[q, 0], p_i[1] - ps[q, 1]
         dist = math.hypot(dx, dy)
-        g_A[g, 0], g_A[g, 1] = dx / dist - 0.0, dy / dist - 0.0
-        g_A[g, 2], g_A[g, 3] = 0.0 - d2, 0.0 - d3
+        g_A[g, 0], g_A[g, 1], g_A[g, 2], g_A[g, 3] = dx / dist, dy / dist, -d2, -d3
         gm = gap[q] - POCKET_GAP  # the barrier: the two fields of view stay POCKET_GAP apart
         alpha = gm / (2.0 * dt) if gm >= 0 else gm / dt
         cols[g, 0], cols[g, 1], cols[g, 2] = -alpha / 2.0, gm, gap[q]
@@ -1019,10 +877,36 @@ def _held_back(p_i: np.ndarray, u: np.ndarray, safe: np.ndarray, kinds: np.ndarr
     return True, safe
 
 
-# `_decide_nb`'s outcomes: the decision made (its numbers packed); OSQP needed for solve s (the problem
-# packed); the rest is the Python path's (`_decide_py`): an agent outside the geofence, a filter answer not
-# settled by `_front` or OSQP's refined step 1 (fallbacks, the relaxed problem on OSQP).
-_D_DONE, _D_OSQP, _D_PY = 0, 1, 2
+# `_decide_nb`'s outcomes: the decision made (its numbers packed); a solve s that `_front` does not settle
+# alone, its problem packed (`_packed_problem`) for `FilterQP.solve`.
+_D_DONE, _D_SOLVE = 0, 1
+
+
+@njit(cache=True)
+def _packed_problem(A: np.ndarray, lo: np.ndarray, hi: np.ndarray, tiers: np.ndarray, prices: np.ndarray,
+                    u_nom: np.ndarray, safe: np.ndarray) -> np.ndarray:
+    """One flat array: A (K, 4) row by row, lo, hi, tiers, prices (K,), u_nom, safe (4,) (`_unpacked`)."""
+    K = lo.size
+    out = np.empty(8 * K + 8)
+    out[:4 * K] = A.ravel()
+    out[4 * K:5 * K] = lo
+    out[5 * K:6 * K] = hi
+    out[6 * K:7 * K] = tiers
+    out[7 * K:8 * K] = prices
+    out[8 * K:8 * K + 4] = u_nom
+    out[8 * K + 4:] = safe
+    return out
+
+
+def _unpacked(K: int, vec: np.ndarray) -> tuple[np.ndarray, ...]:
+    """`_packed_problem`'s arrays back: A, lo, hi, tiers, prices, u_nom, safe."""
+    return (vec[:4 * K].reshape(K, 4), vec[4 * K:5 * K], vec[5 * K:6 * K], vec[6 * K:7 * K], vec[7 * K:8 * K],
+            vec[8 * K:8 * K + 4], vec[8 * K + 4:])
+
+
+# `_decide_nb`'s `given[s]` (solve s: 0 the first, 1 the secant one): [0] 0 not solved yet, 1 solved,
+# 2 the filter's fallback; [1:5] the answer u; [5:5 + K] its slack per row.
+_G_NONE, _G_SOLVED, _G_FALLBACK = 0.0, 1.0, 2.0
 
 
 @njit(cache=True)
@@ -1030,36 +914,37 @@ def _decide_nb(p_i: np.ndarray, grad: np.ndarray, nbr: np.ndarray, tri_idx: np.n
                mem_old: np.ndarray, grads3: np.ndarray, shared: np.ndarray, pk_idx: np.ndarray, pk_mem: np.ndarray,
                fence: np.ndarray, n_in: np.ndarray, static_rows: np.ndarray, sep_A: np.ndarray, sep_lo: np.ndarray,
                par: np.ndarray, enabled: bool, max_soft: int, sqrtw: np.ndarray, max_hard: int, infty: float,
-               xs: np.ndarray, given: np.ndarray) -> tuple[int, int, int, np.ndarray]:
-    """`decide` from its inputs as arrays, compiled, when the filter needs no more than `_front` and OSQP's
-    step 1 (`_after_first`): the limit rows, `_decide_rows`, the filter, the secant rows and their solve,
-    `_held_back`, as the Python path does them. A solve s (0: the first, 1: the secant one) that needs
-    OSQP uses its answer xs[s] (4,) when given[s], else the call returns (_D_OSQP, s, its soft-row
-    count, the packed problem) and the caller runs OSQP and calls again (the same inputs give the same
-    numbers up to there). (_D_DONE, -, -, out): out = u_nom (4), u (4), the owed guards' largest slack,
-    hold_ok, levels (T), h_t (T), chosen (P), gap (P). (_D_PY, s, -, -): the Python path's case (s: the
-    solve that left it, or -1 before any)."""
-    inside, lim_lo, lim_hi, safe = _limit_bounds_nb(p_i, fence, n_in, par)
-    if not inside:
-        return _D_PY, -1, 0, np.zeros(0)
+               given: np.ndarray) -> tuple[int, int, int, np.ndarray]:
+    """`decide` from its inputs as arrays: the limit rows (`_limit_bounds`), the guards and the QP's
+    problem (`_decide_rows`), the filter, the secant rows and their solve (`_secant_rows`), `_held_back`.
+
+    Each solve is `_front` (the answers found without OSQP); when that does not settle it and given[s] has
+    no answer, the call returns (_D_SOLVE, s, K, the problem packed) and the caller solves it with
+    `FilterQP.solve`, stores the answer in given[s] and calls again (the same inputs give the same numbers
+    up to there). Otherwise (_D_DONE, -, -, out): out = u_nom (4), u (4), the owed guards' largest slack,
+    hold_ok, levels (T), h_t (T), chosen (P), gap (P). When the first solve is the filter's fallback, u is
+    its answer (`safe`) and the secant rows and the back-off are skipped; when the secant solve is, the
+    first answer stands."""
+    lim_lo, lim_hi, safe = _limit_bounds(p_i, fence, n_in, par)
     (u_nom, levels, h_t, chosen, gap, A, lo, hi, tiers, prices, g_lo, kinds, partners, values, owed,
      hold_ok) = _decide_rows(p_i, grad, nbr, tri_idx, mem_kind, mem_old, grads3, shared, pk_idx, pk_mem,
                              static_rows, lim_lo, lim_hi, sep_A, sep_lo, par, enabled, max_soft)
     first = lim_lo.size + sep_lo.size
-    u = np.zeros(4)
-    slack = np.zeros(0)
+    K = lo.size
+    u = safe
+    slack = np.zeros(K)
+    solved = False
     rows = A
     for s in range(2):
-        code, u_s, slack_s, vec = _front(rows, lo, hi, u_nom, tiers, prices, sqrtw, max_hard, max_soft, infty)
-        if code == _F_OSQP:
-            if not given[s]:
-                return _D_OSQP, s, int(slack_s[0]), vec
-            stage, u_s, _, slack_s = _after_first(rows, lo, hi, u_nom, tiers, prices, sqrtw, xs[s], True)
-            if not stage:
-                return _D_PY, s, 0, np.zeros(0)
-        elif code != _F_DONE:
-            return _D_PY, s, 0, np.zeros(0)
-        u, slack = u_s, slack_s
+        if given[s, 0] != _G_NONE:
+            if given[s, 0] != _G_SOLVED:
+                break  # the filter's fallback: the first's is the decision (u = safe), the secant's is not
+            u_s, slack_s = given[s, 1:5].copy(), given[s, 5:5 + K].copy()
+        else:
+            code, u_s, slack_s, _ = _front(rows, lo, hi, u_nom, tiers, prices, sqrtw, max_hard, max_soft, infty)
+            if code != _F_DONE:
+                return _D_SOLVE, s, K, _packed_problem(rows, lo, hi, tiers, prices, u_nom, safe)
+        u, slack, solved = u_s, slack_s, True
         if s == 1 or g_lo.size == 0:
             break
         # Sampled data: the secant rows where the first order overestimated a barrier's change (`decide`).
@@ -1067,7 +952,7 @@ def _decide_nb(p_i: np.ndarray, grad: np.ndarray, nbr: np.ndarray, tri_idx: np.n
         if not replaced:
             break
         rows = A2
-    if g_lo.size:
+    if solved and g_lo.size:
         moved, u_b = _held_back(p_i, u, safe, kinds, partners, values, g_lo, owed, par)
         if moved:
             u = u_b
@@ -1075,10 +960,10 @@ def _decide_nb(p_i: np.ndarray, grad: np.ndarray, nbr: np.ndarray, tri_idx: np.n
     out = np.empty(10 + 2 * T + 2 * P)
     out[:4] = u_nom
     out[4:8] = u
-    worst, have = 0.0, False
+    worst = 0.0
     for e in range(g_lo.size):
-        if owed[e] and (not have or slack[first + e] > worst):
-            worst, have = slack[first + e], True
+        if owed[e]:
+            worst = max(worst, slack[first + e])
     out[8] = worst
     out[9] = 1.0 if hold_ok else 0.0
     out[10:10 + T] = levels
@@ -1144,29 +1029,31 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
                       dtype=np.bool_)
     sep_A, sep_lo = _separation_rows(p_i, nbr_states, cfg)
     grad = np.ascontiguousarray(perception.grad, dtype=float)
-    args = (p_i, grad, nbr_states, tri_idx, mem_kind, mem_old, grads3, shared, pk_idx, pk_mem,
-            np.ascontiguousarray(sep_A, dtype=float), np.ascontiguousarray(sep_lo, dtype=float))
-    # OSQP's answers to the solves that needed it, in the order they were run (the solver warm-starts
-    # from its last answer, so the Python path is handed these rather than solving again).
-    xs, given = np.zeros((2, 4)), np.zeros(2, dtype=np.bool_)
-    firsts: dict[int, tuple[np.ndarray | None, str]] = {}
+    sep_A, sep_lo = np.ascontiguousarray(sep_A, dtype=float), np.ascontiguousarray(sep_lo, dtype=float)
+    # The filter's answers to the solves `_front` did not settle, in the order they were needed.
+    given = np.zeros((2, 5))
+    status = "solved"
     while True:
-        code, s, ns, out = _decide_nb(*args[:10], cfg.fence_points, cfg.fence_normals, cfg.static_rows, *args[10:],
-                                      cfg.kernel_params, cfg.cbf.enabled, MAX_SOFT_ROWS, qp.scale, qp.rows,
-                                      qp.infty, xs, given)
-        if code != _D_OSQP:
+        code, s, K, out = _decide_nb(p_i, grad, nbr_states, tri_idx, mem_kind, mem_old, grads3, shared, pk_idx,
+                                     pk_mem, cfg.fence_points, cfg.fence_normals, cfg.static_rows, sep_A, sep_lo,
+                                     cfg.kernel_params, cfg.cbf.enabled, MAX_SOFT_ROWS, qp.scale, qp.rows,
+                                     qp.infty, given)
+        if code == _D_DONE:
             break
-        x, status = qp.run_first(ns, out)
-        firsts[s] = (x, status)
-        if x is None:
-            code = _D_PY
-            break
-        xs[s], given[s] = x[:4], True
-    if code == _D_PY:
-        return _decide_py(own_id, *args, tris, keys, pk_ids, cfg, qp, firsts)
+        A, lo, hi, tiers, prices, u_nom, safe = _unpacked(K, out)
+        res = qp.solve(u_nom, A, lo, hi, safe, soft=tiers, price=prices)
+        if given.shape[1] != 5 + K:
+            given = np.zeros((2, 5 + K))
+        ok = res.status == "solved"
+        given[s, 0] = _G_SOLVED if ok else _G_FALLBACK
+        given[s, 1:5] = res.u
+        if res.slack is not None:
+            given[s, 5:] = res.slack
+        if s == 0 and not ok:
+            status = res.status
     vals = out.tolist()
     P = len(pk_ids)
-    return _decision(own_id, tris, keys, pk_ids, out[:4], out[4:8], "solved", vals[8], vals[10:10 + T],
+    return _decision(own_id, tris, keys, pk_ids, out[:4], out[4:8], status, vals[8], vals[10:10 + T],
                      vals[10 + T:10 + 2 * T], [v > 0.5 for v in vals[10 + 2 * T:10 + 2 * T + P]],
                      vals[10 + 2 * T + P:], vals[9] > 0.5)
 
@@ -1194,38 +1081,3 @@ def _decision(own_id: int, tris: list[tuple[int, int]], keys: list[frozenset[int
     mem_pairs = frozenset(frozenset((own_id, k)) for k, _ in pockets)
     return Decision(u_nom, u, tuple(barriers), status, h_min, slack, GuardMemory(mem_tris, mem_pairs), pockets,
                     entering=tuple(entering), hold_ok=hold_ok)
-
-
-def _decide_py(own_id: int, p_i: np.ndarray, grad: np.ndarray, nbr_states: np.ndarray, tri_idx: np.ndarray,
-               mem_kind: np.ndarray, mem_old: np.ndarray, grads3: np.ndarray, shared: np.ndarray,
-               pk_idx: np.ndarray, pk_mem: np.ndarray, sep_A: np.ndarray, sep_lo: np.ndarray,
-               tris: list[tuple[int, int]], keys: list[frozenset[int]], pk_ids: list[int], cfg: ControllerConfig,
-               qp: FilterQP, firsts: Mapping[int, tuple[np.ndarray | None, str]]) -> Decision:
-    """`decide` in Python around the compiled pieces, for what `_decide_nb` leaves (see _D_PY); firsts:
-    OSQP's step-1 outcome of the solves already run (0: the first, 1: the secant one)."""
-    lim_A, lim_lo, lim_hi, safe = _limit_rows_fast(p_i, cfg)
-    par = cfg.kernel_params
-    (u_nom, levels, h_t, chosen, gap, A, lo, hi, tiers, prices, g_lo, kinds, partners, values, owed,
-     hold_ok) = _decide_rows(p_i, grad, nbr_states, tri_idx, mem_kind, mem_old, grads3, shared, pk_idx, pk_mem,
-                             lim_A, lim_lo, lim_hi, sep_A, sep_lo, par, cfg.cbf.enabled, MAX_SOFT_ROWS)
-    result = qp.solve(u_nom, A, lo, hi, safe, soft=tiers, price=prices, first=firsts.get(0))
-    # Sampled data: a row is the first-order change of its barrier over the step. Evaluate the barrier
-    # exactly where this agent's answer u takes it (partners where they are). Where the first order
-    # overestimated it, replace the row by the secant through u = 0 and u and solve once more; then, if
-    # some guard would still fall by more than its share, back u off towards `safe`.
-    first = len(lim_lo) + len(sep_lo)
-    if len(g_lo) and result.status == "solved":
-        replaced, A2 = _secant_rows(p_i, result.u, A, first, g_lo, kinds, partners, values, par)
-        if replaced:
-            again = qp.solve(u_nom, A2, lo, hi, safe, soft=tiers, price=prices, first=firsts.get(1))
-            if again.status == "solved":
-                result = again
-        moved, u = _held_back(p_i, result.u, safe, kinds, partners, values, g_lo, owed, par)
-        if moved:
-            result = result._replace(u=u)
-    slack = 0.0
-    if result.slack is not None and len(g_lo):
-        owed_slack = result.slack[first:][owed]  # >= 0 each
-        slack = float(owed_slack.max()) if owed_slack.size else 0.0
-    return _decision(own_id, tris, keys, pk_ids, u_nom, result.u, result.status, slack, levels.tolist(),
-                     h_t.tolist(), chosen.tolist(), gap.tolist(), bool(hold_ok))

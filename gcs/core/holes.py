@@ -59,8 +59,8 @@ centre. Where the grid resolves the geometry the two detectors agree (the unit t
 configurations). A free component is a hole when it is 8-connected to neither a cell outside Q nor the
 edge of the grid.
 
-Cost of `exact_holes`: compiled with numba (the same numbers as the numpy implementation it replaced,
-bit for bit: see the comment above `_pairwise_block`); the pairs are found by a sweep along x, the rest is
+Cost of `exact_holes`: compiled with numba (tests/test_core_holes.py holds it to the numpy reference in
+tests/reference.py); the pairs are found by a sweep along x, the rest is
 O(arcs). Two kernel calls with numpy's arctan2 between them, and a second pass when islands need winding
 tests. Medians of many calls on one core: about 0.013 ms for the paper's four agents (0.019 ms with a
 hole), 0.016 / 0.04 / 0.055 ms for the benchmarks' lattice teams of 16 / 64 / 100 (about the same with a
@@ -157,77 +157,17 @@ def count_holes(states: np.ndarray, grid: Grid, r: float) -> int:
 # SVML's, and the two differ in the last bit for about 7 % of arguments), while sin, cos, hypot, sqrt and
 # the float modulo are the C library's or IEEE's in both. So every arctan2 is numpy's: the pairs' and the
 # edges' between the two kernels, the winding tests' between a first and a second pass of `_holes`. With
-# the same formulas in the same order, sums in numpy's order (`_pairwise`) and numpy's stable sort orders,
-# the kernels give the numbers of the numpy implementation they replaced bit for bit (tests/reference.py
-# keeps it, tests/test_core_holes.py holds them to it).
+# the same formulas and numpy's stable sort orders, the kernels follow the numpy implementation they
+# replaced (tests/reference.py keeps it, tests/test_core_holes.py holds them to it).
 
 
 @njit(cache=True)
-def _pairwise_block(x: np.ndarray, lo: int, n: int) -> float:
-    """numpy's pairwise sum of x[lo:lo + n] for n <= 128: in sequence below 8 terms, else eight running sums
-    over the blocks of 8, added as a tree, then the rest in sequence."""
-    if n < 8:
-        s = -0.0
-        for k in range(lo, lo + n):
-            s += x[k]
-        return s
-    r0, r1, r2, r3 = x[lo], x[lo + 1], x[lo + 2], x[lo + 3]
-    r4, r5, r6, r7 = x[lo + 4], x[lo + 5], x[lo + 6], x[lo + 7]
-    k = 8
-    while k < n - n % 8:
-        b = lo + k
-        r0 += x[b]
-        r1 += x[b + 1]
-        r2 += x[b + 2]
-        r3 += x[b + 3]
-        r4 += x[b + 4]
-        r5 += x[b + 5]
-        r6 += x[b + 6]
-        r7 += x[b + 7]
-        k += 8
-    t: float = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-    while k < n:
-        t += x[lo + k]
-        k += 1
-    return t
-
-
-@njit(cache=True)
-def _pairwise(x: np.ndarray, lo: int, n: int) -> float:
-    """numpy's pairwise sum of x[lo:lo + n] (float64), in its order: `_pairwise_block` up to 128 terms,
-    above that the sum of the two halves' (the first a multiple of 8 long). np.sum is 0.0 + this, a segment
-    of np.add.reduceat its first term + this of the others. The halving is unrolled on a stack (a cached
-    recursive numba function can crash when it is loaded from the cache: numba issue 6061)."""
-    if n <= 128:
-        return _pairwise_block(x, lo, n)
-    # Post-order on the tree of halves: stage 0 split (or sum a leaf), 1 the right half next, 2 add the two.
-    node_lo, node_n = np.empty(64, dtype=np.int64), np.empty(64, dtype=np.int64)
-    stage = np.zeros(64, dtype=np.int64)
-    sums = np.empty(65)
-    top, ns = 0, 0
-    node_lo[0], node_n[0] = lo, n
-    while top >= 0:
-        a, m = node_lo[top], node_n[top]
-        half = m // 2
-        half -= half % 8
-        if stage[top] == 0 and m <= 128:
-            sums[ns] = _pairwise_block(x, a, m)
-            ns += 1
-            top -= 1
-        elif stage[top] == 0:
-            stage[top] = 1
-            top += 1
-            node_lo[top], node_n[top], stage[top] = a, half, 0
-        elif stage[top] == 1:
-            stage[top] = 2
-            top += 1
-            node_lo[top], node_n[top], stage[top] = a + half, m - half, 0
-        else:
-            ns -= 1
-            sums[ns - 1] = sums[ns - 1] + sums[ns]
-            top -= 1
-    total: float = sums[0]
-    return total
+def _sum(x: np.ndarray, lo: int, n: int) -> float:
+    """The sum of x[lo:lo + n]."""
+    s = 0.0
+    for k in range(lo, lo + n):
+        s += x[k]
+    return s
 
 
 @njit(cache=True)
@@ -403,7 +343,7 @@ def _prepare(c: np.ndarray, r: np.ndarray, poly: np.ndarray) -> tuple[int, np.nd
     for k in range(nv):
         b = (k + 1) % nv
         terms[k] = pc[k, 0] * pc[b, 1] - pc[b, 0] * pc[k, 1]
-    flip = not 0.5 * (0.0 + _pairwise(terms, 0, nv)) > 0
+    flip = not 0.5 * (0.0 + _sum(terms, 0, nv)) > 0
     edges = np.empty((nv, 3))
     for k in range(nv):
         a, b = (nv - 1 - k, nv - 1 - (k + 1) % nv) if flip else (k, (k + 1) % nv)
@@ -629,7 +569,7 @@ def _cycles(c: np.ndarray, r: np.ndarray, pairs: np.ndarray, ang: np.ndarray, ed
     areas = np.empty(n_cyc)
     for g in range(n_cyc):
         lo, hi = first[g], first[g + 1]
-        areas[g] = arc_area[lo] + _pairwise(arc_area, lo + 1, hi - lo - 1) if hi - lo > 1 else arc_area[lo]
+        areas[g] = _sum(arc_area, lo, hi - lo)
 
     # The holes: clockwise cycles whose every arc is clear of Q's boundary (tested only for those).
     nv = edges.shape[0]
@@ -745,7 +685,7 @@ def _winding(px: float, py: float, ang: np.ndarray, at: int, circ: np.ndarray, t
         else:
             turn[q] = (a1 - a0 + math.pi) % TWO_PI - math.pi
     # The winding number is round(sum / 2 pi) (Python's round: half to even), not 0 when |sum / 2 pi| > 1/2.
-    return abs((0.0 + _pairwise(turn, 0, m)) / TWO_PI) > 0.5
+    return abs(_sum(turn, 0, m) / TWO_PI) > 0.5
 
 
 @njit(cache=True)

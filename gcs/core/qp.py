@@ -286,15 +286,13 @@ class FilterQP:
         return self._solver_for(ns, hard=True).run_packed(vec)
 
     def solve(self, u_nom: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-              safe: np.ndarray, soft: np.ndarray | None = None, price: np.ndarray | None = None,
-              first: tuple[np.ndarray | None, str] | None = None) -> QPResult:
+              safe: np.ndarray, soft: np.ndarray | None = None, price: np.ndarray | None = None) -> QPResult:
         """Filter u_nom (4,) through lo <= A u <= hi, A: (k, 4). soft: (k,) penalty tier of each row, 0 for
         a hard row (default: every row hard); a soft row must have hi = +inf. price: (k,) optional; a soft
         row with price > 0 is a *request*, relaxed at that price (per unit of the row's violation, in the
         units of the objective (u - u_nom)^T W (u - u_nom) / 2) instead of the exact penalty: the answer
         meets it only as far as that is worth it. `safe` (4,) is the defined input returned when the
-        solver fails or its answer is off (then status says why). first: OSQP's outcome of step 1 on this
-        very problem (`run_first`), when the caller has run it already."""
+        solver fails or its answer is off (then status says why)."""
         A = np.ascontiguousarray(A, dtype=float).reshape(-1, 4)
         lo = np.ascontiguousarray(lo, dtype=float).reshape(-1)
         hi = np.ascontiguousarray(hi, dtype=float).reshape(-1)
@@ -312,7 +310,7 @@ class FilterQP:
         if code == _F_OSQP:
             # Step 1 with what `_front` built: OSQP on the all-hard problem, then its answer refined and
             # checked in one compiled call; `_solve_osqp` goes on from step 2 when that does not settle it.
-            x, status_text = first if first is not None else self.run_first(int(slack_fast[0]), vec)
+            x, status_text = self.run_first(int(slack_fast[0]), vec)
             stage, ans, violation, slack = _after_first(A, lo, hi, u_nom, tiers, prices, self.scale,
                                                         x if x is not None else _NO_X, x is not None)
             if stage:
@@ -433,25 +431,11 @@ _NO_X = np.zeros(4)  # `_after_first`'s x when OSQP gave no answer (not read)
 
 @njit(cache=True)
 def _einsum_sq(row: np.ndarray) -> float:
-    """sum(row**2) summed as numpy's einsum("ij,ij->i") sums one contiguous row (numpy 2.x, baseline
-    two-lane SIMD: four vectors per step, each multiplied and added onto the accumulator, then the
-    remainder two at a time, then the two lanes), so that the compiled set-up scales rows to the last
-    bit as the numpy it replaced (tests/test_core_qp.py holds it to numpy)."""
-    n = row.size
-    a0 = 0.0
-    a1 = 0.0
-    j = 0
-    while n - j >= 8:
-        a0 = row[j] * row[j] + (row[j + 2] * row[j + 2] + (row[j + 4] * row[j + 4] + (row[j + 6] * row[j + 6] + a0)))
-        a1 = row[j + 1] * row[j + 1] + (row[j + 3] * row[j + 3] + (row[j + 5] * row[j + 5]
-                                                                   + (row[j + 7] * row[j + 7] + a1)))
-        j += 8
-    while j < n:
-        a0 = row[j] * row[j] + a0
-        if j + 1 < n:
-            a1 = row[j + 1] * row[j + 1] + a1
-        j += 2
-    return a0 + a1
+    """sum(row**2) of a contiguous row."""
+    acc = 0.0
+    for j in range(row.size):
+        acc += row[j] * row[j]
+    return acc
 
 
 @njit(cache=True)
@@ -481,15 +465,11 @@ def _scaled(A: np.ndarray, lo: np.ndarray, hi: np.ndarray, sqrtw: np.ndarray
 
 @njit(cache=True)
 def _matvec(A: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """numpy's A @ u for A (k, 4), u (4,), to the last bit: BLAS's ddot for one row, else its gemv's
-    two-lane sums (a0 u0 + a2 u2) + (a1 u1 + a3 u3) (tests/test_core_exact.py holds it to numpy)."""
+    """A @ u for A (k, 4), u (4,)."""
     k = A.shape[0]
     out = np.empty(k)
-    if k == 1:
-        out[0] = np.ascontiguousarray(A[0]) @ u
-        return out
     for r in range(k):
-        out[r] = (A[r, 0] * u[0] + A[r, 2] * u[2]) + (A[r, 1] * u[1] + A[r, 3] * u[3])
+        out[r] = A[r, 0] * u[0] + A[r, 1] * u[1] + A[r, 2] * u[2] + A[r, 3] * u[3]
     return out
 
 
