@@ -18,7 +18,7 @@ from gcs.core.sensing import SensingModel, field, fov_radius
 
 # Compiled passes over grid cells. eq. (13) on one window, then the team's passes built on it.
 
-@njit(cache=True, fastmath=True, inline="always")
+@njit(cache=True, fastmath=True, error_model="numpy", inline="always")
 def lens_terms(z: float, lam: float, r: float, kappa: float, sigma: float
                ) -> tuple[float, float, float, float, float, float]:
     """The per-agent constants of eq. (13)'s cell terms (`cell_terms`): B, 1 / (1 - B), 1 / B^kappa,
@@ -32,7 +32,7 @@ def lens_terms(z: float, lam: float, r: float, kappa: float, sigma: float
     return B, inv_one_b, 1.0 / Bk, 1.0 / (sigma * sigma), dB * inv_one_b * inv_one_b, kappa * Bk1 * dB
 
 
-@njit(cache=True, fastmath=True, inline="always")
+@njit(cache=True, fastmath=True, error_model="numpy", inline="always")
 def cell_terms(dx: float, dy: float, z: float, f: float, R: float, B: float, inv_one_b: float, inv_Bk: float,
                inv_s2: float, dpers_lam: float, dres_lam: float) -> tuple[float, float, float]:
     """df/dp at one cell (dx, dy) from the agent where its field is f > 0, as (k_xy, k_z, k_l): df/dx =
@@ -53,38 +53,54 @@ def cell_terms(dx: float, dy: float, z: float, f: float, R: float, B: float, inv
     return k_xy, k_z, k_l
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, error_model="numpy")
 def gradient_pass(x: float, y: float, z: float, lam: float, r: float, kappa: float, R: float, sigma: float,
-             qx: np.ndarray, qy: np.ndarray, weight: np.ndarray, f_own: np.ndarray, best_other: np.ndarray,
-             mine: np.ndarray) -> np.ndarray:
+                  qx: np.ndarray, qy: np.ndarray, weight: np.ndarray, f_own: np.ndarray, best_other: np.ndarray,
+                  mine: np.ndarray) -> np.ndarray:
     """Eq. (13) on a window: sum of +-weight * df/dp over the cells agent p sees, + where its f is at
     least best_other, - where another agent sees the cell better. Returns (4,); fills mine (ny, nx) with
     the cells of V_i (f > 0 and f >= best_other).
 
     f_own is the agent's own field on the window, from `field`: the cells are assigned by comparing values
     that all come from `field`, so equal fields tie exactly, and this loop may be compiled with fastmath.
+    Each row's chord of the disk (as `field` finds it) in one branch-free loop (selects, vectorised).
     """
     ny, nx = qy.size, qx.size
     B, inv_one_b, inv_Bk, inv_s2, dpers_lam, dres_lam = lens_terms(z, lam, r, kappa, sigma)
+    delta2 = fov_radius(z, lam, r) ** 2
+    ascending = True
+    for i in range(1, nx):
+        ascending = ascending and qx[i - 1] <= qx[i]
+    wbuf = np.empty(nx)
     gx = 0.0
     gy = 0.0
     gz = 0.0
     gl = 0.0
     for j in range(ny):
         dy = qy[j] - y
+        dy2 = dy * dy
         for i in range(nx):
-            f = f_own[j, i]
-            if f <= 0.0:
-                mine[j, i] = False
-                continue
-            w = weight[j, i]
-            if f >= best_other[j, i]:
-                mine[j, i] = True
-            else:
-                mine[j, i] = False
-                w = -w
+            mine[j, i] = False
+        if dy2 > delta2:
+            continue
+        i0, i1 = 0, nx
+        if ascending:
+            w_half = math.sqrt(delta2 - dy2)
+            i0 = max(np.searchsorted(qx, x - w_half) - 1, 0)
+            i1 = min(np.searchsorted(qx, x + w_half) + 1, nx)
+        frow, brow, mrow = f_own[j], best_other[j], mine[j]
+        for i in range(i0, i1):  # the weights' row, contiguous (a window of the grid's is not)
+            wbuf[i] = weight[j, i]
+        for i in range(i0, i1):
+            f = frow[i]
+            seen = f > 0.0
+            own = seen & (f >= brow[i])
+            mrow[i] = own
+            w = wbuf[i] if own else -wbuf[i]
             dx = qx[i] - x
-            k_xy, k_z, k_l = cell_terms(dx, dy, z, f, R, B, inv_one_b, inv_Bk, inv_s2, dpers_lam, dres_lam)
+            k_xy, k_z, k_l = cell_terms(dx, dy, z, f if seen else 1.0, R, B, inv_one_b, inv_Bk, inv_s2, dpers_lam,
+                                        dres_lam)
+            w = w if seen else 0.0
             gx += w * k_xy * dx
             gy += w * k_xy * dy
             gz += w * k_z
