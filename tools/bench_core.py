@@ -11,13 +11,17 @@ measured in the same run, on the same states.
    blocks, compiled by numba. Target: the pass within 2x of its ceiling.
 2. The per-agent overhead around the QP: a short flight with the pieces timed (time.perf_counter_ns
    wrappers installed by this benchmark only: `decide`, the compiled decision `_decide_nb` in it, the
-   filter's Python calls `FilterQP.run_first` and `FilterQP.solve`, OSQP's own solve inside the solver
+   filter's Python call `FilterQP.solve` (the solves `_front` does not settle), OSQP's own solve inside the solver
    objects OSQP.setup creates); overhead = time in decide - time in OSQP's solve, per agent per step.
    Target < 0.05 ms.
 3. Team.step (no instrumentation), the paper mission's 4 agents and lattice teams of 64 and 100 at 0.05 m,
    a short flight from the start; beside it the grid passes' and OSQP's share from the instrumented
    flight. Targets 1 / 12 / 20 ms.
-4. Unless --no-mission, the whole paper mission offline (wall time, with and without the barrier);
+4. The cell kernel: f (`sensing.field`) and eq. (13)'s pass (`coverage.gradient_pass`) on one agent's
+   window of the paper mission, ns per cell of its disk, beside the kernels they replaced (issue 19:
+   `math.exp` per cell, no vectorisation; kept below as `baseline_field`, `baseline_gradient_pass`),
+   interleaved, medians; and how far the two disagree. Target: f + gradient < 6 ns a cell.
+5. Unless --no-mission, the whole paper mission offline (wall time, with and without the barrier);
    with --full-grid the old comparison against a plain full-grid numpy evaluation of eq. (13).
 
     python tools/bench_core.py [--agents 4 64 100] [--res 0.05] [--steps 15] [--warm 3] [--repeat 15]
@@ -65,6 +69,7 @@ MARGIN = 2.2  # m from the outer agents' lattice cells to the domain's edge
 TARGET_STEP_MS = {4: 1.0, 64: 12.0, 100: 20.0}  # issue 12, at 0.05 m
 TARGET_PASS_RATIO = 2.0
 TARGET_QP_OVERHEAD_MS = 0.05
+TARGET_CELL_NS = 6.0  # issue 19: f + gradient, ns a cell
 console = Console(width=160)
 
 
@@ -356,8 +361,8 @@ def _timed(fn: Callable[..., Any], clock: Clock, key: str) -> Callable[..., Any]
 @contextlib.contextmanager
 def instrumented(clock: Clock) -> Iterator[None]:
     """Time the pieces of a team step: team_local_coverage ('passes'), perceive, decide, the compiled
-    decision inside decide (`_decide_nb`, 'kernel'), the filter's Python calls (FilterQP.run_first: OSQP
-    between kernel calls; FilterQP.solve: the Python path's solves; 'filter') and the OSQP solve of every
+    decision inside decide (`_decide_nb`, 'kernel'), the filter's Python call (FilterQP.solve between
+    kernel calls: 'filter') and the OSQP solve of every
     solver set up meanwhile ('osqp'). Restores everything after."""
     import osqp
 
@@ -380,7 +385,6 @@ def instrumented(clock: Clock) -> Iterator[None]:
         if hasattr(core_team, name):
             patch(core_team, name, _timed(getattr(core_team, name), clock, key))
     patch(core_qp.FilterQP, "solve", _timed(core_qp.FilterQP.solve, clock, "filter"))
-    patch(core_qp.FilterQP, "run_first", _timed(core_qp.FilterQP.run_first, clock, "filter"))
     patch(core_controller, "_decide_nb", _timed(core_controller._decide_nb, clock, "kernel"))
     try:
         yield
@@ -552,6 +556,106 @@ def bench_passes(mission: Mission, repeat: int) -> dict[str, Any]:
     return res
 
 
+@njit(cache=True)
+def baseline_field(x: float, y: float, z: float, lam: float, r: float, kappa: float, R: float, sigma: float,
+                   qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
+    """`sensing.field` before issue 19 (the baseline of the cell-kernel benchmark): math.exp per cell, no
+    fastmath, a branch per cell."""
+    ny, nx = qy.size, qx.size
+    out = np.zeros((ny, nx))
+    s = math.sqrt(lam * lam + r * r)
+    B = lam / s
+    Bk = B**kappa
+    inv_one_b = 1.0 / (1.0 - B)
+    delta2 = (r * z / lam) ** 2
+    inv_two_s2 = 1.0 / (2.0 * sigma * sigma)
+    z2 = z * z
+    for j in range(ny):
+        dy = qy[j] - y
+        dy2 = dy * dy
+        if dy2 > delta2:
+            continue
+        for i in range(nx):
+            dx = qx[i] - x
+            rho2 = dx * dx + dy2
+            if rho2 > delta2:
+                continue
+            d = math.sqrt(rho2 + z2)
+            e = d - R
+            out[j, i] = (z / d - B) * inv_one_b * (Bk * math.exp(-(e * e) * inv_two_s2))
+    return out
+
+
+@njit(cache=True, fastmath=True)
+def baseline_gradient_pass(x: float, y: float, z: float, lam: float, r: float, kappa: float, R: float,
+                           sigma: float, qx: np.ndarray, qy: np.ndarray, weight: np.ndarray, f_own: np.ndarray,
+                           best_other: np.ndarray, mine: np.ndarray) -> np.ndarray:
+    """`coverage.gradient_pass` before issue 19 (fastmath, but a branch per cell and the window's strided
+    weights: not vectorised)."""
+    ny, nx = qy.size, qx.size
+    B, inv_one_b, inv_Bk, inv_s2, dpers_lam, dres_lam = lens_terms(z, lam, r, kappa, sigma)
+    gx = gy = gz = gl = 0.0
+    for j in range(ny):
+        dy = qy[j] - y
+        for i in range(nx):
+            f = f_own[j, i]
+            if f <= 0.0:
+                mine[j, i] = False
+                continue
+            w = weight[j, i]
+            if f >= best_other[j, i]:
+                mine[j, i] = True
+            else:
+                mine[j, i] = False
+                w = -w
+            dx = qx[i] - x
+            k_xy, k_z, k_l = cell_terms(dx, dy, z, f, R, B, inv_one_b, inv_Bk, inv_s2, dpers_lam, dres_lam)
+            gx += w * k_xy * dx
+            gy += w * k_xy * dy
+            gz += w * k_z
+            gl += w * k_l
+    return np.array([gx, gy, gz, gl])
+
+
+def bench_cell_kernel(mission: Mission, repeat: int) -> dict[str, Any]:
+    """f and the gradient pass on agent 0's window at the mission's start (its neighbours' best field
+    merged, as a team step has it), beside the baseline kernels, interleaved; ns per cell of the disk."""
+    grid = mission.grid()
+    model: SensingModel = mission.controller_config().model
+    states = mission.initial_states()
+    p = states[0]
+    sy, sx = core_coverage.agent_window(grid, p, model.r)
+    qx, qy, weight = grid.x[sx], grid.y[sy], grid.weight[sy, sx]
+    args = (float(p[0]), float(p[1]), float(p[2]), float(p[3]), model.r, model.kappa, model.R, model.sigma, qx, qy)
+    best = np.zeros((qy.size, qx.size))
+    for q in states[1:]:
+        fq = field(*(float(v) for v in q), model.r, model.kappa, model.R, model.sigma, qx, qy)
+        np.maximum(best, fq, out=best)
+    f_new, f_old = field(*args), baseline_field(*args)
+    mine = np.empty(f_new.shape, dtype=np.bool_)
+    cells = int((f_old > 0).sum())
+    runs: dict[str, Callable[[], Any]] = {
+        "field": lambda: field(*args), "baseline_field": lambda: baseline_field(*args),
+        "gradient": lambda: core_coverage.gradient_pass(*args, weight, f_new, best, mine),
+        "baseline_gradient": lambda: baseline_gradient_pass(*args, weight, f_old, best, mine)}
+    times: dict[str, list[int]] = {k: [] for k in runs}
+    for fn in runs.values():
+        fn()
+    for _ in range(repeat):
+        for k, fn in runs.items():
+            t0 = time.perf_counter_ns()
+            fn()
+            times[k].append(time.perf_counter_ns() - t0)
+    ns = {k: med([float(x) for x in v]) / cells for k, v in times.items()}
+    g_new = core_coverage.gradient_pass(*args, weight, f_new, best, mine)
+    g_old = baseline_gradient_pass(*args, weight, f_old, best, mine)
+    return {"agents": mission.n, "resolution": grid.res, "disk_cells": cells, "window_cells": int(f_old.size),
+            "ns_per_cell": ns, "total_ns": ns["field"] + ns["gradient"],
+            "baseline_total_ns": ns["baseline_field"] + ns["baseline_gradient"],
+            "f_max_diff_of_max": float(np.abs(f_new - f_old).max() / f_old.max()),
+            "grad_rel_diff": float(np.abs(g_new - g_old).max() / np.abs(g_old).max())}
+
+
 def qp_overhead(mission: Mission, steps: int, warm: int) -> dict[str, Any]:
     """The instrumented flight: per agent per step, the time in decide, in FilterQP.solve and in OSQP's
     solve; overhead = decide - OSQP (or, if the team no longer calls decide per agent, step - passes -
@@ -686,10 +790,29 @@ def main(argv: list[str] | None = None) -> int:
                       _ok(r["ratio"] < TARGET_PASS_RATIO))
     console.print(t)
 
+    ck = bench_cell_kernel(team_mission(4).with_section("domain", resolution=args.res), max(args.repeat, 51))
+    result["cell_kernel"] = ck
+    t = Table(title=f"The cell kernel on one agent's window of the paper mission at {args.res} m "
+              f"({ck['disk_cells']:,} cells of its disk, {ck['window_cells']:,} of the window): ns per disk cell, "
+              "medians, beside the kernels issue 19 replaced, same run")
+    for col in ("kernel", "ns/cell", "baseline ns/cell", "speed-up", "target", "status"):
+        t.add_column(col, justify="right")
+    nsc = ck["ns_per_cell"]
+    t.add_row("f (field)", f"{nsc['field']:.2f}", f"{nsc['baseline_field']:.2f}",
+              f"{nsc['baseline_field'] / nsc['field']:.2f}x", "", "")
+    t.add_row("gradient pass", f"{nsc['gradient']:.2f}", f"{nsc['baseline_gradient']:.2f}",
+              f"{nsc['baseline_gradient'] / nsc['gradient']:.2f}x", "", "")
+    t.add_row("f + gradient", f"{ck['total_ns']:.2f}", f"{ck['baseline_total_ns']:.2f}",
+              f"{ck['baseline_total_ns'] / ck['total_ns']:.2f}x", f"< {TARGET_CELL_NS:g}",
+              _ok(ck["total_ns"] < TARGET_CELL_NS))
+    console.print(t)
+    console.print(f"  new vs baseline: max |f diff| {ck['f_max_diff_of_max']:.1e} of max f; gradient "
+                  f"{ck['grad_rel_diff']:.1e} relative (the accuracy contract: tests/test_core_accuracy.py)")
+
     qps = [qp_overhead(missions[n], args.steps, args.warm) for n in args.agents]
     result["qp_overhead"] = qps
     t = Table(title="Per agent per step, instrumented flight (decide; in it the compiled decision `_decide_nb`, "
-              "the filter's Python calls with OSQP (FilterQP.run_first, .solve) and OSQP's solve): overhead = "
+              "the filter's Python call with OSQP (FilterQP.solve) and OSQP's solve): overhead = "
               f"decide - OSQP solve (target < {TARGET_QP_OVERHEAD_MS} ms)")
     for col in ("agents", "perceive ms", "decide ms", "compiled ms", "calls", "filter ms", "OSQP solve ms",
                 "solves", "filter - OSQP ms", "overhead ms", "target", "status"):

@@ -212,11 +212,10 @@ class Cost(NamedTuple):
 
 @njit(cache=True)
 def _cost_sums(weight: np.ndarray, win: np.ndarray, off: np.ndarray, flat: np.ndarray) -> tuple[float, float]:
-    """`_weighted_sums` of the best and the summed field of a team's fields on their windows (win[a] =
-    (j0, j1, i0, i1), stored flat at off[a]), row by row without the two grids: in each row, each cell's
-    best and sum over the windows covering it (agents in order, as `coverage_cost` accumulates them from
-    scratch), added in column order, then the rows'. The cells no window covers add exactly 0 there, so
-    skipping them gives the same sums to the last bit. A row is cut where a window starts or ends, so that
+    """(H_C, H_O) = (sum weight * best, sum weight * (total - best)) over the grid's cells of a team's fields
+    on their windows (win[a] = (j0, j1, i0, i1), stored flat at off[a]; best and total: the largest and the
+    sum of the fields at a cell), row by row in a fixed order (so H does not depend on threads), the cells
+    no window covers skipped (they add 0). A row is cut where a window starts or ends, so that
     in each piece the same agents cover every cell: the cell's best and sum stay in registers (stores to
     a row buffer and loads of the fields behind them stalled the former loop by 2-3x, as the buffers'
     addresses fell)."""
@@ -273,26 +272,6 @@ def _cost_sums(weight: np.ndarray, win: np.ndarray, off: np.ndarray, flat: np.nd
     return h_c, h_o
 
 
-@njit(cache=True)
-def _weighted_sums(weight: np.ndarray, best: np.ndarray, total: np.ndarray) -> tuple[float, float]:
-    """(sum weight * best, sum weight * (total - best)) over the grid in a fixed order (each row's cells in
-    turn, then the rows), so H does not depend on the BLAS library's threads (OpenBLAS splits a long dot product
-    between its threads, and on a loaded machine waking them costs milliseconds)."""
-    ny, nx = weight.shape
-    h_c = 0.0
-    h_o = 0.0
-    for j in range(ny):  # each row's sum, then the rows' (the rounding of a sum of sqrt(n) sums)
-        r_c = 0.0
-        r_o = 0.0
-        for i in range(nx):
-            w = weight[j, i]
-            r_c += w * best[j, i]
-            r_o += w * (total[j, i] - best[j, i])
-        h_c += r_c
-        h_o += r_o
-    return h_c, h_o
-
-
 class _Fields(NamedTuple):
     grid: Grid
     model: SensingModel
@@ -307,26 +286,26 @@ class _Fields(NamedTuple):
 _last_fields: list[_Fields] = []
 
 
+def _fields_of(states: np.ndarray, grid: Grid, model: SensingModel) -> _Fields:
+    """The fields of a team (n, 4), each on its own window (`team_windows`), laid out flat."""
+    win = team_windows(states, grid, model)
+    sizes = (win[:, 1] - win[:, 0]).clip(0) * (win[:, 3] - win[:, 2]).clip(0)
+    off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    m = model
+    flat = _team_fields(states, m.r, m.kappa, m.R, m.sigma, grid.x, grid.y, win, off, int(sizes.sum()))
+    return _Fields(grid, model, states.copy(), win, off, flat)
+
+
 def coverage_cost(states: np.ndarray, grid: Grid, model: SensingModel) -> Cost:
-    """H, H_C and H_O of a team. states: (n, 4) rows (x, y, z, lambda)."""
-    states = np.asarray(states, dtype=float)
+    """H, H_C and H_O of a team. states: (n, 4) rows (x, y, z, lambda). The fields are those of the last
+    team pass when it evaluated the same states on the same grid (the offline simulator's log figures),
+    else computed here."""
+    states = np.ascontiguousarray(states, dtype=float).reshape(-1, 4)
     memo = _last_fields[0] if _last_fields else None
-    if (memo is not None and memo.grid is grid and memo.model == model and memo.states.shape == states.shape
+    if not (memo is not None and memo.grid is grid and memo.model == model and memo.states.shape == states.shape
             and np.array_equal(memo.states, states)):
-        # The same fields (from `field`, on windows that only add cells where f is 0), the same order.
-        h_c, h_o = _cost_sums(grid.weight, memo.win, memo.off, memo.flat)
-        return Cost(h_c - h_o, h_c, h_o)
-    best = np.zeros(grid.shape)
-    total = np.zeros(grid.shape)
-    for p in states:
-        sy, sx = grid.window(p[0], p[1], float(fov_radius(p[2], p[3], model.r)))
-        if sy.start == sy.stop or sx.start == sx.stop:
-            continue
-        f = field(float(p[0]), float(p[1]), float(p[2]), float(p[3]), model.r, model.kappa, model.R, model.sigma,
-                  grid.x[sx], grid.y[sy])
-        np.maximum(best[sy, sx], f, out=best[sy, sx])
-        total[sy, sx] += f
-    h_c, h_o = _weighted_sums(grid.weight, best, total)
+        memo = _fields_of(states, grid, model)
+    h_c, h_o = _cost_sums(grid.weight, memo.win, memo.off, memo.flat)
     return Cost(h_c - h_o, h_c, h_o)
 
 
@@ -445,16 +424,13 @@ def _team_windows(states: np.ndarray, r: float, x0: float, y0: float, res: float
 def team_local_coverage(states: np.ndarray, neighbours: list[np.ndarray], grid: Grid,
                         model: SensingModel) -> list[LocalCoverage]:
     """`local_coverage` for every agent of a team at once: agent a from the agents neighbours[a] (indices
-    into states, in the order its controller lists them). The same numbers (bit for bit), computed for the
-    whole team in one compiled pass; the offline simulator's fast path."""
-    states = np.ascontiguousarray(states, dtype=float)
+    into states, in the order its controller lists them), computed for the whole team in one compiled
+    pass; the offline simulator's fast path."""
+    states = np.ascontiguousarray(states, dtype=float).reshape(-1, 4)
     n = len(states)
-    win = team_windows(states, grid, model)
-    sizes = (win[:, 1] - win[:, 0]).clip(0) * (win[:, 3] - win[:, 2]).clip(0)
-    off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-    m = model
-    flat = _team_fields(states, m.r, m.kappa, m.R, m.sigma, grid.x, grid.y, win, off, int(sizes.sum()))
-    _last_fields[:] = [_Fields(grid, model, states.copy(), win, off, flat)]
+    fields = _fields_of(states, grid, model)
+    _last_fields[:] = [fields]
+    win, off, flat, m = fields.win, fields.off, fields.flat, model
     ptr = np.zeros(n + 1, dtype=np.int64)
     ptr[1:] = np.cumsum([len(nb) for nb in neighbours])
     idx = np.concatenate([np.asarray(nb, dtype=np.int64) for nb in neighbours]) if ptr[-1] else np.zeros(0, np.int64)
