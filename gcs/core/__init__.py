@@ -5,10 +5,12 @@ By concept, each compiled loop beside the API it serves:
     grid         the mission space Q as cells, the density phi (eq. 26)
     coverage     H = H_C - H_O (eqs. 5-7), eq. (13) per agent and for a whole team, conic-Voronoi adjacency
     neighbours   the power diagram, G = G_F ∩ G_P, the regular triangles
-    barrier      h_ijk (eq. 24) and its gradient, the radical centre (eqs. 22-23, corrected C_ij)
+    barrier      h_ijk (eq. 24) and its gradient, the radical centre (eqs. 22-23, corrected C_ij), the
+                 triangle's shared barrier B_T the controller enforces
     qp           the filter QP (eq. 21) on OSQP, refined exactly and checked
     holes        holes after Definition 1
     controller   one agent's perceive / decide, and its configuration
     team         a whole team's controllers stepped together in one process
-It imports only numpy, scipy, numba, osqp and itself (an import-linter contract in pyproject.toml).
+It imports only numpy, scipy, numba (llvmlite for one bit cast), osqp and itself (an import-linter
+contract in pyproject.toml).
 """

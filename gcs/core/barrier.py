@@ -5,6 +5,8 @@ The paper's C_ij (eq. 22) is misprinted; here it is the one that gives equal pow
     C_ij = x_i^2 - x_j^2 + y_i^2 - y_j^2 - Delta_i^2 + Delta_j^2,   Delta = r z / lambda.
 One radical-centre solver (`power_center`, eq. 23 by Cramer's rule) serves the barrier and the power
 diagram's vertices (gcs.core.neighbours).
+The barrier the controller enforces is the triangle's shared one, B_T (`shared_barriers`): the same
+function for the three members and below each member's h_ijk (docs/design.md, "The hole guarantee").
 """
 
 from __future__ import annotations

@@ -86,8 +86,8 @@ def gradient_pass(x: float, y: float, z: float, lam: float, r: float, kappa: flo
         i0, i1 = 0, nx
         if ascending:
             w_half = math.sqrt(delta2 - dy2)
-            i0 = max(np.searchsorted(qx, x - w_half) - 1, 0)
-            i1 = min(np.searchsorted(qx, x + w_half) + 1, nx)
+            i0 = max(int(np.searchsorted(qx, x - w_half)) - 1, 0)
+            i1 = min(int(np.searchsorted(qx, x + w_half)) + 1, nx)
         frow, brow, mrow = f_own[j], best_other[j], mine[j]
         for i in range(i0, i1):  # the weights' row, contiguous (a window of the grid's is not)
             wbuf[i] = weight[j, i]

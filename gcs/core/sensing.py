@@ -76,7 +76,8 @@ def exp_neg(t: float) -> float:
     p = _C3 + r * p
     p = _C2 + r * p
     p = 1.0 + r * (1.0 + r * p)
-    return p * _as_float((np.int64(k) + 1023) << 52)
+    two_k: float = _as_float((np.int64(k) + 1023) << 52)  # type: ignore[call-arg]
+    return p * two_k
 
 
 @njit(cache=True, fastmath=True, error_model="numpy")
@@ -110,8 +111,8 @@ def field(x: float, y: float, z: float, lam: float, r: float, kappa: float, R: f
         i0, i1 = 0, nx
         if ascending:  # the row's chord, a cell wider on each side (the select below decides)
             w = math.sqrt(delta2 - dy2)
-            i0 = max(np.searchsorted(qx, x - w) - 1, 0)
-            i1 = min(np.searchsorted(qx, x + w) + 1, nx)
+            i0 = max(int(np.searchsorted(qx, x - w)) - 1, 0)
+            i1 = min(int(np.searchsorted(qx, x + w)) + 1, nx)
         row = out[j]
         for i in range(i0, i1):
             dx = qx[i] - x
