@@ -321,10 +321,6 @@ class LocalCoverage(NamedTuple):
     conic_neighbours: tuple[int, ...]
 
 
-def _overlap(a: slice, b: slice) -> slice:
-    return slice(max(a.start, b.start), max(min(a.stop, b.stop), max(a.start, b.start)))
-
-
 def agent_window(grid: Grid, p: np.ndarray, r: float) -> tuple[slice, slice]:
     """Cells of an agent's field of view (state p (4,)), with one cell of padding for adjacency at the
     rim: the window on which its field, gradient and conic-Voronoi cell are computed."""
@@ -350,10 +346,15 @@ class FieldCache:
         """f of the agent in state p (4,) on its window: (rows, cols, f (ny, nx))."""
         key = (float(p[0]), float(p[1]), float(p[2]), float(p[3]))
         hit = self._fields.get(key)
-        if hit is None:
-            sy, sx = self.window(p)
+        if hit is None:  # the team pass's kernel for one agent (the same compiled code, the same numbers)
+            st = np.array([key])
+            win = team_windows(st, self.grid, self.model)
+            j0, j1, i0, i1 = (int(v) for v in win[0])
+            h, w = max(j1 - j0, 0), max(i1 - i0, 0)
             m = self.model
-            hit = (sy, sx, field(*key, m.r, m.kappa, m.R, m.sigma, self.grid.x[sx], self.grid.y[sy]))
+            flat = _team_fields(st, m.r, m.kappa, m.R, m.sigma, self.grid.x, self.grid.y, win,
+                                np.zeros(1, dtype=np.int64), h * w)
+            hit = (slice(j0, j1), slice(i0, i1), flat.reshape(h, w))
             self._fields[key] = hit
         return hit
 
@@ -365,30 +366,21 @@ def local_coverage(p_i: np.ndarray, others: np.ndarray, grid: Grid, model: Sensi
 
     Only agents whose field of view reaches i's own can change the result; passing more is harmless.
     """
-    p_i = np.asarray(p_i, dtype=float)
-    others = np.asarray(others, dtype=float).reshape(-1, 4)
+    p_i = np.ascontiguousarray(p_i, dtype=float).reshape(4)
+    others = np.ascontiguousarray(others, dtype=float).reshape(-1, 4)
     if cache is None:
         cache = FieldCache(grid, model)
-    sy, sx, f_own = cache.field(p_i)
-    ny, nx = sy.stop - sy.start, sx.stop - sx.start
-    if ny == 0 or nx == 0:
-        return LocalCoverage(np.zeros(4), ())
-    best_other = np.zeros((ny, nx))
-    owner = np.full((ny, nx), -1, dtype=np.int64)
-    for k, p in enumerate(others):
-        wy, wx, f = cache.field(p)
-        oy, ox = _overlap(sy, wy), _overlap(sx, wx)
-        if oy.start == oy.stop or ox.start == ox.stop:
-            continue
-        _merge_best(best_other, owner, f, oy.start - sy.start, ox.start - sx.start,
-                           oy.start - wy.start, ox.start - wx.start, oy.stop - oy.start, ox.stop - ox.start, k)
-    # eq. (13): + on V_i (i sees q best), - on V_bar_i (i sees q, another sees it better).
-    mine = np.empty((ny, nx), dtype=np.bool_)
-    grad = gradient_pass(float(p_i[0]), float(p_i[1]), float(p_i[2]), float(p_i[3]), model.r, model.kappa, model.R,
-                         model.sigma, grid.x[sx], grid.y[sy], grid.weight[sy, sx], f_own, best_other, mine)
-    # Conic Voronoi neighbours: agents owning a cell of Q 8-adjacent to a cell of V_i.
-    near = np.flatnonzero(_touching(mine, owner, grid.inside[sy, sx], len(others)))
-    return LocalCoverage(grad, tuple(int(k) for k in near))
+    # The team pass (`_team_gradients`) for agent i alone, on the fields of i and its neighbours: the same
+    # compiled code as the whole team's, so the same numbers.
+    blocks = [cache.field(p) for p in (p_i, *others)]
+    win = np.array([[b[0].start, b[0].stop, b[1].start, b[1].stop] for b in blocks], dtype=np.int64)
+    off = np.concatenate([[0], np.cumsum([b[2].size for b in blocks])[:-1]]).astype(np.int64)
+    flat = np.concatenate([b[2].ravel() for b in blocks])
+    m = len(others)
+    grads, touch = _team_gradients(p_i[None], model.r, model.kappa, model.R, model.sigma, grid.x, grid.y,
+                                   grid.weight, grid.inside, win, off, flat, np.array([0, m], dtype=np.int64),
+                                   np.arange(1, m + 1, dtype=np.int64))
+    return LocalCoverage(grads[0], tuple(int(k) for k in np.flatnonzero(touch)))
 
 
 def team_windows(states: np.ndarray, grid: Grid, model: SensingModel) -> np.ndarray:
