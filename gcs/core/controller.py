@@ -65,7 +65,6 @@ from gcs.core.sensing import SensingModel, fov_radius
 # per (m/s)^2 of focal-length rate; in the lens unit it is w_lambda * LENS_UNIT^2 per (mm/s)^2.
 LENS_UNIT = 1e-3
 MAX_SOFT_ROWS = 32  # hole guards (triangles, pockets) and separation rows per agent
-MAX_HOLE_ROWS = MAX_SOFT_ROWS  # (the former name)
 MAX_SEPARATION_ROWS = 8
 # Penalty tiers of the soft rows (see gcs.core.qp): separation gives way last, then the hole guards.
 TIER_HOLE = 1.0
