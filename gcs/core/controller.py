@@ -261,6 +261,41 @@ class Decision(NamedTuple):
     hold_ok: bool = True
 
 
+class GuardInputs(NamedTuple):
+    """One step's hole-guard inputs to the compiled decision, as arrays (`decide` builds them): per
+    triangle t, tri_idx (T, 2) its two partners' indices into the neighbours' states, mem_kind (T,) 0 no
+    memory / 1 remembered at level mem_old (T,) / 2 not remembered, grads3 (T, 3, 4) the members' gradients
+    (this agent first), used where shared (T,); per pocket candidate q, pk_idx (P,) its index and pk_mem
+    (P,) whether it was guarded at the last step; sep_A (S, 4), sep_lo (S,): the separation rows."""
+
+    tri_idx: np.ndarray
+    mem_kind: np.ndarray
+    mem_old: np.ndarray
+    grads3: np.ndarray
+    shared: np.ndarray
+    pk_idx: np.ndarray
+    pk_mem: np.ndarray
+    sep_A: np.ndarray
+    sep_lo: np.ndarray
+
+
+class FilterSetup(NamedTuple):
+    """What the compiled decision needs of the configuration and the agent's filter, fixed for a flight:
+    the geofence (V, 2) and its inward normals (V, 2) ((0, 2) without one), the static hard rows, the
+    kernel parameters (`ControllerConfig.kernel_params`), whether the hole barrier is on, the soft-row
+    capacity, and the filter's sqrt(W) (4,), hard-row capacity and OSQP's infinity (`FilterQP`)."""
+
+    fence: np.ndarray
+    n_in: np.ndarray
+    static_rows: np.ndarray
+    par: np.ndarray
+    enabled: bool
+    max_soft: int
+    sqrtw: np.ndarray
+    max_hard: int
+    infty: float
+
+
 def reaching(p_i: np.ndarray, nbr_states: np.ndarray, r: float) -> np.ndarray:
     """(m,) bool: the neighbour's field of view overlaps agent i's (only those can change its coverage)."""
     reach = fov_radius(nbr_states[:, 2], nbr_states[:, 3], r) + fov_radius(p_i[2], p_i[3], r)
@@ -729,10 +764,8 @@ def _guard_changes(p_i: np.ndarray, u: np.ndarray, kinds: np.ndarray, partners: 
 
 
 @njit(cache=True)
-def _decide_rows(p_i: np.ndarray, grad: np.ndarray, nbr: np.ndarray, tri_idx: np.ndarray, mem_kind: np.ndarray,
-                 mem_old: np.ndarray, grads3: np.ndarray, shared: np.ndarray, pk_idx: np.ndarray,
-                 pk_mem: np.ndarray, lim_A: np.ndarray, lim_lo: np.ndarray, lim_hi: np.ndarray, sep_A: np.ndarray,
-                 sep_lo: np.ndarray, par: np.ndarray, enabled: bool, max_soft: int
+def _decide_rows(p_i: np.ndarray, grad: np.ndarray, nbr: np.ndarray, gi: GuardInputs, lim_A: np.ndarray,
+                 lim_lo: np.ndarray, lim_hi: np.ndarray, par: np.ndarray, enabled: bool, max_soft: int
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
                             np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
                             np.ndarray, bool]:
@@ -744,6 +777,7 @@ def _decide_rows(p_i: np.ndarray, grad: np.ndarray, nbr: np.ndarray, tri_idx: np
     with the separation rows, those closest to their boundary kept); the guards' lower bounds, kinds,
     partners (G, 2, 4), values (barrier minus level) and whether each is owed (not a request); and
     whether u = 0 satisfies every row."""
+    tri_idx, mem_kind, mem_old, grads3, shared, pk_idx, pk_mem, sep_A, sep_lo = gi
     u_nom = _nominal(grad, par)
     T = tri_idx.shape[0]
     pj = np.empty((T, 4))
@@ -909,10 +943,7 @@ _G_NONE, _G_SOLVED, _G_FALLBACK = 0.0, 1.0, 2.0
 
 
 @njit(cache=True)
-def _decide_nb(p_i: np.ndarray, grad: np.ndarray, nbr: np.ndarray, tri_idx: np.ndarray, mem_kind: np.ndarray,
-               mem_old: np.ndarray, grads3: np.ndarray, shared: np.ndarray, pk_idx: np.ndarray, pk_mem: np.ndarray,
-               fence: np.ndarray, n_in: np.ndarray, static_rows: np.ndarray, sep_A: np.ndarray, sep_lo: np.ndarray,
-               par: np.ndarray, enabled: bool, max_soft: int, sqrtw: np.ndarray, max_hard: int, infty: float,
+def _decide_nb(p_i: np.ndarray, grad: np.ndarray, nbr: np.ndarray, gi: GuardInputs, fs: FilterSetup,
                given: np.ndarray) -> tuple[int, int, int, np.ndarray]:
     """`decide` from its inputs as arrays: the limit rows (`_limit_bounds`), the guards and the QP's
     problem (`_decide_rows`), the filter, the secant rows and their solve (`_secant_rows`), `_held_back`.
@@ -924,11 +955,11 @@ def _decide_nb(p_i: np.ndarray, grad: np.ndarray, nbr: np.ndarray, tri_idx: np.n
     hold_ok, levels (T), h_t (T), chosen (P), gap (P). When the first solve is the filter's fallback, u is
     its answer (`safe`) and the secant rows and the back-off are skipped; when the secant solve is, the
     first answer stands."""
-    lim_lo, lim_hi, safe = _limit_bounds(p_i, fence, n_in, par)
+    par = fs.par
+    lim_lo, lim_hi, safe = _limit_bounds(p_i, fs.fence, fs.n_in, par)
     (u_nom, levels, h_t, chosen, gap, A, lo, hi, tiers, prices, g_lo, kinds, partners, values, owed,
-     hold_ok) = _decide_rows(p_i, grad, nbr, tri_idx, mem_kind, mem_old, grads3, shared, pk_idx, pk_mem,
-                             static_rows, lim_lo, lim_hi, sep_A, sep_lo, par, enabled, max_soft)
-    first = lim_lo.size + sep_lo.size
+     hold_ok) = _decide_rows(p_i, grad, nbr, gi, fs.static_rows, lim_lo, lim_hi, par, fs.enabled, fs.max_soft)
+    first = lim_lo.size + gi.sep_lo.size
     K = lo.size
     u = safe
     slack = np.zeros(K)
@@ -940,7 +971,8 @@ def _decide_nb(p_i: np.ndarray, grad: np.ndarray, nbr: np.ndarray, tri_idx: np.n
                 break  # the filter's fallback: the first's is the decision (u = safe), the secant's is not
             u_s, slack_s = given[s, 1:5].copy(), given[s, 5:5 + K].copy()
         else:
-            code, u_s, slack_s, _ = _front(rows, lo, hi, u_nom, tiers, prices, sqrtw, max_hard, max_soft, infty)
+            code, u_s, slack_s, _ = _front(rows, lo, hi, u_nom, tiers, prices, fs.sqrtw, fs.max_hard, fs.max_soft,
+                                           fs.infty)
             if code != _F_DONE:
                 return _D_SOLVE, s, K, _packed_problem(rows, lo, hi, tiers, prices, u_nom, safe)
         u, slack, solved = u_s, slack_s, True
@@ -1027,16 +1059,16 @@ def decide(own_id: int, p_i: np.ndarray, perception: Perception, nbr_ids: np.nda
     pk_mem = np.array([memory is not None and frozenset((own_id, k)) in memory.pairs for k in pk_ids],
                       dtype=np.bool_)
     sep_A, sep_lo = _separation_rows(p_i, nbr_states, cfg)
+    gi = GuardInputs(tri_idx, mem_kind, mem_old, grads3, shared, pk_idx, pk_mem,
+                     np.ascontiguousarray(sep_A, dtype=float), np.ascontiguousarray(sep_lo, dtype=float))
+    fs = FilterSetup(cfg.fence_points, cfg.fence_normals, cfg.static_rows, cfg.kernel_params, cfg.cbf.enabled,
+                     MAX_SOFT_ROWS, qp.scale, qp.rows, qp.infty)
     grad = np.ascontiguousarray(perception.grad, dtype=float)
-    sep_A, sep_lo = np.ascontiguousarray(sep_A, dtype=float), np.ascontiguousarray(sep_lo, dtype=float)
     # The filter's answers to the solves `_front` did not settle, in the order they were needed.
     given = np.zeros((2, 5))
     status = "solved"
     while True:
-        code, s, K, out = _decide_nb(p_i, grad, nbr_states, tri_idx, mem_kind, mem_old, grads3, shared, pk_idx,
-                                     pk_mem, cfg.fence_points, cfg.fence_normals, cfg.static_rows, sep_A, sep_lo,
-                                     cfg.kernel_params, cfg.cbf.enabled, MAX_SOFT_ROWS, qp.scale, qp.rows,
-                                     qp.infty, given)
+        code, s, K, out = _decide_nb(p_i, grad, nbr_states, gi, fs, given)
         if code == _D_DONE:
             break
         A, lo, hi, tiers, prices, u_nom, safe = _unpacked(K, out)
