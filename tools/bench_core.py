@@ -20,7 +20,9 @@ measured in the same run, on the same states.
 4. The cell kernel: f (`sensing.field`) and eq. (13)'s pass (`coverage.gradient_pass`) on one agent's
    window of the paper mission, ns per cell of its disk, beside the kernels they replaced (issue 19:
    `math.exp` per cell, no vectorisation; kept below as `baseline_field`, `baseline_gradient_pass`),
-   interleaved, medians; and how far the two disagree. Target: f + gradient < 6 ns a cell.
+   interleaved, medians; and how far the two disagree. Target: f + gradient < 6 ns a cell. Beside it, the
+   grid's own error: H and dH/dp_i of the paper mission's start at the grid's resolution against a 4x
+   finer grid (the converged reference).
 5. Unless --no-mission, the whole paper mission offline (wall time, with and without the barrier);
    with --full-grid the old comparison against a plain full-grid numpy evaluation of eq. (13).
 
@@ -656,6 +658,24 @@ def bench_cell_kernel(mission: Mission, repeat: int) -> dict[str, Any]:
             "grad_rel_diff": float(np.abs(g_new - g_old).max() / np.abs(g_old).max())}
 
 
+def grid_error(mission: Mission, fine: float) -> dict[str, Any]:
+    """What the mission's grid costs in accuracy: H and every agent's dH/dp_i at the start on the mission's
+    grid against a converged reference, the same on a grid of `fine` m (the discretisation error, which the
+    accuracy contract's 1e-8 against exact arithmetic on the same grid does not include)."""
+    s = mission.initial_states()
+    model = mission.controller_config().model
+    res = mission.grid().res
+    H, G = {}, {}
+    for r in (res, fine):
+        g = mission.grid(r)
+        H[r] = core_coverage.coverage_cost(s, g, model).H
+        G[r] = core_coverage.coverage_gradients(s, g, model)
+    scale = np.abs(G[fine]).max(axis=0)  # per component (x, y, z, lambda): its largest over the team
+    return {"agents": mission.n, "resolution": res, "reference_resolution": fine, "H": H[res], "H_ref": H[fine],
+            "H_rel_err": abs(H[res] - H[fine]) / abs(H[fine]),
+            "grad_err_of_max": (np.abs(G[res] - G[fine]).max(axis=0) / scale).tolist()}
+
+
 def qp_overhead(mission: Mission, steps: int, warm: int) -> dict[str, Any]:
     """The instrumented flight: per agent per step, the time in decide, in FilterQP.solve and in OSQP's
     solve; overhead = decide - OSQP (or, if the team no longer calls decide per agent, step - passes -
@@ -808,6 +828,13 @@ def main(argv: list[str] | None = None) -> int:
     console.print(t)
     console.print(f"  new vs baseline: max |f diff| {ck['f_max_diff_of_max']:.1e} of max f; gradient "
                   f"{ck['grad_rel_diff']:.1e} relative (the accuracy contract: tests/test_core_accuracy.py)")
+
+    ge = grid_error(team_mission(4).with_section("domain", resolution=args.res), args.res / 4)
+    result["grid_error"] = ge
+    console.print(f"The grid's own error (paper mission, start): at {ge['resolution']:g} m against "
+                  f"{ge['reference_resolution']:g} m, H {ge['H']:.1f} vs {ge['H_ref']:.1f} ({ge['H_rel_err']:.1e} "
+                  "relative); dH/dp (x, y, z, lambda), largest difference of the largest over the team: "
+                  + ", ".join(f"{e:.1e}" for e in ge["grad_err_of_max"]))
 
     qps = [qp_overhead(missions[n], args.steps, args.warm) for n in args.agents]
     result["qp_overhead"] = qps
