@@ -33,9 +33,9 @@ wreck the conditioning. In order, the first answer that passes its check is used
    as a `qp_fallback` event).
 Steps 0, 2 (when a request fails at the all-hard answer) and the set-up of step 1 run in one compiled call
 (`_front`), OSQP's step 1 in Python on the problem it packed, the refinement and checks after it in one
-more (`_after_first`); a caller that runs the compiled part itself (`gcs.core.controller._decide_nb`)
-hands `solve` OSQP's step-1 outcome (`first`) so that the solver, which warm-starts from its last
-answer, runs the same solves in the same order.
+more (`_after_first`). The controller's compiled decision (`gcs.core.controller._decide_nb`) calls
+`_front` itself and hands `solve` only the problems `_front` does not settle: the QP's sequence is here
+alone.
 OSQP's own polishing is off: in osqp 1.1 it prints to stdout whenever no row is active, whatever
 `verbose` says (osqp issue #785), and it can accept a polished point far outside tolerance (#790).
 OSQP runs at eps 1e-5 and at most 200 iterations: it only has to find the active set (when it needs
