@@ -18,7 +18,7 @@ from gcs.core.sensing import SensingModel, field, fov_radius
 
 # Compiled passes over grid cells. eq. (13) on one window, then the team's passes built on it.
 
-@njit(cache=True, fastmath=True, inline="always")
+@njit(cache=True, fastmath=True, error_model="numpy", inline="always")
 def lens_terms(z: float, lam: float, r: float, kappa: float, sigma: float
                ) -> tuple[float, float, float, float, float, float]:
     """The per-agent constants of eq. (13)'s cell terms (`cell_terms`): B, 1 / (1 - B), 1 / B^kappa,
@@ -32,7 +32,7 @@ def lens_terms(z: float, lam: float, r: float, kappa: float, sigma: float
     return B, inv_one_b, 1.0 / Bk, 1.0 / (sigma * sigma), dB * inv_one_b * inv_one_b, kappa * Bk1 * dB
 
 
-@njit(cache=True, fastmath=True, inline="always")
+@njit(cache=True, fastmath=True, error_model="numpy", inline="always")
 def cell_terms(dx: float, dy: float, z: float, f: float, R: float, B: float, inv_one_b: float, inv_Bk: float,
                inv_s2: float, dpers_lam: float, dres_lam: float) -> tuple[float, float, float]:
     """df/dp at one cell (dx, dy) from the agent where its field is f > 0, as (k_xy, k_z, k_l): df/dx =
@@ -53,38 +53,54 @@ def cell_terms(dx: float, dy: float, z: float, f: float, R: float, B: float, inv
     return k_xy, k_z, k_l
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, error_model="numpy")
 def gradient_pass(x: float, y: float, z: float, lam: float, r: float, kappa: float, R: float, sigma: float,
-             qx: np.ndarray, qy: np.ndarray, weight: np.ndarray, f_own: np.ndarray, best_other: np.ndarray,
-             mine: np.ndarray) -> np.ndarray:
+                  qx: np.ndarray, qy: np.ndarray, weight: np.ndarray, f_own: np.ndarray, best_other: np.ndarray,
+                  mine: np.ndarray) -> np.ndarray:
     """Eq. (13) on a window: sum of +-weight * df/dp over the cells agent p sees, + where its f is at
     least best_other, - where another agent sees the cell better. Returns (4,); fills mine (ny, nx) with
     the cells of V_i (f > 0 and f >= best_other).
 
     f_own is the agent's own field on the window, from `field`: the cells are assigned by comparing values
     that all come from `field`, so equal fields tie exactly, and this loop may be compiled with fastmath.
+    Each row's chord of the disk (as `field` finds it) in one branch-free loop (selects, vectorised).
     """
     ny, nx = qy.size, qx.size
     B, inv_one_b, inv_Bk, inv_s2, dpers_lam, dres_lam = lens_terms(z, lam, r, kappa, sigma)
+    delta2 = fov_radius(z, lam, r) ** 2
+    ascending = True
+    for i in range(1, nx):
+        ascending = ascending and qx[i - 1] <= qx[i]
+    wbuf = np.empty(nx)
     gx = 0.0
     gy = 0.0
     gz = 0.0
     gl = 0.0
     for j in range(ny):
         dy = qy[j] - y
+        dy2 = dy * dy
         for i in range(nx):
-            f = f_own[j, i]
-            if f <= 0.0:
-                mine[j, i] = False
-                continue
-            w = weight[j, i]
-            if f >= best_other[j, i]:
-                mine[j, i] = True
-            else:
-                mine[j, i] = False
-                w = -w
+            mine[j, i] = False
+        if dy2 > delta2:
+            continue
+        i0, i1 = 0, nx
+        if ascending:
+            w_half = math.sqrt(delta2 - dy2)
+            i0 = max(int(np.searchsorted(qx, x - w_half)) - 1, 0)
+            i1 = min(int(np.searchsorted(qx, x + w_half)) + 1, nx)
+        frow, brow, mrow = f_own[j], best_other[j], mine[j]
+        for i in range(i0, i1):  # the weights' row, contiguous (a window of the grid's is not)
+            wbuf[i] = weight[j, i]
+        for i in range(i0, i1):
+            f = frow[i]
+            seen = f > 0.0
+            own = seen & (f >= brow[i])
+            mrow[i] = own
+            w = wbuf[i] if own else -wbuf[i]
             dx = qx[i] - x
-            k_xy, k_z, k_l = cell_terms(dx, dy, z, f, R, B, inv_one_b, inv_Bk, inv_s2, dpers_lam, dres_lam)
+            k_xy, k_z, k_l = cell_terms(dx, dy, z, f if seen else 1.0, R, B, inv_one_b, inv_Bk, inv_s2, dpers_lam,
+                                        dres_lam)
+            w = w if seen else 0.0
             gx += w * k_xy * dx
             gy += w * k_xy * dy
             gz += w * k_z
@@ -196,11 +212,10 @@ class Cost(NamedTuple):
 
 @njit(cache=True)
 def _cost_sums(weight: np.ndarray, win: np.ndarray, off: np.ndarray, flat: np.ndarray) -> tuple[float, float]:
-    """`_weighted_sums` of the best and the summed field of a team's fields on their windows (win[a] =
-    (j0, j1, i0, i1), stored flat at off[a]), row by row without the two grids: in each row, each cell's
-    best and sum over the windows covering it (agents in order, as `coverage_cost` accumulates them from
-    scratch), added in column order, then the rows'. The cells no window covers add exactly 0 there, so
-    skipping them gives the same sums to the last bit. A row is cut where a window starts or ends, so that
+    """(H_C, H_O) = (sum weight * best, sum weight * (total - best)) over the grid's cells of a team's fields
+    on their windows (win[a] = (j0, j1, i0, i1), stored flat at off[a]; best and total: the largest and the
+    sum of the fields at a cell), row by row in a fixed order (so H does not depend on threads), the cells
+    no window covers skipped (they add 0). A row is cut where a window starts or ends, so that
     in each piece the same agents cover every cell: the cell's best and sum stay in registers (stores to
     a row buffer and loads of the fields behind them stalled the former loop by 2-3x, as the buffers'
     addresses fell)."""
@@ -257,26 +272,6 @@ def _cost_sums(weight: np.ndarray, win: np.ndarray, off: np.ndarray, flat: np.nd
     return h_c, h_o
 
 
-@njit(cache=True)
-def _weighted_sums(weight: np.ndarray, best: np.ndarray, total: np.ndarray) -> tuple[float, float]:
-    """(sum weight * best, sum weight * (total - best)) over the grid in a fixed order (each row's cells in
-    turn, then the rows), so H does not depend on the BLAS library's threads (OpenBLAS splits a long dot product
-    between its threads, and on a loaded machine waking them costs milliseconds)."""
-    ny, nx = weight.shape
-    h_c = 0.0
-    h_o = 0.0
-    for j in range(ny):  # each row's sum, then the rows' (the rounding of a sum of sqrt(n) sums)
-        r_c = 0.0
-        r_o = 0.0
-        for i in range(nx):
-            w = weight[j, i]
-            r_c += w * best[j, i]
-            r_o += w * (total[j, i] - best[j, i])
-        h_c += r_c
-        h_o += r_o
-    return h_c, h_o
-
-
 class _Fields(NamedTuple):
     grid: Grid
     model: SensingModel
@@ -291,26 +286,26 @@ class _Fields(NamedTuple):
 _last_fields: list[_Fields] = []
 
 
+def _fields_of(states: np.ndarray, grid: Grid, model: SensingModel) -> _Fields:
+    """The fields of a team (n, 4), each on its own window (`team_windows`), laid out flat."""
+    win = team_windows(states, grid, model)
+    sizes = (win[:, 1] - win[:, 0]).clip(0) * (win[:, 3] - win[:, 2]).clip(0)
+    off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    m = model
+    flat = _team_fields(states, m.r, m.kappa, m.R, m.sigma, grid.x, grid.y, win, off, int(sizes.sum()))
+    return _Fields(grid, model, states.copy(), win, off, flat)
+
+
 def coverage_cost(states: np.ndarray, grid: Grid, model: SensingModel) -> Cost:
-    """H, H_C and H_O of a team. states: (n, 4) rows (x, y, z, lambda)."""
-    states = np.asarray(states, dtype=float)
+    """H, H_C and H_O of a team. states: (n, 4) rows (x, y, z, lambda). The fields are those of the last
+    team pass when it evaluated the same states on the same grid (the offline simulator's log figures),
+    else computed here."""
+    states = np.ascontiguousarray(states, dtype=float).reshape(-1, 4)
     memo = _last_fields[0] if _last_fields else None
-    if (memo is not None and memo.grid is grid and memo.model == model and memo.states.shape == states.shape
+    if not (memo is not None and memo.grid is grid and memo.model == model and memo.states.shape == states.shape
             and np.array_equal(memo.states, states)):
-        # The same fields (from `field`, on windows that only add cells where f is 0), the same order.
-        h_c, h_o = _cost_sums(grid.weight, memo.win, memo.off, memo.flat)
-        return Cost(h_c - h_o, h_c, h_o)
-    best = np.zeros(grid.shape)
-    total = np.zeros(grid.shape)
-    for p in states:
-        sy, sx = grid.window(p[0], p[1], float(fov_radius(p[2], p[3], model.r)))
-        if sy.start == sy.stop or sx.start == sx.stop:
-            continue
-        f = field(float(p[0]), float(p[1]), float(p[2]), float(p[3]), model.r, model.kappa, model.R, model.sigma,
-                  grid.x[sx], grid.y[sy])
-        np.maximum(best[sy, sx], f, out=best[sy, sx])
-        total[sy, sx] += f
-    h_c, h_o = _weighted_sums(grid.weight, best, total)
+        memo = _fields_of(states, grid, model)
+    h_c, h_o = _cost_sums(grid.weight, memo.win, memo.off, memo.flat)
     return Cost(h_c - h_o, h_c, h_o)
 
 
@@ -324,10 +319,6 @@ class LocalCoverage(NamedTuple):
 
     grad: np.ndarray
     conic_neighbours: tuple[int, ...]
-
-
-def _overlap(a: slice, b: slice) -> slice:
-    return slice(max(a.start, b.start), max(min(a.stop, b.stop), max(a.start, b.start)))
 
 
 def agent_window(grid: Grid, p: np.ndarray, r: float) -> tuple[slice, slice]:
@@ -355,10 +346,15 @@ class FieldCache:
         """f of the agent in state p (4,) on its window: (rows, cols, f (ny, nx))."""
         key = (float(p[0]), float(p[1]), float(p[2]), float(p[3]))
         hit = self._fields.get(key)
-        if hit is None:
-            sy, sx = self.window(p)
+        if hit is None:  # the team pass's kernel for one agent (the same compiled code, the same numbers)
+            st = np.array([key])
+            win = team_windows(st, self.grid, self.model)
+            j0, j1, i0, i1 = (int(v) for v in win[0])
+            h, w = max(j1 - j0, 0), max(i1 - i0, 0)
             m = self.model
-            hit = (sy, sx, field(*key, m.r, m.kappa, m.R, m.sigma, self.grid.x[sx], self.grid.y[sy]))
+            flat = _team_fields(st, m.r, m.kappa, m.R, m.sigma, self.grid.x, self.grid.y, win,
+                                np.zeros(1, dtype=np.int64), h * w)
+            hit = (slice(j0, j1), slice(i0, i1), flat.reshape(h, w))
             self._fields[key] = hit
         return hit
 
@@ -370,30 +366,21 @@ def local_coverage(p_i: np.ndarray, others: np.ndarray, grid: Grid, model: Sensi
 
     Only agents whose field of view reaches i's own can change the result; passing more is harmless.
     """
-    p_i = np.asarray(p_i, dtype=float)
-    others = np.asarray(others, dtype=float).reshape(-1, 4)
+    p_i = np.ascontiguousarray(p_i, dtype=float).reshape(4)
+    others = np.ascontiguousarray(others, dtype=float).reshape(-1, 4)
     if cache is None:
         cache = FieldCache(grid, model)
-    sy, sx, f_own = cache.field(p_i)
-    ny, nx = sy.stop - sy.start, sx.stop - sx.start
-    if ny == 0 or nx == 0:
-        return LocalCoverage(np.zeros(4), ())
-    best_other = np.zeros((ny, nx))
-    owner = np.full((ny, nx), -1, dtype=np.int64)
-    for k, p in enumerate(others):
-        wy, wx, f = cache.field(p)
-        oy, ox = _overlap(sy, wy), _overlap(sx, wx)
-        if oy.start == oy.stop or ox.start == ox.stop:
-            continue
-        _merge_best(best_other, owner, f, oy.start - sy.start, ox.start - sx.start,
-                           oy.start - wy.start, ox.start - wx.start, oy.stop - oy.start, ox.stop - ox.start, k)
-    # eq. (13): + on V_i (i sees q best), - on V_bar_i (i sees q, another sees it better).
-    mine = np.empty((ny, nx), dtype=np.bool_)
-    grad = gradient_pass(float(p_i[0]), float(p_i[1]), float(p_i[2]), float(p_i[3]), model.r, model.kappa, model.R,
-                         model.sigma, grid.x[sx], grid.y[sy], grid.weight[sy, sx], f_own, best_other, mine)
-    # Conic Voronoi neighbours: agents owning a cell of Q 8-adjacent to a cell of V_i.
-    near = np.flatnonzero(_touching(mine, owner, grid.inside[sy, sx], len(others)))
-    return LocalCoverage(grad, tuple(int(k) for k in near))
+    # The team pass (`_team_gradients`) for agent i alone, on the fields of i and its neighbours: the same
+    # compiled code as the whole team's, so the same numbers.
+    blocks = [cache.field(p) for p in (p_i, *others)]
+    win = np.array([[b[0].start, b[0].stop, b[1].start, b[1].stop] for b in blocks], dtype=np.int64)
+    off = np.concatenate([[0], np.cumsum([b[2].size for b in blocks])[:-1]]).astype(np.int64)
+    flat = np.concatenate([b[2].ravel() for b in blocks])
+    m = len(others)
+    grads, touch = _team_gradients(p_i[None], model.r, model.kappa, model.R, model.sigma, grid.x, grid.y,
+                                   grid.weight, grid.inside, win, off, flat, np.array([0, m], dtype=np.int64),
+                                   np.arange(1, m + 1, dtype=np.int64))
+    return LocalCoverage(grads[0], tuple(int(k) for k in np.flatnonzero(touch)))
 
 
 def team_windows(states: np.ndarray, grid: Grid, model: SensingModel) -> np.ndarray:
@@ -429,16 +416,13 @@ def _team_windows(states: np.ndarray, r: float, x0: float, y0: float, res: float
 def team_local_coverage(states: np.ndarray, neighbours: list[np.ndarray], grid: Grid,
                         model: SensingModel) -> list[LocalCoverage]:
     """`local_coverage` for every agent of a team at once: agent a from the agents neighbours[a] (indices
-    into states, in the order its controller lists them). The same numbers (bit for bit), computed for the
-    whole team in one compiled pass; the offline simulator's fast path."""
-    states = np.ascontiguousarray(states, dtype=float)
+    into states, in the order its controller lists them), computed for the whole team in one compiled
+    pass; the offline simulator's fast path."""
+    states = np.ascontiguousarray(states, dtype=float).reshape(-1, 4)
     n = len(states)
-    win = team_windows(states, grid, model)
-    sizes = (win[:, 1] - win[:, 0]).clip(0) * (win[:, 3] - win[:, 2]).clip(0)
-    off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-    m = model
-    flat = _team_fields(states, m.r, m.kappa, m.R, m.sigma, grid.x, grid.y, win, off, int(sizes.sum()))
-    _last_fields[:] = [_Fields(grid, model, states.copy(), win, off, flat)]
+    fields = _fields_of(states, grid, model)
+    _last_fields[:] = [fields]
+    win, off, flat, m = fields.win, fields.off, fields.flat, model
     ptr = np.zeros(n + 1, dtype=np.int64)
     ptr[1:] = np.cumsum([len(nb) for nb in neighbours])
     idx = np.concatenate([np.asarray(nb, dtype=np.int64) for nb in neighbours]) if ptr[-1] else np.zeros(0, np.int64)
