@@ -192,7 +192,7 @@ def _cmd_agent(args: argparse.Namespace, console: Console) -> int:
                                "certificate that signed the router's)")
     try:
         return run_agent(mission, args.id, connect, cbf=False if args.no_cbf else None, stale_age=st.stale_age,
-                         wait=st.exchange_timeout or 2.0, start_timeout=args.start_timeout,
+                         wait=st.exchange_wait(mission.dt, False), start_timeout=args.start_timeout,
                          credentials=args.credentials)
     except ValueError as exc:
         raise MissionError(str(exc)) from exc

@@ -37,8 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from gcs.core.controller import ControllerConfig, GuardMemory, Perception, decide, perceive
-from gcs.core.coverage import FieldCache, LocalCoverage
+from gcs.core.controller import ControllerConfig, GuardMemory, Perception, decide, perceive, reaching
+from gcs.core.coverage import FieldCache, LocalCoverage, local_coverage, team_local_coverage
 from gcs.core.grid import Grid
 from gcs.core.qp import warm_up as qp_warm_up
 from gcs.core.team import Team
@@ -63,6 +63,7 @@ class _Pending:
     perception: Perception
     nbr_ids: np.ndarray
     nbr_states: np.ndarray
+    team: dict[int, np.ndarray]  # id -> dH/dp of the step, computed here from the states (`partner_grads`)
 
 
 class Inbox:
@@ -83,6 +84,10 @@ class Inbox:
         self.states = TimedSamples(depth)
         self.edges = TimedSamples(depth)
         self.cond = threading.Condition()
+        self._ahead: dict[tuple[str, int], float] = {}  # (what, id) -> the stamp of its last refused sample
+        # The gradients this process computed itself at each step, id -> (t, dH/dp): what its controllers
+        # may take for a partner without recomputing it (nothing a session on the network says is used).
+        self.computed: dict[int, tuple[float, np.ndarray]] = {}
         self.now: float | None = None if start is None else float(start)
         self.future_tolerance = float(future_tolerance)
         self.events = events
@@ -101,6 +106,14 @@ class Inbox:
         with self.cond:
             now = self.now
             future = now is not None and item.t > now + self.future_tolerance + EPS
+            if future:
+                # A controller that fell behind (stopped, swapped out) finds the team's stamps ahead of its
+                # step: a future sample that follows the last refused one of the same agent within the
+                # tolerance confirms the jump and is kept, so the controller resynchronises to the newest
+                # step; one stray stamp (1e9) confirms nothing.
+                prev = self._ahead.get((what, item.id))
+                self._ahead[(what, item.id)] = item.t
+                future = not (prev is not None and prev + EPS < item.t <= prev + self.future_tolerance + EPS)
             if future:
                 self.refused += 1
                 n = self.refused
@@ -272,8 +285,17 @@ class AgentController:
             self._pending = None
             return False
         p, nbr_ids, nbr_states = got
+        team: dict[int, np.ndarray] = {}
+        if cache is None and coverage is None:
+            # Alone in its process (`gcs agent`): its own coverage and that of every agent it heard, in
+            # one compiled pass (what each computes from the same states, bit for bit): its partners'
+            # gradients, which it relies on nothing else for (`partner_grads`).
+            team = self._team_grads(p, nbr_ids, nbr_states)
+            coverage = team.pop(-1)  # type: ignore[assignment]
         perception = perceive(self.id, p, nbr_ids, nbr_states, self.grid, self.cfg, cache, coverage)
-        self._pending = _Pending(t, p, perception, nbr_ids, nbr_states)
+        self._pending = _Pending(t, p, perception, nbr_ids, nbr_states, team)
+        with self.cond:
+            self.inbox.computed[self.id] = (float(t), perception.grad)
         grad = tuple(float(g) for g in perception.grad)
         edges = AgentEdges(self.id, float(t), tuple(sorted(int(j) for j in perception.edges)), grad)
         self._put(self._edges_key, encode_exchange(edges), decode_agent_edges, edges)
@@ -288,44 +310,24 @@ class AgentController:
             self.bus.put(key, data)
 
     def decide_step(self, t: float) -> AgentCommand | None:
-        """Phase 2 of step t: wait for the neighbours' edges, decide, publish the command."""
+        """Phase 2 of step t: decide from the step's states alone, publish the command. Nothing a teammate
+        publishes is waited for or relied on: the gradients of the members of this agent's triangles (with
+        which a guarded triangle's members share its budget as the team's joint filter would) are computed
+        here from the states of the step (`partner_grads`), so a teammate that is late, silent, withholding
+        or lying costs this agent nothing. The neighbours' edges are only looked at (without waiting), for
+        the staleness events."""
         pend = self._pending
         if pend is None or abs(pend.t - t) > 1e-9:
             return None
-        needed = {j for tri in pend.perception.triangles for j in tri}
-        edges = self.edges
-        nbr_ids = pend.nbr_ids.tolist()
-        others = needed.difference(nbr_ids)  # (none: the triangles are the neighbours')
-        seen: dict[int, tuple[Any, Any]] = {}
-
-        def ready() -> bool:
-            """The edges of step t of every member of this agent's triangles are here; the neighbours'
-            picks of the moment it became true are kept (`seen`)."""
-            ok = True
-            for j in nbr_ids:
-                x = edges.exact(j, t)
-                if x is None:
-                    ok = ok and j not in needed
-                    x = edges.pick(j, t, self.stale_age)
-                seen[j] = (x, edges.newest_before(j, t) if x is None else None)
-            return ok and all(edges.exact(j, t) is not None for j in others)
-
-        if not self._wait_for(ready, time.monotonic() + self.wait):  # timed out: what has come by now
-            with self.cond:
-                ready()
-        picked = seen
-        # The gradients of this step of the members of this agent's triangles (published with their edges)
-        # let a guarded triangle's members share its budget as the in-process team does; a missing one
-        # falls back to equal shares. Every neighbour's edges are checked for staleness (the events); the
-        # edges themselves `decide` does not need (its guards come from the states).
-        grads: dict[int, np.ndarray] = {self.id: pend.perception.grad}
+        with self.cond:
+            picked = {j: self._pick(self.edges, j, t) for j in pend.nbr_ids.tolist()}
         for j, (e, newest) in picked.items():
             if e is None:
                 if newest is not None:
                     self._fresh("edges", j, newest.t, t)  # an event: too old
                 continue
-            if self._fresh("edges", j, e.t, t) and j in needed and e.grad is not None and abs(e.t - t) <= 1e-9:
-                grads[j] = np.array(e.grad)
+            self._fresh("edges", j, e.t, t)
+        grads = self.partner_grads(pend)
         d = decide(self.id, pend.p, pend.perception, pend.nbr_ids, pend.nbr_states, {}, self.cfg, self.qp,
                    self.memory, grads)
         if d.memory is not None:
@@ -342,6 +344,62 @@ class AgentController:
         self.last_command = cmd
         self._pending = None
         return cmd
+
+    TEAM_PASS_MAX = 24  # agents heard: up to this many, every one's gradient in one pass; beyond, per partner
+
+    def _team_grads(self, p: np.ndarray, nbr_ids: np.ndarray, nbr_states: np.ndarray) -> dict[int, Any]:
+        """{-1: this agent's LocalCoverage, j: dH/dp_j of every agent heard}, from the gathered states
+        (`team_local_coverage`, each agent from the others whose field of view reaches its own, in id
+        order as its own controller lists them); {} when more agents were heard than TEAM_PASS_MAX."""
+        n = 1 + len(nbr_ids)
+        if n > self.TEAM_PASS_MAX:
+            return {}
+        ids = [self.id, *nbr_ids.tolist()]
+        table = np.vstack([np.asarray(p, dtype=float).reshape(1, 4), nbr_states])
+        order = sorted(range(n), key=lambda b: ids[b])
+        r = self.cfg.model.r
+        lists = []
+        for a in range(n):
+            others = np.array([b for b in order if b != a], dtype=np.int64)
+            lists.append(others[reaching(table[a], table[others], r)] if others.size else others)
+        local = team_local_coverage(table, lists, self.grid, self.cfg.model)
+        out: dict[int, Any] = {j: local[a].grad for a, j in enumerate(ids) if a}
+        out[-1] = local[0]
+        return out
+
+    def partner_grads(self, pend: _Pending) -> dict[int, np.ndarray]:
+        """dH/dp of this agent and of every member j of its triangles at step `pend.t`, from the states it
+        gathered: j's gradient as j computes it from the same states (`local_coverage` over the agents whose
+        field of view reaches j's, in id order, as `perceive` takes them), bit for bit; or, for a partner
+        whose controller runs in this process and has perceived the step, the gradient it computed (the
+        same number, not recomputed). Never what a session on the bus says (docs/design.md, "What a
+        teammate can change")."""
+        grads: dict[int, np.ndarray] = {self.id: pend.perception.grad}
+        needed = sorted({j for tri in pend.perception.triangles for j in tri})
+        if not needed:
+            return grads
+        ids = [self.id, *pend.nbr_ids.tolist()]
+        table = np.vstack([pend.p.reshape(1, 4), pend.nbr_states])
+        order = sorted(range(len(ids)), key=lambda b: ids[b])
+        cache = FieldCache(self.grid, self.cfg.model)
+        with self.cond:
+            known = {j: self.inbox.computed.get(j) for j in needed}
+        r = self.cfg.model.r
+        for j in needed:
+            hit = known[j]
+            if j in pend.team:
+                grads[j] = pend.team[j]
+                continue
+            if hit is not None and abs(hit[0] - pend.t) <= EPS:
+                grads[j] = hit[1]
+                continue
+            if j not in ids:
+                continue
+            a = ids.index(j)
+            others = table[[b for b in order if b != a]]
+            near = reaching(table[a], others, r)
+            grads[j] = local_coverage(table[a], others[near], self.grid, self.cfg.model, cache).grad
+        return grads
 
     def step(self, t: float) -> AgentCommand | None:
         return self.decide_step(t) if self.perceive_step(t) else None
@@ -448,12 +506,14 @@ def agent_login(mission: Mission, agent_id: int, credentials: str | Path | None,
 
 
 def run_agent(mission: Mission, agent_id: int, connect: list[str], *, cbf: bool | None = None,
-              stale_age: float = 0.25, wait: float = 2.0, start_timeout: float = 60.0,
+              stale_age: float = 0.25, wait: float | None = None, start_timeout: float = 60.0,
               future_tolerance: float | None = None, events: EventSink | None = None,
               credentials: str | Path | None = None) -> int:
     """`gcs agent`: run agent `agent_id`'s controller against the supervisor's router until the
     supervisor's token goes away, the agent is marked inactive, or SIGINT/SIGTERM. Returns an exit code.
     events: default JSON lines on stderr, rate-limited per kind and written off zenoh's threads.
+    wait: wall seconds `gather` waits for the step's states, default `[network] exchange_timeout` (auto:
+    0.3 dt), never more than dt.
     future_tolerance: default `[network] future_tolerance` of the mission.
     credentials: the file with this agent's login (`agent_login`); tls/ endpoints are checked against
     `[network] tls_root_ca`."""
@@ -464,6 +524,10 @@ def run_agent(mission: Mission, agent_id: int, connect: list[str], *, cbf: bool 
 
     if future_tolerance is None:
         future_tolerance = run_settings(mission).future_tolerance
+    if wait is None:
+        wait = run_settings(mission).exchange_wait(mission.dt, False)
+    # No wait is longer than a control period: a teammate late by more is stale for the step.
+    wait = min(float(wait), mission.dt)
     # The login first: a file that may not be used is an error before anything else (exit 2).
     login = agent_login(mission, agent_id, credentials, timeout=start_timeout)
     tls = TlsFiles(root_ca=run_settings(mission).tls_root_ca) if any(ep.startswith("tls/") for ep in connect) \
