@@ -17,6 +17,9 @@ for it (about 2 ms a put in a flight, most of a control step's exchange). The in
 and the supervisor thus exchange through memory, in order and deterministically, while everything still
 goes out on zenoh for anyone who listens.
 
+What comes from the network is decoded within a budget per key (`KEY_BURST` at once, `KEY_RATE` a
+second): a flood on one key, a teammate's included, is dropped undecoded beyond it (`rate_limited`).
+
 `TimedSamples` keeps what arrived per agent for readers that pick by time: a sample stamped far in the
 future or the past never hides the good ones (the "keep the newest by t" rule it replaces let one sample
 stamped t = 1e9 block an agent for good).
@@ -25,6 +28,7 @@ stamped t = 1e9 block an agent for good).
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -36,6 +40,13 @@ from protocol.zenoh_config import TlsFiles, UserPassword, bus_access_control, lo
 
 EventSink = Callable[..., None]
 EPS = 1e-9  # [s] two stamps this close are the same step
+# Per key, what a session hears from the network is decoded within a budget: KEY_BURST samples at once,
+# KEY_RATE a wall second on average (a key carries one sample a control step: 20 a second at dt = 50 ms,
+# a few hundred in a lockstep flight far faster than real time); the rest is dropped undecoded and
+# counted (`rate_limited`). A flood on a teammate's key costs the receivers that budget, not a core.
+KEY_BURST = 32
+KEY_RATE = 200.0  # [samples / wall s]
+_MAX_BUCKETS = 4096  # keys tracked at once (a flood on many keys resets the table, never grows it)
 
 
 def open_config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None, *,
@@ -120,8 +131,10 @@ class TimedSamples:
 class Bus:
     """A zenoh session with decoding subscribers, publishers, and liveliness tokens."""
 
-    def __init__(self, config, events: EventSink):
+    def __init__(self, config, events: EventSink, *, key_rate: float = KEY_RATE, key_burst: int = KEY_BURST):
         self.events = events
+        self.key_rate, self.key_burst = float(key_rate), float(key_burst)
+        self.limited = 0  # network samples dropped undecoded by the per-key budget
         self.session = zenoh.open(config)
         self._declared: list[Any] = []
         self._pubs: dict[str, Any] = {}
@@ -153,6 +166,28 @@ class Bus:
         decoded: dict = {} if known is None else {known[0]: known[1]}
         for h in routes:
             h(key, data, decoded)
+
+    def _admit(self, key: str, buckets: dict[str, list[float]]) -> bool:
+        """Whether a sample from the network on `key` fits the key's budget (a token bucket per key and
+        subscription, in `buckets`: [tokens, wall time of the last refill])."""
+        now = time.monotonic()
+        with self._lock:
+            b = buckets.get(key)
+            if b is None:
+                if len(buckets) >= _MAX_BUCKETS:
+                    buckets.clear()
+                b = buckets[key] = [self.key_burst, now]
+            b[0] = min(self.key_burst, b[0] + (now - b[1]) * self.key_rate)
+            b[1] = now
+            if b[0] >= 1.0:
+                b[0] -= 1.0
+                return True
+            self.limited += 1
+            n = self.limited
+        if n == 1 or n % 1000 == 0:
+            self.events("rate_limited", f"{key[:200]}: more than {self.key_burst:g} samples at once or "
+                        f"{self.key_rate:g}/s; dropped undecoded ({n} so far)", key=key[:200], count=n)
+        return False
 
     def _bad_sample(self, key: str, exc: Exception | str) -> None:
         with self._lock:
@@ -198,8 +233,12 @@ class Bus:
             except Exception as exc:  # a handler bug must not kill zenoh's thread silently
                 self.events("handler_error", f"{k}: {type(exc).__name__}: {exc}", key=k)
 
+        buckets: dict[str, list[float]] = {}
+
         def on_sample(sample) -> None:
-            on_bytes(str(sample.key_expr), sample.payload.to_bytes(), {})
+            k = str(sample.key_expr)
+            if self._admit(k, buckets):
+                on_bytes(k, sample.payload.to_bytes(), {})
 
         self._local.append((zenoh.KeyExpr(key), on_bytes))
         self._routes.clear()
