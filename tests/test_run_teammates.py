@@ -359,3 +359,39 @@ def test_what_a_teammate_publishes_changes_nothing_in_another_agents_decision():
         bus.close()
         ev.close()
 
+
+
+def test_a_flood_on_one_key_is_decoded_within_its_budget_and_spares_the_other_keys():
+    """2,000 valid states of agent 1 put from another session as fast as it can, one state of agent 0
+    after them: the bus decodes at most its per-key budget of agent 1's (KEY_BURST at once, KEY_RATE a
+    second), counts the rest as rate_limited, and agent 0's state still arrives (main: all 2,000
+    decoded)."""
+    from gcs.run.bus import KEY_BURST, KEY_RATE, Bus, open_config
+    from protocol.payloads import AgentState, encode
+
+    events: list[tuple] = []
+    port = free_tcp_port()
+    got: list = []
+    with Bus(open_config("router", listen=[f"tcp/127.0.0.1:{port}"]), lambda *a, **k: events.append(a)) as bus:
+        bus.subscribe(agent_state_key(NAME, "*"), decode_agent_state, got.append, ids=[0, 1])
+        other = zenoh.open(loopback_config("client", connect=[f"tcp/127.0.0.1:{port}"]))
+        try:
+            time.sleep(0.5)  # the client learns of the subscriber
+            t0 = time.monotonic()
+            for k in range(2000):
+                other.put(agent_state_key(NAME, 1), encode(AgentState(1, k * 0.05, (0.0, 0.0, 3.0), (0.0,) * 3, 4.0)),
+                          congestion_control=zenoh.CongestionControl.BLOCK)
+            other.put(agent_state_key(NAME, 0), encode(AgentState(0, 0.0, (0.0, 0.0, 3.0), (0.0,) * 3, 4.0)),
+                      congestion_control=zenoh.CongestionControl.BLOCK)
+            end = time.monotonic() + 10
+            while time.monotonic() < end and not any(s.id == 0 for s in got):
+                time.sleep(0.01)
+            wall = time.monotonic() - t0
+        finally:
+            other.close()
+        ones = sum(1 for s in got if s.id == 1)
+        print("TEAMMATES key_budget", json.dumps({"put": 2000, "decoded": ones, "limited": bus.limited,
+                                                  "wall_s": round(wall, 3)}))
+        assert any(s.id == 0 for s in got)
+        assert ones <= KEY_BURST + KEY_RATE * wall + 1 and ones + bus.limited == 2000, (ones, bus.limited, wall)
+        assert bus.limited > 0 and [e for e in events if e[0] == "rate_limited"]
