@@ -227,13 +227,16 @@ def _impostor(team: Team, flood: bool) -> dict:
 
     def flooder() -> None:
         t0 = time.monotonic()
+        made: tuple[float | None, bytes, bytes] = (None, b"", b"")
         while not state["stop"]:
             t = state["t"]
             if t is None:
                 time.sleep(0.01)
                 continue
-            edges.put(encode_exchange(AgentEdges(1, t, (0, 2, 3), (1.0, 0.0, 0.0, 0.0))))
-            pub.put(cmd(t))
+            if made[0] != t:  # encoded once a step: the flood costs its sender little
+                made = (t, encode_exchange(AgentEdges(1, t, (0, 2, 3), (1.0, 0.0, 0.0, 0.0))), cmd(t))
+            edges.put(made[1])
+            pub.put(made[2])
             state["flood"] += 2
             time.sleep(max(0.0, t0 + state["flood"] / 1400.0 - time.monotonic()))
 

@@ -2,22 +2,29 @@
 
 Per control step t (the supervisor publishes every active agent's state with time t):
 1. wait until this agent's own state of step t has arrived, and the states of step t of the agents
-   heard from recently (at most `wait` seconds of wall time);
+   heard from recently (at most `wait` seconds of wall time, never more than a control period in
+   `gcs agent`);
 2. `perceive` from the neighbours' states (only what came over zenoh; states older than `stale_age`
    against t, or marked inactive, are dropped and an event says so), publish the edges (AgentEdges);
-3. wait for the edges of step t of the neighbours in this agent's triangles, `decide`, publish the
-   command (AgentCommand: u, u_nom, grad, h_min, status).
-No lag when every message of the step arrives in time (then the result is the offline simulator's for
-the same states); a neighbour's data that is late is replaced by its newest data younger than
+3. `decide` and publish the command (AgentCommand: u, u_nom, grad, h_min, status), waiting for nobody:
+   the gradients of the members of this agent's triangles (the budget trades of `decide`) are computed
+   here from the step's states (`partner_grads`), never taken from what a teammate publishes, so a
+   teammate late, silent, withholding or lying costs this agent nothing (docs/design.md, "What a
+   teammate can change").
+No lag when every state of the step arrives in time (then the result is the offline simulator's for
+the same states); a neighbour's state that is late is replaced by its newest one younger than
 `stale_age`, and anything older is left out.
 
 Time-sane inputs: only the mission's agents' keys are heard, a payload must carry its key's id, and a
 state or edges sample stamped more than `future_tolerance` after the step being computed is refused
-(`future_state`, `future_edges`); the inbox keeps the last few samples of each agent in arrival order
-and every read picks by time (the sample of the step, else the newest before it within `stale_age`), so
-a bad sample never hides the good ones. In `gcs agent` the step to compute comes from the agent's own
-state stream, through `StepGate`: a stamp more than `future_tolerance` (at least 2 dt) past the last
-accepted one is refused unless a second sample confirms the jump (a late start, a restart).
+(`future_state`, `future_edges`) unless the next sample of the same agent confirms it (it follows
+within the tolerance): an agent that fell behind (stopped, starved of CPU) resynchronises to the newest
+step instead of refusing its own states for good. The inbox keeps the last few samples of each agent in
+arrival order and every read picks by time (the sample of the step, else the newest before it within
+`stale_age`), so a bad sample never hides the good ones. In `gcs agent` the step to compute comes from
+the agent's own state stream, through `StepGate`: a stamp more than `future_tolerance` (at least 2 dt)
+past the last accepted one is refused unless a second sample confirms the jump (a late start, a restart,
+a stall), and of the states that came while it computed it takes the newest.
 
 `AgentController` runs inside `gcs run` (all agents in the supervisor's session) or alone in
 `gcs agent MISSION --id K` (`run_agent`), against the supervisor's zenoh router.
@@ -76,11 +83,14 @@ class Inbox:
     """
 
     def __init__(self, bus: Bus, mission_name: str, ids=None, *, events: EventSink | None = None,
-                 future_tolerance: float = FUTURE_TOLERANCE, depth: int = 8, start: float | None = None):
+                 future_tolerance: float = FUTURE_TOLERANCE, depth: int = 8, start: float | None = None,
+                 hear_edges: bool = True):
         """ids: the mission's agent ids (None: any id, no key check). start: the mission time of the first
         step where it is known before the first step (`gcs run`: 0), so that a sample heard between the
         mission's start and its first step is judged against it too; None (`gcs agent`, which may join a
-        mission under way and takes its step from its own state) judges nothing before the first step."""
+        mission under way and takes its step from its own state) judges nothing before the first step.
+        hear_edges: subscribe to the agents' edges (False in `gcs agent`: it relies on no teammate's, and a
+        flood on a teammate's edges then never reaches its process)."""
         self.states = TimedSamples(depth)
         self.edges = TimedSamples(depth)
         self.cond = threading.Condition()
@@ -94,7 +104,8 @@ class Inbox:
         self.refused = 0
         id_list = None if ids is None else [int(i) for i in ids]
         bus.subscribe(agent_state_key(mission_name), decode_agent_state, self._on_state, ids=id_list)
-        bus.subscribe(agent_edges_key(mission_name), decode_agent_edges, self._on_edges, ids=id_list)
+        if hear_edges:
+            bus.subscribe(agent_edges_key(mission_name), decode_agent_edges, self._on_edges, ids=id_list)
 
     def advance(self, t: float) -> None:
         with self.cond:
@@ -164,7 +175,7 @@ class AgentController:
 
     def __init__(self, agent_id: int, mission: Mission, cfg: ControllerConfig, grid: Grid, bus: Bus, *,
                  stale_age: float, wait: float, events: EventSink, inbox: Inbox | None = None,
-                 future_tolerance: float = FUTURE_TOLERANCE):
+                 future_tolerance: float = FUTURE_TOLERANCE, hear_edges: bool = True):
         self.id = int(agent_id)
         self.mission, self.cfg, self.grid, self.bus = mission, cfg, grid, bus
         self.stale_age, self.wait = float(stale_age), float(wait)
@@ -173,7 +184,8 @@ class AgentController:
         self.events = events
         self.qp = cfg.make_qp()
         self.inbox = inbox if inbox is not None else Inbox(bus, mission.name, mission.ids, events=events,
-                                                           future_tolerance=future_tolerance)
+                                                           future_tolerance=future_tolerance,
+                                                           hear_edges=hear_edges)
         self.states, self.edges, self.cond = self.inbox.states, self.inbox.edges, self.inbox.cond
         self._pending: _Pending | None = None
         self._dropped: set[tuple[str, int]] = set()
@@ -550,7 +562,7 @@ def run_agent(mission: Mission, agent_id: int, connect: list[str], *, cbf: bool 
             return 1
         with bus:
             ctl = AgentController(agent_id, mission, cfg, grid, bus, stale_age=stale_age, wait=wait,
-                                  events=ev, future_tolerance=future_tolerance)
+                                  events=ev, future_tolerance=future_tolerance, hear_edges=False)
 
             def on_alive(key: str, alive: bool) -> None:
                 if id_from_key(key) == SUPERVISOR_TOKEN:
