@@ -337,7 +337,8 @@ def _controller_on_a_bus(ids=(0, 1, 2, 3), steps=18):
 def test_what_a_teammate_publishes_changes_nothing_in_another_agents_decision():
     """Agent 0's controller decides step t = 1 from the step's states: with its partners' honest edges,
     with agent 1's edges carrying grad = (-1e9, 0, 0, 0), and with no edges at all, its command is the
-    same to the bit (on main: the lie moved it, and without edges it fell back to equal shares)."""
+    same to the bit (on main: the lie moved it, and without edges it fell back to equal shares); and the
+    same when the partners' gradients are computed one by one instead of in one pass."""
     from protocol.payloads import AgentState, encode
 
     m, s, grads, bus, ctl, ev = _controller_on_a_bus()
@@ -358,7 +359,10 @@ def test_what_a_teammate_publishes_changes_nothing_in_another_agents_decision():
         u_honest = step(1.0, honest)
         u_lie = step(1.05, {**honest, 1: (-1e9, 0.0, 0.0, 0.0)})
         u_none = step(1.1, {})
+        ctl.TEAM_PASS_MAX = 0  # the partners' gradients one by one (a team too large for one pass)
+        u_alone = step(1.15, {})
         assert ctl.memory.triangles, "agent 0 guards no triangle here: the test proves nothing"
+        assert np.array_equal(u_alone, u_honest)
         print("TEAMMATES unit", json.dumps({"u_honest": u_honest.tolist(), "max_change_lie": float(
             np.abs(u_lie - u_honest).max()), "max_change_none": float(np.abs(u_none - u_honest).max())}))
         assert np.array_equal(u_lie, u_honest) and np.array_equal(u_none, u_honest), (u_honest, u_lie, u_none)

@@ -303,7 +303,7 @@ class AgentController:
             # one compiled pass (what each computes from the same states, bit for bit): its partners'
             # gradients, which it relies on nothing else for (`partner_grads`).
             team = self._team_grads(p, nbr_ids, nbr_states)
-            coverage = team.pop(-1)  # type: ignore[assignment]
+            coverage = team.pop(-1, None)  # type: ignore[assignment]
         perception = perceive(self.id, p, nbr_ids, nbr_states, self.grid, self.cfg, cache, coverage)
         self._pending = _Pending(t, p, perception, nbr_ids, nbr_states, team)
         with self.cond:
