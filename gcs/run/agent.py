@@ -233,13 +233,14 @@ class AgentController:
         """This agent's inputs for step t: its own state p (4,) and the fresh, active neighbours' ids (m,)
         and states (m, 4), after waiting (at most `wait`) for the step's states. None without its own
         state of step t. Only samples stamped t, or before t within `stale_age`, are used."""
-        deadline = time.monotonic() + self.wait
+        first = not self._gathered
+        # At its first step a controller has heard from nobody yet, so "everyone recently heard" would be
+        # nobody: it then also waits for every agent of the mission, up to a whole control period (its
+        # guard memory starts from this step: decided alone, it would differ from the team's for long),
+        # or it would decide its first step from whichever states happened to arrive first.
+        deadline = time.monotonic() + (max(self.wait, self.mission.dt) if first else self.wait)
         self.inbox.advance(t)
         states = self.states
-        # At its first step a controller has heard from nobody yet, so "everyone recently heard" would be
-        # nobody: it then also waits (within the same deadline) for every agent of the mission, or it would
-        # decide its first step from whichever states happened to arrive first.
-        first = not self._gathered
         self._gathered = True
         everyone = [int(j) for j in self.mission.ids if int(j) != self.id]
         seen: list[Any] = []
