@@ -525,8 +525,9 @@ def run_agent(mission: Mission, agent_id: int, connect: list[str], *, cbf: bool 
     """`gcs agent`: run agent `agent_id`'s controller against the supervisor's router until the
     supervisor's token goes away, the agent is marked inactive, or SIGINT/SIGTERM. Returns an exit code.
     events: default JSON lines on stderr, rate-limited per kind and written off zenoh's threads.
-    wait: wall seconds `gather` waits for the step's states, default `[network] exchange_timeout` (auto:
-    0.3 dt), never more than dt.
+    wait: the wall seconds of one exchange phase, default `[network] exchange_timeout` (auto: 0.3 dt);
+    `gather` waits up to twice that for the step's states (the supervisor's window for the commands is
+    three times it), never more than dt.
     future_tolerance: default `[network] future_tolerance` of the mission.
     credentials: the file with this agent's login (`agent_login`); tls/ endpoints are checked against
     `[network] tls_root_ca`."""
@@ -539,8 +540,10 @@ def run_agent(mission: Mission, agent_id: int, connect: list[str], *, cbf: bool 
         future_tolerance = run_settings(mission).future_tolerance
     if wait is None:
         wait = run_settings(mission).exchange_wait(mission.dt, False)
-    # No wait is longer than a control period: a teammate late by more is stale for the step.
-    wait = min(float(wait), mission.dt)
+    # The step's budget of both former phases (states, then the partners' edges) goes to the states now
+    # that nothing else is waited for; and no wait is longer than a control period: a teammate's state
+    # late by more is stale for the step.
+    wait = min(2.0 * float(wait), mission.dt)
     # The login first: a file that may not be used is an error before anything else (exit 2).
     login = agent_login(mission, agent_id, credentials, timeout=start_timeout)
     tls = TlsFiles(root_ca=run_settings(mission).tls_root_ca) if any(ep.startswith("tls/") for ep in connect) \
