@@ -1,4 +1,4 @@
-"""The layers of design.md: the core imports only numpy, scipy, numba, osqp, a few pure standard modules
+"""The layers of design.md: the core imports only numpy, scipy, numba (and its llvmlite), osqp, a few pure standard modules
 and itself (import-linter checks the package contracts; this checks the core's whole allow-list)."""
 
 from __future__ import annotations
@@ -11,7 +11,8 @@ import pytest
 CORE = Path(__file__).resolve().parents[1] / "gcs" / "core"
 ALLOWED = {"numpy", "scipy", "numba", "osqp", "gcs", "__future__", "math", "dataclasses", "typing",
            "functools", "collections", "itertools", "heapq", "enum",
-           "ctypes", "signal"}  # qp.py: a Ctrl-C taken by OSQP's own handler, delivered again
+           "ctypes", "signal",  # qp.py: a Ctrl-C taken by OSQP's own handler, delivered again
+           "llvmlite"}  # sensing.py: numba's own code generator, for exp_neg's one-instruction bit cast
 
 
 def _imports(path: Path) -> list[str]:

@@ -286,7 +286,9 @@ EDGE: list[tuple[str, str]] = [
     ("polygon-at-1e5", sub(POLY_LINE, "polygon = [[-1e5, -1e5], [1e5, -1e5], [1e5, 1e5], [-1e5, 1e5]]",
                            "resolution = 0.05", "resolution = 100.0")),
     ("ids-0-and-65535", sub("id = 1\n", "id = 65535\n")),
-    ("254-agents", without_agents() + agents(MAX_AGENTS)),
+    # 254 agents fit the paper's square only 0.67 m apart: under the vehicles' default separation (1 m),
+    # which a mission of so many small vehicles lowers.
+    ("254-agents", without_agents() + agents(MAX_AGENTS) + "[vehicles]\nseparation = 0.5\n"),
     ("name-64", sub('name = "paper"', f'name = "{"p" * 64}"')),
     ("mavlink-256", sub("id = 0\n", f'id = 0\nmavlink = "udpin:{"h" * 244}:14540"\n')),
     ("negative-zero-min-separation", sub("z_max = 8.0", "z_max = 8.0\nmin_separation = -0.0")),

@@ -175,6 +175,19 @@ def runs():
         r.kill()
 
 
+def _heartbeats(tlog: Path) -> set[int]:
+    """The system ids of the vehicles' HEARTBEATs in a tlog so far (it may end mid-record)."""
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    mlog = mavutil.mavlink_connection(str(tlog), dialect="common")
+    seen: set[int] = set()
+    while (msg := mlog.recv_match(type="HEARTBEAT")) is not None:
+        if msg.get_srcComponent() == 1:
+            seen.add(msg.get_srcSystem())
+    return seen
+
+
 @pytest.mark.timeout(300)
 def test_ctrl_c_while_connecting_arms_nothing_and_says_so(tmp_path, runs):
     """System 4 never answers (removed at 0 s), so connect waits (connect_timeout 60 s); a Ctrl-C there:
@@ -186,8 +199,10 @@ def test_ctrl_c_while_connecting_arms_nothing_and_says_so(tmp_path, runs):
     run = GcsRun(tmp_path / "run", "--speed-up", "1", "--sim-arg=--remove 4@0", tty=True, mission=str(mission))
     runs.append(run)
     tlog = run.log / "mission.tlog"
-    # The links are read only while connecting: three vehicles' telemetry in the tlog says we are there.
-    _wait(run, lambda: tlog.exists() and tlog.stat().st_size > 4000, 200, "telemetry in the tlog")
+    # The links are read only while connecting: a HEARTBEAT of each of the three answering vehicles in
+    # the tlog says we are there and each of them has been heard (telemetry alone can come before a
+    # vehicle's first 1 Hz HEARTBEAT, and a vehicle never heard is rightly "never answered").
+    _wait(run, lambda: tlog.exists() and {1, 2, 3} <= _heartbeats(tlog), 200, "a HEARTBEAT of systems 1-3")
     run.ctrl_c()
     rc = run.wait(timeout=120)
     stop, outcome = _interrupted(run, rc, "SIGINT")
