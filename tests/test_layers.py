@@ -1,5 +1,5 @@
-"""The layers of design.md: the core imports only numpy, scipy, numba (and its llvmlite), osqp, a few pure standard modules
-and itself (import-linter checks the package contracts; this checks the core's whole allow-list)."""
+"""The layers of design.md: the core imports only numpy, scipy, numba (and its llvmlite), osqp, a few pure
+standard modules and itself (import-linter checks the package contracts; this checks the core's whole allow-list)."""
 
 from __future__ import annotations
 

@@ -18,19 +18,8 @@ from gcs.run.link import RELEARN_AFTER, STRANGER_READS_PER_POLL, Links
 from protocol.camera import LensRange
 from protocol.geodesy import GeoOrigin
 from protocol.px4 import Px4Mode
-from tests.simtools.mav import Attacker, frame, packer
+from tests.simtools.mav import Attacker, Events, frame, packer
 from tests.simtools.ports import free_udp_ports
-
-
-class _Events:
-    def __init__(self):
-        self.seen: list[tuple[str, str, dict]] = []
-
-    def __call__(self, kind, message, agent=None, **extra):
-        self.seen.append((kind, message, extra))
-
-    def kinds(self, kind):
-        return [e for e in self.seen if e[0] == kind]
 
 
 def _hb(p, armed: bool = True) -> bytes:
@@ -51,7 +40,7 @@ def test_a_udpin_link_is_pinned_to_its_vehicle_and_a_flood_is_dropped_unparsed()
     key = secrets.token_bytes(32)
     port = free_udp_ports(1)[0]
     url = f"udpin:127.0.0.1:{port}"
-    ev = _Events()
+    ev = Events()
     links = _links(url, key, ev)
     vehicle, stranger = Attacker(port), Attacker(port)
     S = packer(1, 1, signing_key=key)
@@ -94,7 +83,7 @@ def test_a_vehicle_that_moves_to_a_new_address_is_followed_after_it_went_silent(
     key = secrets.token_bytes(32)
     port = free_udp_ports(1)[0]
     url = f"udpin:127.0.0.1:{port}"
-    ev = _Events()
+    ev = Events()
     links = _links(url, key, ev)
     old, new = Attacker(port), Attacker(port)
     S = packer(1, 1, signing_key=key)
@@ -123,7 +112,7 @@ def test_a_udpout_link_is_pinned_too():
     vehicle.settimeout(2.0)
     port = vehicle.getsockname()[1]
     url = f"udpout:127.0.0.1:{port}"
-    ev = _Events()
+    ev = Events()
     links = _links(url, key, ev)
     S = packer(1, 1, signing_key=key)
     U = packer(1, 1)

@@ -4,48 +4,20 @@ answers, SIGTERM mid-mission. Outcomes checked in the mission log and independen
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
 import time
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
 from gcs import read_log
-
-ROOT = Path(__file__).resolve().parents[1]
-PAPER = str(ROOT / "missions" / "paper.toml")
+from tests.simtools.gcsrun import PAPER, ROOT, _env, tlog_scan
 
 
 def _gcs(*args: str) -> list[str]:
     return [sys.executable, "-m", "gcs.cli", *args]
-
-
-def _env() -> dict:
-    return dict(os.environ, PYTHONUNBUFFERED="1", COLUMNS="200", MAVLINK20="1")
-
-
-def tlog_scan(tlog: Path) -> dict:
-    """Independent reading of the tlog: per system, the last landed state and the commands sent to it."""
-    os.environ.setdefault("MAVLINK20", "1")
-    from pymavlink import mavutil
-
-    mlog = mavutil.mavlink_connection(str(tlog), dialect="common")
-    landed: dict[int, int] = {}
-    commands: Counter = Counter()
-    setpoints: Counter = Counter()
-    while (msg := mlog.recv_match()) is not None:
-        kind = msg.get_type()
-        if kind == "EXTENDED_SYS_STATE":
-            landed[msg.get_srcSystem()] = msg.landed_state
-        elif kind == "COMMAND_LONG":
-            commands[(msg.target_system, msg.command)] += 1
-        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
-            setpoints[msg.target_system] += 1
-    return {"landed": landed, "commands": commands, "setpoints": setpoints}
 
 
 def test_vehicle_lost_mid_mission(tmp_path):

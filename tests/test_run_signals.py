@@ -27,7 +27,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.simtools.gcsrun import PAPER, ROOT, GcsRun, _env
+from tests.simtools.gcsrun import PAPER, ROOT, GcsRun, _env, tlog_scan
 
 # A process that runs the product's QP filter in a loop on problems that reach OSQP (the nominal input
 # is outside the constraints, so the compiled front end hands them over), under the run's own SIGINT
@@ -114,24 +114,6 @@ def test_every_sigint_during_qp_solves_is_a_keyboard_interrupt():
 
 # --- `gcs run --sim` interrupted in each phase --------------------------------------------------------
 
-def _tlog(tlog: Path) -> dict:
-    """From the tlog: each system's last EXTENDED_SYS_STATE landed_state, and the COMMAND_LONGs sent
-    (target system, command) -> count."""
-    os.environ.setdefault("MAVLINK20", "1")
-    from pymavlink import mavutil
-
-    mlog = mavutil.mavlink_connection(str(tlog), dialect="common")
-    landed: dict[int, int] = {}
-    commands: Counter = Counter()
-    while (msg := mlog.recv_match()) is not None:
-        kind = msg.get_type()
-        if kind == "EXTENDED_SYS_STATE":
-            landed[msg.get_srcSystem()] = msg.landed_state
-        elif kind == "COMMAND_LONG":
-            commands[(msg.target_system, msg.command)] += 1
-    return {"landed": landed, "commands": commands}
-
-
 def _wait(run: GcsRun, pred, timeout: float, what: str) -> None:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -175,19 +157,6 @@ def runs():
         r.kill()
 
 
-def _heartbeats(tlog: Path) -> set[int]:
-    """The system ids of the vehicles' HEARTBEATs in a tlog so far (it may end mid-record)."""
-    os.environ.setdefault("MAVLINK20", "1")
-    from pymavlink import mavutil
-
-    mlog = mavutil.mavlink_connection(str(tlog), dialect="common")
-    seen: set[int] = set()
-    while (msg := mlog.recv_match(type="HEARTBEAT")) is not None:
-        if msg.get_srcComponent() == 1:
-            seen.add(msg.get_srcSystem())
-    return seen
-
-
 @pytest.mark.timeout(300)
 def test_ctrl_c_while_connecting_arms_nothing_and_says_so(tmp_path, runs):
     """System 4 never answers (removed at 0 s), so connect waits (connect_timeout 60 s); a Ctrl-C there:
@@ -202,7 +171,7 @@ def test_ctrl_c_while_connecting_arms_nothing_and_says_so(tmp_path, runs):
     # The links are read only while connecting: a HEARTBEAT of each of the three answering vehicles in
     # the tlog says we are there and each of them has been heard (telemetry alone can come before a
     # vehicle's first 1 Hz HEARTBEAT, and a vehicle never heard is rightly "never answered").
-    _wait(run, lambda: tlog.exists() and {1, 2, 3} <= _heartbeats(tlog), 200, "a HEARTBEAT of systems 1-3")
+    _wait(run, lambda: tlog.exists() and {1, 2, 3} <= tlog_scan(tlog)["heartbeats"], 200, "a HEARTBEAT of systems 1-3")
     run.ctrl_c()
     rc = run.wait(timeout=120)
     stop, outcome = _interrupted(run, rc, "SIGINT")
@@ -211,7 +180,7 @@ def test_ctrl_c_while_connecting_arms_nothing_and_says_so(tmp_path, runs):
     assert outcome["not_armed"] == [0, 1, 2, 3] and not (outcome["landed"] or outcome["lost"]), outcome
     assert outcome["why"]["3"] == "never answered" and outcome["why"]["0"] == "on the ground, never armed"
     assert "not armed" in run.text() and "never answered" in run.text()
-    scan = _tlog(tlog)
+    scan = tlog_scan(tlog)
     assert not [c for c in scan["commands"] if c[1] in (400, 22, 21)], scan["commands"]  # no arm, take-off, land
 
 
@@ -234,7 +203,7 @@ def test_interrupt_during_takeoff_lands_the_armed(tmp_path, runs, how):
     assert not [r for r in run.records() if r.get("type") == "step"]  # the mission never started
     kinds = [e["kind"] for e in run.events()]
     assert kinds.index("interrupted") < kinds.index("hold") < kinds.index("land") < kinds.index("landed"), kinds
-    scan = _tlog(run.log / "mission.tlog")
+    scan = tlog_scan(run.log / "mission.tlog")
     assert scan["landed"] == {1: 1, 2: 1, 3: 1, 4: 1}
     assert all(scan["commands"][(k, 21)] >= 1 for k in (1, 2, 3, 4)), scan["commands"]
 
@@ -254,7 +223,7 @@ def test_sigterm_while_waiting_for_external_agents(tmp_path, runs):
     assert stop["phase"] == "agents", stop
     assert rc == 130, run.text()
     assert outcome["not_armed"] == [0, 1, 2, 3] and not outcome["lost"], outcome
-    assert not [c for c in _tlog(run.log / "mission.tlog")["commands"] if c[1] in (400, 22)]
+    assert not [c for c in tlog_scan(run.log / "mission.tlog")["commands"] if c[1] in (400, 22)]
 
 
 @pytest.mark.timeout(300)
@@ -279,7 +248,7 @@ def test_a_vehicle_silenced_during_takeoff_is_lost_within_the_link_timeout(tmp_p
     assert outcome["lost"] == [1] and "link lost" in outcome["why"]["1"], outcome
     assert outcome["landed"] == [0, 2, 3], outcome
     assert "link lost" in out
-    scan = _tlog(run.log / "mission.tlog")
+    scan = tlog_scan(run.log / "mission.tlog")
     assert scan["landed"][1] == 1 and scan["landed"][3] == 1 and scan["landed"][4] == 1
 
 
@@ -443,4 +412,4 @@ def test_a_second_ctrl_c_during_the_landing_is_logged_and_does_not_cut_it_short(
     assert "landing went on" in stops[1]["message"], stops[1]
     outcome = next(e for e in run.events() if e["kind"] == "outcome")
     assert outcome["landed"] == [0, 1, 2, 3], outcome
-    assert _tlog(run.log / "mission.tlog")["landed"] == {1: 1, 2: 1, 3: 1, 4: 1}
+    assert tlog_scan(run.log / "mission.tlog")["landed"] == {1: 1, 2: 1, 3: 1, 4: 1}

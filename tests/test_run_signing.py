@@ -34,7 +34,7 @@ from protocol.camera import LensRange
 from protocol.geodesy import GeoOrigin
 from protocol.mavlink import frame_is_signed, write_signing_key
 from protocol.px4 import Px4Mode
-from tests.simtools.mav import Attacker, frame, packer
+from tests.simtools.mav import Attacker, Events, frame, packer
 from tests.simtools.ports import free_udp_ports
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -128,17 +128,6 @@ def test_control_requests_carry_the_token():
 
 
 # --- the supervisor's links --------------------------------------------------------------------------------
-class _Events:
-    def __init__(self):
-        self.seen: list[tuple[str, str, dict]] = []
-
-    def __call__(self, kind, message, agent=None, **extra):
-        self.seen.append((kind, message, extra))
-
-    def kinds(self, kind):
-        return [e for e in self.seen if e[0] == kind]
-
-
 def _hb_frame(p, armed: bool = True, mode: Px4Mode = Px4Mode.OFFBOARD) -> bytes:
     return frame(p, p.heartbeat_encode(2, 12, 1 | (128 if armed else 0), mode.custom_mode, 4, 3))
 
@@ -153,7 +142,7 @@ def _poll(links, seconds: float = 0.05) -> None:
 def test_the_supervisor_rejects_unsigned_badly_signed_and_replayed_frames():
     key = secrets.token_bytes(32)
     port = free_udp_ports(1)[0]
-    ev = _Events()
+    ev = Events()
     links = Links([(0, 1, f"udpin:127.0.0.1:{port}")], tlog=None, autopilot=1, camera=100, lens=LensRange(4.0, 12.0),
                   origin=GeoOrigin(), events=ev, signing_keys=[key])
     vehicle = Attacker(port)  # the genuine vehicle (system 1) holds the key
@@ -224,7 +213,7 @@ def test_the_supervisor_rejects_unsigned_badly_signed_and_replayed_frames():
 
 def test_unsigned_links_say_so():
     port = free_udp_ports(1)[0]
-    ev = _Events()
+    ev = Events()
     links = Links([(0, 1, f"udpin:127.0.0.1:{port}")], tlog=None, autopilot=1, camera=100, lens=LensRange(4.0, 12.0),
                   origin=GeoOrigin(), events=ev)
     try:

@@ -8,18 +8,12 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-PAPER = str(ROOT / "missions" / "paper.toml")
+from tests.simtools.gcsrun import PAPER, ROOT, _env
 
 
 def _gcs(*args: str) -> list[str]:
     return [sys.executable, "-m", "gcs.cli", *args]
-
-
-def _env() -> dict:
-    return dict(os.environ, PYTHONUNBUFFERED="1", COLUMNS="200", MAVLINK20="1")
 
 
 def test_bad_sim_fault_is_refused_with_the_reason(tmp_path):

@@ -15,6 +15,7 @@ import sys
 import termios
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -155,3 +156,28 @@ def tlog_landed(tlog: Path) -> dict[int, int]:
     while (msg := mlog.recv_match(type="EXTENDED_SYS_STATE")) is not None:
         last[msg.get_srcSystem()] = msg.landed_state
     return last
+
+
+def tlog_scan(tlog: Path) -> dict:
+    """Independent reading of a tlog (it may end mid-record): per system, the last landed state, the
+    commands sent to it ((target system, command) -> count), the setpoints sent to it, and the systems
+    whose autopilot (component 1) sent a HEARTBEAT."""
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    mlog = mavutil.mavlink_connection(str(tlog), dialect="common")
+    landed: dict[int, int] = {}
+    commands: Counter = Counter()
+    setpoints: Counter = Counter()
+    heartbeats: set[int] = set()
+    while (msg := mlog.recv_match()) is not None:
+        kind = msg.get_type()
+        if kind == "EXTENDED_SYS_STATE":
+            landed[msg.get_srcSystem()] = msg.landed_state
+        elif kind == "COMMAND_LONG":
+            commands[(msg.target_system, msg.command)] += 1
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            setpoints[msg.target_system] += 1
+        elif kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
+            heartbeats.add(msg.get_srcSystem())
+    return {"landed": landed, "commands": commands, "setpoints": setpoints, "heartbeats": heartbeats}

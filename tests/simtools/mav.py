@@ -204,3 +204,16 @@ def frame(p, msg) -> bytes:
 
 
 NAN = math.nan
+
+
+class Events:
+    """What a link reports, as `RunEvents` is called: (kind, message, extra) in order."""
+
+    def __init__(self):
+        self.seen: list[tuple[str, str, dict]] = []
+
+    def __call__(self, kind, message, agent=None, **extra):
+        self.seen.append((kind, message, extra))
+
+    def kinds(self, kind):
+        return [e for e in self.seen if e[0] == kind]
