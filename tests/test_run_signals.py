@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import random
 import select
@@ -305,91 +306,65 @@ def test_sigint_at_any_phase_is_logged_and_lands_exactly_the_armed(tmp_path, run
         assert not [r for r in run.records() if r.get("type") == "step"]
 
 
-# --- the landing after a stop, on fake vehicles: which are released, landed, left alone, lost ------------
+# --- the landing after a stop, on a real agent-sim (lockstep): which are released, landed, left alone, lost
 
-class _FakeVehicle:
-    """What `Flight.land` reads of a vehicle; it accepts every command at once (a silent one hears none)."""
-
-    def __init__(self, agent_id: int, armed: bool, on_ground: bool, silent: bool = False):
-        from types import SimpleNamespace
-
-        from gcs.run.link import LANDED_ON_GROUND
-
-        self.ground = LANDED_ON_GROUND
-        self.agent_id, self.sysid, self.url, self.autopilot, self.silent = agent_id, agent_id + 1, "fake", 1, silent
-        self.tel = SimpleNamespace(armed=armed, landed_state=LANDED_ON_GROUND if on_ground else 2, heartbeat_t=0.0)
-        self.acks: dict = {}
-        self.sent: list[tuple[int, tuple]] = []
-
-    def heartbeat_age(self, t: float) -> float:
-        return 99.0 if self.silent else 0.1
-
-    def ack_marker(self, compid: int, cmd: int) -> int:
-        return self.acks.get((compid, cmd), (0, 0))[1]
-
-    def send_command(self, cmd, params=(), compid=None, confirmation=0) -> None:
-        params = tuple(float(p) for p in params)
-        self.sent.append((int(cmd), params))
-        if self.silent:
-            return
-        c = self.autopilot if compid is None else compid
-        self.acks[(c, int(cmd))] = (0, self.ack_marker(c, int(cmd)) + 1)  # MAV_RESULT_ACCEPTED
-        if int(cmd) == 400 and params[0] == 0:
-            self.tel.armed = False
-        elif int(cmd) == 21:
-            self.tel.landed_state = self.ground
-
-
-class _FakeLinks:
-    def __init__(self, vehicles):
-        self.vehicles = vehicles
-
-    def poll(self, t: float) -> int:
-        return 0
-
-
-class _FakeClock:
-    lockstep = False
-
-    def __init__(self):
-        self.t = 100.0
-
-    def now(self) -> float:
-        return self.t
-
-    def wait(self, dt: float) -> None:
-        self.t += max(dt, 0.0)
-
-
-def test_landing_releases_the_armed_on_the_ground_and_leaves_the_never_armed_alone():
-    """Agents 0 and 2 were armed (2's HEARTBEAT does not say so yet: a stop right after the arm's ack)
-    and never sent off the ground: released (disarmed), no hold or land. Agent 1 climbs: held, then
-    landed. Agent 3 was never armed: nothing is sent to it. Agent 4 took off and its link is dead: lost,
-    nothing sent. The stop request that led to the landing does not cut it short, and stays."""
+def test_landing_releases_the_armed_on_the_ground_and_leaves_the_never_armed_alone(tmp_path):
+    """The flight procedure on real links to a real agent-sim, stepped in lockstep, brought by hand to
+    where a Ctrl-C can leave a team between arm and take-off: agent 0 armed and never sent off the ground;
+    agent 1 armed and climbing; agent 2 never armed; agent 3 armed, climbing, then silenced past the link
+    timeout. The stop's landing releases (disarms) 0 without hold or land, holds then lands 1, sends
+    nothing to 2 and nothing to 3 (its link is dead: lost); the stop request stays. Judged from the tlog."""
     from gcs.mission import load_mission
+    from gcs.run.clock import LockstepClock
     from gcs.run.events import RunEvents, StopRequest
-    from gcs.run.flight import Armed, Flight
+    from gcs.run.flight import ARM, Flight
+    from gcs.run.link import Links
     from gcs.run.settings import run_settings
+    from gcs.run.tlog import TlogWriter
+    from protocol.camera import LensRange
+    from protocol.mavlink import MavCmd
+    from tests.simtools.process import SimProcess
 
     m = load_mission(PAPER)
-    vs = [_FakeVehicle(0, True, True), _FakeVehicle(1, True, False), _FakeVehicle(2, False, True),
-          _FakeVehicle(3, False, True), _FakeVehicle(4, True, False, silent=True)]
-    stop = StopRequest()
-    stop.reason = "SIGINT"
+    s = run_settings(m)
     seen: list[str] = []
     events = RunEvents(say=seen.append)
-    flight = Flight(m, run_settings(m), _FakeLinks(vs), _FakeClock(), events, stop,
-                    armed=Armed(acked={0, 1, 2, 4}, took_off={1, 4}))
-    landing = flight.land()
-    events.close()
+    stop = StopRequest()
+    with SimProcess(n=4, lockstep=True) as sim:
+        clock = LockstepClock(sim.ctl)
+        events.clock = clock
+        tlog = TlogWriter(tmp_path / "landing.tlog", events)
+        specs = [(a.id, s.sysids[k], f"udpin:127.0.0.1:{port}")
+                 for k, (a, port) in enumerate(zip(m.agents, sim.ready["client_ports"], strict=True))]
+        links = Links(specs, tlog=tlog, autopilot=s.autopilot_compid, camera=s.camera_compid,
+                      lens=LensRange(m.limits.focal_min, m.limits.focal_max), origin=s.origin, events=events)
+        try:
+            flight = Flight(m, s, links, clock, events, stop)
+            flight.connect()
+            vs = links.vehicles
+            flight._command([vs[0], vs[1], vs[3]], MavCmd.COMPONENT_ARM_DISARM, ARM, "arm")
+            for v in (vs[1], vs[3]):
+                flight._command([v], MavCmd.NAV_TAKEOFF, (0, 0, 0, math.nan, math.nan, math.nan,
+                                                           s.origin.alt_m + 3.0), f"takeoff agent {v.agent_id}")
+            assert flight._wait_until(lambda: all(v.world()[0][2] > 1.0 for v in (vs[1], vs[3])), 30.0)
+            sim.ctl.fault(vs[3].sysid, "silence")
+            flight._wait_until(lambda: False, s.link_timeout + 1.0, watch_links=False)
+            before = tlog_scan(tmp_path / "landing.tlog")["commands"]
+            stop.reason = "SIGINT"
+            landing = flight.land()
+        finally:
+            links.close()
+            tlog.close()
+            events.close()
     assert stop.reason == "SIGINT"
-    assert landing.released == [0, 2] and sorted(landing.landed) == [0, 1, 2], landing
-    assert landing.lost == [4] and not landing.not_landed, landing
-    assert [c for c, _ in vs[0].sent] == [400] and vs[0].sent[0][1][0] == 0 and not vs[0].tel.armed
-    assert [c for c, _ in vs[2].sent] == [400] and not vs[2].tel.armed
-    assert [c for c, _ in vs[1].sent] == [176, 21], vs[1].sent  # hold (DO_SET_MODE), then land
-    assert vs[3].sent == [] and vs[4].sent == []
-    assert any("link lost" in s for s in seen), seen
+    assert landing.released == [0] and sorted(landing.landed) == [0, 1], landing
+    assert landing.lost == [3] and not landing.not_landed, landing
+    sent = tlog_scan(tmp_path / "landing.tlog")["commands"] - before  # what the landing sent, per system
+    by_system = {sysid: sorted(cmd for (t, cmd) in sent if t == sysid) for sysid in (1, 2, 3, 4)}
+    assert by_system[1] == [400], sent  # released: MAV_CMD_COMPONENT_ARM_DISARM only
+    assert by_system[2] == [21, 176], sent  # held (DO_SET_MODE), then landed (NAV_LAND)
+    assert by_system[3] == [] and by_system[4] == [], sent  # never armed; link dead
+    assert any("link lost" in line for line in seen), seen
 
 
 @pytest.mark.timeout(300)
