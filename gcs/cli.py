@@ -147,7 +147,10 @@ def _cmd_run(args: argparse.Namespace, console: Console) -> int:
              ("least h_ijk", "no triangle" if s.h_min is None else f"{s.h_min:.4f} m^2"),
              ("QP fallbacks / missing commands", f"{s.qp_fallbacks} / {s.missing_commands}"),
              ("commands refused / clamped", f"{s.commands_refused} / {s.setpoints_clamped}"),
-             ("envelope brakes", str(s.brakes))]
+             ("envelope brakes", str(s.brakes)), ("separation holds", str(s.separation_holds))]
+    if s.strangers:
+        rows.append(("MAVLink from other addresses", f"{s.strangers} datagrams dropped unparsed "
+                     "(mavlink_strangers events)"))
     # Every agent once: where it ended, and why when that is not simply landed.
     buckets = ((("watched", s.watched), ("lost", s.lost)) if s.shadow else
                (("landed", s.landed), ("held", s.held), ("lost", s.lost), ("not landed", s.not_landed),

@@ -25,6 +25,7 @@ from pathlib import Path
 import pytest
 
 from tests.simtools.gcsrun import GcsRun
+from tests.test_run_hostile import table_row
 
 FLOOD_FRAMES = 30_000_000  # at most this many datagrams ...
 FLOOD_SECONDS = 240.0  # ... within this many seconds (the run ends long before: the flooder is stopped then)
@@ -100,3 +101,6 @@ def test_an_unsigned_flood_of_the_supervisors_ports_costs_the_team_nothing(tmp_p
     assert rc == 0, run.text()
     assert lost == [] and outcome["landed"] == [0, 1, 2, 3], fig
     assert strangers and fig["strangers_dropped"] > 0, fig  # dropped and counted, not parsed
+    # The closing table counts them too: the links' total, which their last events report.
+    row = table_row(run.text(), "MAVLink from other addresses").split()
+    assert row and int(row[0]) == fig["strangers_dropped"], run.text()

@@ -31,6 +31,7 @@ from tests.test_run_hostile import (
     Z_MIN,
     assert_truthful_end,
     fly_external,
+    table_row,
 )
 
 SEPARATION = 1.0  # [vehicles] separation, the default
@@ -95,5 +96,6 @@ def test_an_impostor_commanding_agent_1_into_agent_2_is_held_short_of_the_separa
     assert SEPARATION <= holds[0]["distance"] <= 2 * SEPARATION + 0.5, fig  # held within the band, not after
     assert lost == {1: "separation"}, fig  # the impostor's vehicle only
     assert rc == 1, sup.out  # the exit status says so
+    assert int(table_row(sup.out, "separation holds")) == len(holds) >= 1, sup.out  # and the closing table
     o = assert_truthful_end(sup, rc)
     assert 1 in o["held"] + o["landed"], o

@@ -71,6 +71,8 @@ class RunSummary:
     commands_refused: int = 0  # for another step, from another agent's key, or duplicates
     setpoints_clamped: int = 0  # commands the envelope changed (beyond the QP's tolerance)
     brakes: int = 0  # times the envelope's brake started changing an agent's commands
+    separation_holds: int = 0  # vehicles held by the envelope for closing on another (`separation_hold`)
+    strangers: int = 0  # MAVLink datagrams from addresses other than their vehicle's, dropped unparsed
     inactive: dict[int, str] = field(default_factory=dict)  # agent -> why (with the time), in order
     inactive_kind: dict[int, str] = field(default_factory=dict)  # agent -> link, disarmed, taken_over, ...
     mission_flown: bool = False  # every step of the mission flown (not cut short)

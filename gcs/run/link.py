@@ -561,6 +561,7 @@ class Links:
         self._rejects: dict[str, list] = {}  # link string -> [count, count at the last event, wall time of it]
         self._serial_seen: dict[str, list] = {}  # serial link -> [dropped at the last event, wall time of it, error]
         self.guards: dict[str, UdpGuard] = {}  # UDP link string -> who its connection hears
+        self._closed_strangers = 0  # strangers' datagrams counted by guards already closed
         if signing_keys is not None and len(signing_keys) != len(specs):
             raise LinkError(f"{len(signing_keys)} signing keys for {len(specs)} agents")
         try:
@@ -782,7 +783,7 @@ class Links:
     def strangers(self) -> int:
         """Datagrams from addresses other than their vehicle's, dropped unparsed (all links; with the kernel's
         drops on the links' sockets)."""
-        return sum(g.dropped for g in self.guards.values())
+        return self._closed_strangers + sum(g.dropped for g in self.guards.values())
 
     def _report_strangers(self, url: str, g: UdpGuard, force: bool = False) -> None:
         """A `mavlink_strangers` event when datagrams from other addresses were dropped: at once for the
@@ -851,6 +852,7 @@ class Links:
             except Exception:
                 pass
             g.close()
+            self._closed_strangers += g.dropped  # the links' total stays readable after they close
         self.guards = {}
         for conn in self.conns.values():
             try:

@@ -486,6 +486,8 @@ class MissionRunner:
                     closer.close()
                 except Exception as exc:
                     self.events.say(f"teardown: {exc}")
+        if self.links is not None:
+            self.summary.strangers = self.links.strangers  # with the last drops the closing read found
         if self.credentials is not None:
             self.credentials.close()  # throw-away credentials (and their copy for external agents) go
         if self.simctl is not None:

@@ -356,6 +356,7 @@ class ControlStep:
         """A `separation_hold` event: both agents, their distance [m], the closing speed commanded [m/s] (None:
         found closer than the separation distance)."""
         how = "closer than" if closing is None else f"commanded toward it at {closing:.2f} m/s, within the band of"
+        self.summary.separation_holds += 1
         self.events("separation_hold", f"agent {aid}: {distance:.2f} m from agent {other}, {how} the separation "
                     f"distance {self.env.separation:g} m: held", agent=aid, other=other, distance=round(distance, 4),
                     closing=None if closing is None else round(closing, 4), separation=self.env.separation)
