@@ -1,11 +1,12 @@
-"""Shared helpers for the core unit tests: independent formulas typed from the paper, small grids."""
+"""Shared helpers for the core unit tests: independent formulas typed from the paper, small grids (built by
+tests/reference.py's `grid_reference` from the polygon, not by the product's `make_grid`)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from gcs.core.grid import make_grid
 from gcs.core.sensing import SensingModel
+from tests.reference import grid_reference
 
 # The paper's sensing constants (kappa = 4, R = 3, sigma = 0.3) with r = 4 mm (missions/paper.toml).
 PAPER_MODEL = SensingModel(r=4.0, kappa=4.0, R=3.0, sigma=0.3)
@@ -29,4 +30,4 @@ def square_grid(half: float, res: float, base: float = 1.0, gaussians=None, cent
     """A square Q of side 2*half centred at `centre`, cell `res`, density base (+ gaussians)."""
     cx, cy = centre
     poly = np.array([[cx - half, cy - half], [cx + half, cy - half], [cx + half, cy + half], [cx - half, cy + half]])
-    return make_grid(poly, res, base, gaussians or [])
+    return grid_reference(poly, res, base, gaussians or [])

@@ -1,8 +1,12 @@
 """Numpy references of the core, kept readable as the independent expectations the tests hold the compiled
-product path to: f and df/dp_i (eq. 2 and the appendix) on a block of cells, eq. (13) on an agent's window,
-and the hole barrier h_ijk (eqs. 22-24) with its gradient, one triangle at a time.
+product path to: the grid of Q (cell centres, density, weights) from the polygon, f and df/dp_i (eq. 2 and
+the appendix) on a block of cells, eq. (13) over the whole grid, the hole barrier h_ijk (eqs. 22-24) with
+its gradient, one triangle at a time, and the holes of Definition 1 (the nerve of the disks and a fine
+raster, with tolerances of their own).
 
-None of this runs in the product; `gcs.core` computes the same numbers with compiled loops.
+None of this runs in the product, and none of it calls the product: from `gcs` it takes only the plain
+records `Grid` and `SensingModel` (frozen dataclasses of arrays and floats). No window, tolerance or
+grid of the product is used, so a change of the product's arithmetic shows as a difference.
 """
 
 from __future__ import annotations
@@ -11,11 +15,60 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+from scipy import ndimage
 
-from gcs.core.coverage import agent_window
 from gcs.core.grid import Grid
-from gcs.core.holes import ANG_TOL, AREA_TOL, LEN_TOL, TWO_PI, ExactHoles
 from gcs.core.sensing import SensingModel
+
+# ---- the grid of Q, eq. (26) -----------------------------------------------------------------------------
+
+
+def grid_reference(polygon: np.ndarray, res: float, base: float,
+                   gaussians: list[tuple[float, np.ndarray, np.ndarray]]) -> Grid:
+    """The cells of side `res` [m] tiling Q's bounding box from its lower-left corner, as the plain `Grid`
+    record: enough columns and rows that the last cell reaches the box's far side (k cells cover a side of
+    length L when k res >= L; a side that is a whole number of cells gets exactly that number); a cell
+    belongs to Q when its centre lies in the closed convex polygon (either orientation); phi = base +
+    sum K exp(-d^T Sigma^-1 d / 2) by solving Sigma y = d; weight = phi res^2 in Q, 0 outside."""
+    poly = np.asarray(polygon, dtype=float).reshape(-1, 2)
+    x_lo, y_lo = poly[:, 0].min(), poly[:, 1].min()
+    width, height = poly[:, 0].max() - x_lo, poly[:, 1].max() - y_lo
+
+    def cells(length: float) -> int:
+        k = max(1, round(length / res))
+        while k * res < length * (1 - 1e-12):
+            k += 1
+        while k > 1 and (k - 1) * res >= length * (1 - 1e-12):
+            k -= 1
+        return k
+
+    x = x_lo + res * (0.5 + np.arange(cells(width)))
+    y = y_lo + res * (0.5 + np.arange(cells(height)))
+    X, Y = np.meshgrid(x, y)
+    inside = signed_distance_to_polygon(X, Y, poly) >= -1e-12 * max(width, height)
+    phi = np.full(X.shape, float(base))
+    for k, mu, cov in gaussians:
+        d = np.stack([X - mu[0], Y - mu[1]], axis=-1)
+        y_ = np.linalg.solve(np.asarray(cov, float), d.reshape(-1, 2).T).T.reshape(d.shape)
+        phi = phi + k * np.exp(-0.5 * np.sum(d * y_, axis=-1))
+    weight = np.where(inside, phi * res * res, 0.0)
+    return Grid(x=x, y=y, res=float(res), inside=inside, phi=phi, weight=weight)
+
+
+def signed_distance_to_polygon(X: np.ndarray, Y: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Least signed distance [m] of the points (X, Y) to the edge lines of the convex polygon (V, 2),
+    positive inside, either orientation; an edge of length 0 is skipped."""
+    poly = np.asarray(polygon, dtype=float).reshape(-1, 2)
+    x, y = poly[:, 0], poly[:, 1]
+    orient = 1.0 if np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) > 0 else -1.0
+    out = np.full(np.broadcast(X, Y).shape, np.inf)
+    for a, b in zip(poly, np.roll(poly, -1, axis=0), strict=True):
+        e = b - a
+        n = math.hypot(e[0], e[1])
+        if n == 0.0:
+            continue
+        out = np.minimum(out, orient * (e[0] * (Y - a[1]) - e[1] * (X - a[0])) / n)
+    return out
 
 # ---- sensing, eq. (2) and the appendix -------------------------------------------------------------------
 
@@ -104,15 +157,15 @@ def integrate_gradient(t: SensingTerms, weight: np.ndarray) -> np.ndarray:
 
 
 def local_gradient_reference(p_i: np.ndarray, others: np.ndarray, grid: Grid, model: SensingModel) -> np.ndarray:
-    """dH/dp_i (4,) by eq. (13) with the numpy reference of f and df (sensing_terms), on i's window:
-    what `gcs.core.coverage.local_coverage` computes with compiled loops, kept readable for tests and reviews."""
+    """dH/dp_i (4,) by eq. (13) with the numpy reference of f and df (sensing_terms), over every cell of the
+    grid (no window: f and df vanish outside the field of view by their own mask): what
+    `gcs.core.coverage.local_coverage` computes on i's window with compiled loops."""
     p_i = np.asarray(p_i, dtype=float)
-    sy, sx = agent_window(grid, p_i, model.r)
-    t = sensing_terms(p_i, grid.x[sx], grid.y[sy], model)
+    t = sensing_terms(p_i, grid.x, grid.y, model)
     best_other = np.zeros_like(t.f)
     for p in np.asarray(others, dtype=float).reshape(-1, 4):
-        np.maximum(best_other, sensing(p, grid.x[sx], grid.y[sy], model), out=best_other)
-    weight = grid.weight[sy, sx]
+        np.maximum(best_other, sensing(p, grid.x, grid.y, model), out=best_other)
+    weight = grid.weight
     seen = t.f > 0
     signed = np.where(seen & (t.f >= best_other), weight, np.where(seen, -weight, 0.0))
     return integrate_gradient(t, signed)
@@ -188,285 +241,182 @@ def h_ijk(p_i: np.ndarray, p_j: np.ndarray, p_k: np.ndarray, r: float, M: float)
     return Barrier(float(h), grad, v)
 
 
-# ---- the exact hole detector (Definition 1), numpy ---------------------------------------------------------
-# `gcs.core.holes.exact_holes` before it was compiled with numba, kept as the expectation the compiled one is
-# held to, bit for bit (tests/test_core_holes.py). The algorithm and its tolerances are described in the
-# docstring of gcs/core/holes.py.
+# ---- the holes of Definition 1 -----------------------------------------------------------------------------
+# Two methods that share nothing with gcs/core/holes.py (which walks the arcs of the union's boundary):
+# - the nerve of the closed disks (Cech complex: a vertex per disk, an edge per pair that meets, a triangle
+#   per triple with a common point). By the nerve theorem the union has its homotopy type, so its first
+#   Betti number (over GF(2)) is the number of bounded components of the plane outside the union: exact,
+#   up to the decisions "these two (three) disks meet", each made with a margin of its own;
+# - a fine raster of pixel centres h apart, uncovered pixels joined 4-wise, for where the holes lie (in Q,
+#   or cut by its edges) and their areas, trusted only when its count of bounded components is the nerve's.
+# A configuration within the margins of either is `Undecided`: the tests skip it and count what they compared.
+
+TOUCH = 1e-13  # relative to the scene size: two (three) disks closer than this meet (rounding of tangency)
+APART = 1e-8  # relative to the scene size: disks apart by more than this are apart; between: Undecided
 
 
-def _no_holes() -> ExactHoles:
-    return ExactHoles(0, 0.0, (), np.zeros((0, 2)))
+class Undecided(ValueError):
+    """The configuration lies within the reference's margins: it cannot tell the answer."""
 
 
-def _exposed_arcs(c: np.ndarray, r: np.ndarray, tol: float) -> tuple[list[int], list[float], list[float],
-                                                                      list[int], list[int]]:
-    """The boundary of the union of the disks (c, r) as arcs (circle, theta0, theta1 > theta0, exits,
-    enters): the arc starts where its circle leaves disk `exits` and ends where it enters disk `enters`
-    (-1 for a whole circle). Disks inside others must have been removed."""
+class HolesReference(NamedTuple):
+    """count: holes of Definition 1; areas: each hole's area [m^2] on the raster (largest first) and
+    area_tol: each one's bound (pixels on its rim times h^2), both None when the nerve alone decided (every
+    disk well inside Q, so that every bounded gap is in Q); label, h, x0, y0: the raster's labels of the
+    holes (0 elsewhere) and its pixel size and first pixel centre, or None."""
+
+    count: int
+    areas: tuple[float, ...] | None
+    area_tol: tuple[float, ...] | None
+    label: np.ndarray | None
+    h: float
+    x0: float
+    y0: float
+
+
+def _decide(value: float, scale: float) -> bool:
+    """value <= 0 (they meet) with the margins TOUCH and APART; Undecided between."""
+    if value <= TOUCH * scale:
+        return True
+    if value > APART * scale:
+        return False
+    raise Undecided(f"a gap of {value:.3g} m at scene size {scale:.3g} m")
+
+
+def _triple_depth(c: np.ndarray, r: np.ndarray) -> float:
+    """min over candidate points p of max_i (|p - c_i| - r_i), for three disks: <= 0 when they share a
+    point. The candidates are the centres, the crossings of each two circles and, for two circles that do
+    not cross, the points of each on the line of their centres (where the shared region is born)."""
+    cand = [c[0], c[1], c[2]]
+    for a, b in ((0, 1), (0, 2), (1, 2)):
+        d = c[b] - c[a]
+        dist = math.hypot(d[0], d[1])
+        if dist == 0.0:
+            continue
+        u = d / dist
+        along = (dist * dist + r[a] ** 2 - r[b] ** 2) / (2.0 * dist)
+        half2 = r[a] ** 2 - along * along
+        if half2 >= 0.0:
+            w = math.sqrt(half2) * np.array([-u[1], u[0]])
+            cand += [c[a] + along * u + w, c[a] + along * u - w]
+        cand += [c[a] + r[a] * u, c[a] - r[a] * u, c[b] - r[b] * u, c[b] + r[b] * u]
+    p = np.array(cand)
+    gaps = np.hypot(p[:, None, 0] - c[None, :, 0], p[:, None, 1] - c[None, :, 1]) - r[None, :]
+    return float(gaps.max(axis=1).min())
+
+
+def nerve_betti1(centres: np.ndarray, radii: np.ndarray) -> int:
+    """The number of bounded components of the plane outside the union of the closed disks (centres (n, 2),
+    radii (n,) [m]; radii <= 0 ignored): b1 of the nerve, E - V + C - rank(boundary of the triangles)."""
+    c = np.asarray(centres, float).reshape(-1, 2)
+    r = np.asarray(radii, float).reshape(-1)
+    keep = r > 0
+    c, r = c[keep], r[keep]
     n = r.size
-    dx = c[None, :, 0] - c[:, None, 0]
-    dy = c[None, :, 1] - c[:, None, 1]
-    d = np.hypot(dx, dy)
-    rsum = r[:, None] + r[None, :]
-    meet = d <= rsum + tol
-    np.fill_diagonal(meet, False)
-    ii, jj = np.nonzero(meet)
-    dd = d[ii, jj]
-    ri, rj = r[ii], r[jj]
-    # Half-chord by Heron's formula with the differences formed directly (stable near tangency); a pair
-    # apart by at most the tolerance gets a covered interval of length 0 (h = 0, a = r_i > 0): a tangency.
-    gap = np.maximum(rsum[ii, jj] - dd, 0.0)
-    prod = (dd + ri + rj) * gap * (dd - ri + rj) * (dd + ri - rj)
-    h = np.sqrt(np.maximum(prod, 0.0)) / (2.0 * dd)
-    a = (dd * dd + ri * ri - rj * rj) / (2.0 * dd)
-    alpha = np.arctan2(h, a)
-    theta = np.arctan2(dy[ii, jj], dx[ii, jj])
-    start = np.mod(theta - alpha, TWO_PI)
-    end = start + 2.0 * alpha
-
-    circ: list[int] = []
-    th0: list[float] = []
-    th1: list[float] = []
-    exits: list[int] = []
-    enters: list[int] = []
-    order = np.lexsort((start, ii))
-    bounds = np.searchsorted(ii[order], np.arange(n + 1))
-    s_all, e_all, j_all = start[order].tolist(), end[order].tolist(), jj[order].tolist()
+    if n < 3:
+        return 0
+    scale = float(np.abs(c).max() + r.max())
+    d = np.hypot(c[:, None, 0] - c[None, :, 0], c[:, None, 1] - c[None, :, 1])
+    edge: dict[tuple[int, int], int] = {}
+    adj: list[set[int]] = [set() for _ in range(n)]
     for i in range(n):
-        lo, hi = int(bounds[i]), int(bounds[i + 1])
-        if lo == hi:
-            circ.append(i)
-            th0.append(0.0)
-            th1.append(TWO_PI)
-            exits.append(-1)
-            enters.append(-1)
-            continue
-        # Covered intervals merged: [from, to], the disk entered at `from`, the disk left at `to`.
-        lo_a: list[float] = []
-        hi_a: list[float] = []
-        into: list[int] = []
-        out: list[int] = []
-        for k in range(lo, hi):
-            s, e, j = s_all[k], e_all[k], j_all[k]
-            if lo_a and s <= hi_a[-1] + ANG_TOL:
-                if e > hi_a[-1]:
-                    hi_a[-1], out[-1] = e, j
-            else:
-                lo_a.append(s)
-                hi_a.append(e)
-                into.append(j)
-                out.append(j)
-        # Close the circle: the last interval may run past 2 pi over the first ones.
-        while len(lo_a) > 1 and hi_a[-1] >= lo_a[0] + TWO_PI - ANG_TOL:
-            e, j = hi_a.pop(0) + TWO_PI, out.pop(0)
-            lo_a.pop(0)
-            into.pop(0)
-            if e > hi_a[-1]:
-                hi_a[-1], out[-1] = e, j
-        if hi_a[-1] - lo_a[-1] >= TWO_PI - ANG_TOL:
-            continue  # the whole circle is covered by the other disks
-        m = len(lo_a)
-        for k in range(m):
-            circ.append(i)
-            th0.append(hi_a[k])
-            th1.append(lo_a[(k + 1) % m] + (TWO_PI if k == m - 1 else 0.0))
-            exits.append(out[k])
-            enters.append(into[(k + 1) % m])
-    return circ, th0, th1, exits, enters
+        for j in range(i + 1, n):
+            if d[i, j] - r[i] - r[j] > APART * scale:
+                continue
+            if _decide(d[i, j] - r[i] - r[j], scale):
+                edge[(i, j)] = len(edge)
+                adj[i].add(j)
+                adj[j].add(i)
+    # Components of the graph (union-find).
+    parent = list(range(n))
+
+    def root(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for i, j in edge:
+        parent[root(i)] = root(j)
+    components = len({root(i) for i in range(n)})
+    # Triangles: rows of GF(2) bits over the edges, reduced to find the rank.
+    pivots: dict[int, int] = {}
+    for (i, j), e_ij in edge.items():
+        for k in adj[i] & adj[j]:
+            if k <= j:
+                continue
+            if not _decide(_triple_depth(c[[i, j, k]], r[[i, j, k]]), scale):
+                continue
+            row = (1 << e_ij) | (1 << edge[(i, k)]) | (1 << edge[(j, k)])
+            while row:
+                top = row.bit_length() - 1
+                if top not in pivots:
+                    pivots[top] = row
+                    break
+                row ^= pivots[top]
+    return len(edge) - n + components - len(pivots)
 
 
-def _chain(circ: list[int], exits: list[int], enters: list[int], p_start: np.ndarray,
-           p_end: np.ndarray) -> np.ndarray:
-    """next[a]: the arc that follows arc a on the boundary of the union."""
-    count = len(circ)
-    nxt = np.full(count, -1, dtype=np.int64)
-    starts = {(circ[a], exits[a]): a for a in range(count) if exits[a] >= 0}
-    used = np.zeros(count, dtype=bool)
-    for a in range(count):
-        if enters[a] < 0:
-            nxt[a] = a
-            used[a] = True
-            continue
-        b = starts.get((enters[a], circ[a]))
-        if b is not None and not used[b]:
-            nxt[a] = b
-            used[b] = True
-    loose = np.flatnonzero(nxt < 0)
-    if loose.size:  # degenerate vertices (within the tolerances): join the nearest free starts
-        free = np.flatnonzero(~used)
-        dist = np.linalg.norm(p_end[loose][:, None, :] - p_start[free][None, :, :], axis=2)
-        for _ in range(loose.size):
-            ka, kb = np.unravel_index(int(np.argmin(dist)), dist.shape)
-            nxt[loose[ka]] = free[kb]
-            dist[ka, :] = np.inf
-            dist[:, kb] = np.inf
-    return nxt
+def holes_reference(centres: np.ndarray, radii: np.ndarray, polygon: np.ndarray,
+                    pixels: float = 4e5) -> HolesReference:
+    """The holes of Definition 1 of the union of the closed disks (centres (n, 2), radii (n,) [m], radii
+    <= 0 ignored) in the convex polygon Q (V, 2) [m], either orientation: the bounded gaps of the union that
+    lie in Q and do not reach its edges. Raises Undecided where the margins cannot tell (module comment).
 
-
-def _winding(px: float, py: float, arcs: np.ndarray, c: np.ndarray, r: np.ndarray) -> int:
-    """Winding number about (px, py) of the closed chain of arcs (rows circle, theta0, theta1)."""
-    i = arcs[:, 0].astype(np.int64)
-    t0, t1 = arcs[:, 1], arcs[:, 2]
-    cx, cy, rr = c[i, 0], c[i, 1], r[i]
-    a0 = np.arctan2(cy + rr * np.sin(t0) - py, cx + rr * np.cos(t0) - px)
-    a1 = np.arctan2(cy + rr * np.sin(t1) - py, cx + rr * np.cos(t1) - px)
-    inside = np.hypot(px - cx, py - cy) < rr
-    # Seen from inside its disk, the direction to a point running ccw on the circle turns ccw,
-    # monotonically, by 2 pi per turn; from outside it swings by less than pi.
-    turn = np.where(inside, np.mod(a1 - a0, TWO_PI), np.mod(a1 - a0 + math.pi, TWO_PI) - math.pi)
-    turn = np.where(t1 - t0 >= TWO_PI - ANG_TOL, np.where(inside, TWO_PI, 0.0), turn)
-    return round(float(turn.sum()) / TWO_PI)
-
-
-def exact_holes_reference(centres: np.ndarray, radii: np.ndarray, polygon: np.ndarray) -> ExactHoles:
-    """`gcs.core.holes.exact_holes` as it was in numpy (before it was compiled), unchanged: holes of the
-    union of the closed disks (centres (n, 2) [m], radii (n,) [m]) in the convex polygon Q (V, 2) [m] (either
-    orientation), after Definition 1. Disks with a radius <= 0 are ignored; non-finite input raises
-    ValueError."""
+    When every disk lies inside Q by more than the margin, every bounded gap does too (it lies in the
+    convex hull of the disks): the nerve's count is the answer. Otherwise a raster of about `pixels` pixels
+    over the disks and Q finds the gaps: those off the raster's border are the bounded ones (their number
+    must be the nerve's, and each must have 30 pixels or more); a hole is one whose pixels all lie inside
+    Q by more than 2 h; one with a pixel outside Q by more than h is cut by Q's edge; any other is
+    Undecided. h = sqrt(box area / pixels)."""
     c = np.asarray(centres, float).reshape(-1, 2)
     r = np.asarray(radii, float).reshape(-1)
     poly = np.asarray(polygon, float).reshape(-1, 2)
-    if c.shape[0] != r.size:
-        raise ValueError(f"{c.shape[0]} centres but {r.size} radii")
-    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(r)) and np.all(np.isfinite(poly))):
-        raise ValueError("centres, radii and polygon must be finite")
-    if poly.shape[0] < 3:
-        raise ValueError("the polygon needs at least 3 vertices")
     keep = r > 0
     c, r = c[keep], r[keep]
-    if r.size < 3:
-        return _no_holes()  # a hole needs a cycle of at least three disks
-    origin = c.mean(axis=0)
-    c = c - origin
-    poly = poly - origin
-    scale = max(float(np.abs(c).max()), float(r.max()), float(np.abs(poly).max()))
-    tol = LEN_TOL * scale
-    area_tol = AREA_TOL * scale * scale
-
-    # Drop the disks inside another one (of coincident disks, keep the first).
-    d = np.hypot(c[:, None, 0] - c[None, :, 0], c[:, None, 1] - c[None, :, 1])
-    inside = d + r[:, None] <= r[None, :] + tol
-    np.fill_diagonal(inside, False)
-    idx = np.arange(r.size)
-    drop = np.any(inside & (~inside.T | (idx[None, :] < idx[:, None])), axis=1)
-    c, r = c[~drop], r[~drop]
-    if r.size < 3:
-        return _no_holes()
-
-    circ, th0, th1, exits, enters = _exposed_arcs(c, r, tol)
-    if not circ:
-        return _no_holes()
-    ci = np.asarray(circ, dtype=np.int64)
-    t0, t1 = np.asarray(th0), np.asarray(th1)
-    cx, cy, rr = c[ci, 0], c[ci, 1], r[ci]
-    s0, k0, s1, k1 = np.sin(t0), np.cos(t0), np.sin(t1), np.cos(t1)
-    p_start = np.column_stack([cx + rr * k0, cy + rr * s0])
-    p_end = np.column_stack([cx + rr * k1, cy + rr * s1])
-    nxt = _chain(circ, exits, enters, p_start, p_end)
-
-    # Least signed distance of each arc to Q's edge lines (positive inside Q).
-    ccw = poly if _signed_area(poly) > 0 else poly[::-1]
-    edge = np.roll(ccw, -1, axis=0) - ccw
-    normal = np.column_stack([-edge[:, 1], edge[:, 0]]) / np.hypot(edge[:, 0], edge[:, 1])[:, None]
-    offset = np.einsum("ij,ij->i", normal, ccw)
-    tn = np.arctan2(normal[:, 1], normal[:, 0])
-    centre_dist = cx[:, None] * normal[None, :, 0] + cy[:, None] * normal[None, :, 1] - offset[None, :]
-    reach = np.mod(tn[None, :] + math.pi - t0[:, None], TWO_PI) <= (t1 - t0)[:, None]
-    least_cos = np.where(reach, -1.0, np.minimum(np.cos(t0[:, None] - tn[None, :]), np.cos(t1[:, None] - tn[None, :])))
-    arc_clear = np.min(centre_dist + rr[:, None] * least_cos, axis=1) > tol
-
-    # The cycles: cycle_of[a] for every arc; `order` lists the arcs cycle by cycle from `first`.
-    cycle_of = np.full(ci.size, -1, dtype=np.int64)
-    n_cyc = 0
-    for a0 in range(ci.size):
-        if cycle_of[a0] >= 0:
-            continue
-        a = a0
-        while cycle_of[a] < 0:
-            cycle_of[a] = n_cyc
-            a = int(nxt[a])
-        n_cyc += 1
-    order = np.argsort(cycle_of, kind="stable")
-    first = np.searchsorted(cycle_of[order], np.arange(n_cyc))
-    stop = np.append(first[1:], ci.size)
-    # Green's theorem: 1/2 closed integral of (x - o) x dx, per arc plus the chord (normally of length 0)
-    # from its end to the next arc's start, about an origin o on each cycle (its first arc's start),
-    # so that a small cycle's area is as accurate as its size allows.
-    # sin t1 - sin t0 and cos t1 - cos t0 as products, exact relative to a short arc's angle.
-    o = p_start[order[first]][cycle_of]
-    ox, oy = cx - o[:, 0], cy - o[:, 1]
-    half = np.sin(0.5 * (t1 - t0))
-    mid = 0.5 * (t0 + t1)
-    arc_area = 0.5 * (2.0 * rr * half * (ox * np.cos(mid) + oy * np.sin(mid)) + rr * rr * (t1 - t0))
-    e, q = p_end - o, p_start[nxt] - o
-    arc_area += 0.5 * (e[:, 0] * q[:, 1] - e[:, 1] * q[:, 0])
-    areas = np.add.reduceat(arc_area[order], first)
-    clear = np.logical_and.reduceat(arc_clear[order], first)
-    holes = np.flatnonzero((areas < -area_tol) & clear)
-    if not holes.size:
-        return _no_holes()
-
-    # Islands: the counter-clockwise cycles inside a hole, each subtracted from its innermost hole.
-    # A cycle's probe is the middle of its longest arc; a box around its circles filters the winding tests.
-    span = (t1 - t0) * rr
-    by_span = np.lexsort((span, cycle_of))
-    longest = by_span[stop - 1]  # the last, longest, arc of each cycle
-    tm = 0.5 * (t0[longest] + t1[longest])
-    probe = np.column_stack([cx[longest] + rr[longest] * np.cos(tm), cy[longest] + rr[longest] * np.sin(tm)])
-    box = np.column_stack([np.minimum.reduceat((cx - rr)[order], first), np.maximum.reduceat((cx + rr)[order], first),
-                           np.minimum.reduceat((cy - rr)[order], first), np.maximum.reduceat((cy + rr)[order], first)])
-    box = box[holes]
-    in_box = ((probe[:, None, 0] > box[None, :, 0]) & (probe[:, None, 0] < box[None, :, 1])
-              & (probe[:, None, 1] > box[None, :, 2]) & (probe[:, None, 1] < box[None, :, 3]))
-    table = np.column_stack([ci, t0, t1]).astype(float)[order]
-
-    def encloses(h: int, k: int) -> bool:
-        """Hole number h (in `holes`) encloses cycle k."""
-        g = holes[h]
-        return bool(in_box[k, h]) and _winding(probe[k, 0], probe[k, 1], table[first[g]:stop[g]], c, r) != 0
-
-    hole_area = -areas[holes]
-    for k in np.flatnonzero(areas > area_tol).tolist():
-        around = [h for h in np.flatnonzero(in_box[k]).tolist() if encloses(h, k)]
-        if len(around) > 1:  # nested holes: the innermost is enclosed by all the others
-            around = [max(around, key=lambda h: sum(encloses(g, int(holes[h])) for g in around if g != h))]
-        if around:
-            hole_area[around[0]] -= areas[k]
-
-    keep = hole_area > area_tol
-    if not np.any(keep):
-        return _no_holes()
-    rank = np.argsort(-hole_area[keep], kind="stable")
-    sizes = hole_area[keep][rank]
-    points = _points_in_holes(longest[holes[keep][rank]], ci, t0, t1, c, r) + origin
-    return ExactHoles(int(sizes.size), float(sizes.sum()), tuple(float(v) for v in sizes), points)
-
-
-def _signed_area(poly: np.ndarray) -> float:
-    x, y = poly[:, 0], poly[:, 1]
-    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
-
-
-def _points_in_holes(arcs: np.ndarray, ci: np.ndarray, t0: np.ndarray, t1: np.ndarray, c: np.ndarray,
-                     r: np.ndarray) -> np.ndarray:
-    """(len(arcs), 2): for each arc of a hole's boundary a point of that hole, just outside the arc's
-    middle on a radial segment that no other disk reaches (the step halves until none does)."""
-    i = ci[arcs]
-    tm = 0.5 * (t0[arcs] + t1[arcs])
-    u = np.column_stack([np.cos(tm), np.sin(tm)])
-    foot = c[i] + r[i, None] * u
-    step = 0.01 * r[i]
-    points: np.ndarray = foot.copy()
-    todo = np.arange(arcs.size)
-    for _ in range(60):
-        if not todo.size:
-            break
-        rel = c[None, :, :] - foot[todo, None, :]
-        s = np.clip(np.einsum("hkd,hd->hk", rel, u[todo]), 0.0, step[todo, None])
-        near = np.hypot(rel[..., 0] - s * u[todo, None, 0], rel[..., 1] - s * u[todo, None, 1])
-        near[np.arange(todo.size), i[todo]] = np.inf
-        ok = np.all(near > r[None, :], axis=1)
-        points[todo[ok]] = foot[todo[ok]] + step[todo[ok], None] * u[todo[ok]]
-        todo = todo[~ok]
-        step[todo] *= 0.5
-    return points
+    betti = nerve_betti1(c, r)
+    if r.size == 0:
+        return HolesReference(0, None, None, None, 0.0, 0.0, 0.0)
+    scale = float(max(np.abs(c).max() + r.max(), np.abs(poly).max()))
+    clearance = signed_distance_to_polygon(c[:, 0], c[:, 1], poly) - r
+    if np.all(clearance > APART * scale):
+        return HolesReference(betti, None, None, None, 0.0, 0.0, 0.0)
+    lo = np.minimum((c - r[:, None]).min(axis=0), poly.min(axis=0))
+    hi = np.maximum((c + r[:, None]).max(axis=0), poly.max(axis=0))
+    h = math.sqrt(float(np.prod(hi - lo)) / pixels)
+    lo, hi = lo - 2 * h, hi + 2 * h
+    x = np.arange(lo[0], hi[0], h)
+    y = np.arange(lo[1], hi[1], h)
+    covered = np.zeros((y.size, x.size), dtype=bool)
+    for (cx, cy), rad in zip(c, r, strict=True):
+        i0, i1 = np.searchsorted(x, [cx - rad, cx + rad])
+        j0, j1 = np.searchsorted(y, [cy - rad, cy + rad])
+        X, Y = np.meshgrid(x[i0:i1], y[j0:j1])
+        covered[j0:j1, i0:i1] |= (X - cx) ** 2 + (Y - cy) ** 2 <= rad * rad
+    label, n_gaps = ndimage.label(~covered)  # 4-connected gaps: the covered set joins 8-wise
+    border = set(np.unique(np.concatenate([label[0], label[-1], label[:, 0], label[:, -1]])).tolist())
+    bounded = [k for k in range(1, n_gaps + 1) if k not in border]
+    if len(bounded) != betti:
+        raise Undecided(f"the raster (h = {h:.3g} m) sees {len(bounded)} bounded gaps, the nerve {betti}")
+    X, Y = np.meshgrid(x, y)
+    dist = signed_distance_to_polygon(X, Y, poly)
+    least = np.full(n_gaps + 1, np.inf)
+    np.minimum.at(least, label[~covered], dist[~covered])
+    size = np.bincount(label.ravel(), minlength=n_gaps + 1)
+    rim = ~covered & ndimage.binary_dilation(covered)
+    rim_px = np.bincount(label[rim], minlength=n_gaps + 1)
+    holes = []
+    for k in bounded:
+        if size[k] < 30:
+            raise Undecided(f"a gap of {size[k]} pixels: the raster cannot tell it from a pinch")
+        if least[k] > 2 * h:
+            holes.append(k)
+        elif least[k] >= -h:
+            raise Undecided(f"a gap within {2 * h:.3g} m of Q's edge")
+    holes.sort(key=lambda k: -size[k])
+    out = np.zeros_like(label)
+    for rank, k in enumerate(holes, start=1):
+        out[label == k] = rank
+    return HolesReference(len(holes), tuple(float(size[k] * h * h) for k in holes),
+                          tuple(float((2 * rim_px[k] + 4) * h * h) for k in holes), out, h, float(x[0]),
+                          float(y[0]))

@@ -7,14 +7,15 @@ import time
 import numpy as np
 import pytest
 
-from tests.simtools.process import SimProcess
+# mavsdk is a pinned dev dependency, imported plainly: a broken install fails these conformance tests (a
+# collection error), it does not skip them.
+from mavsdk import ComponentType, Configuration, Mavsdk
+from mavsdk.plugins.action import Action
+from mavsdk.plugins.camera import Camera
+from mavsdk.plugins.offboard import Offboard, VelocityNedYaw
+from mavsdk.plugins.telemetry import Telemetry
 
-mavsdk = pytest.importorskip("mavsdk")
-from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
-from mavsdk.plugins.action import Action  # noqa: E402
-from mavsdk.plugins.camera import Camera  # noqa: E402
-from mavsdk.plugins.offboard import Offboard, VelocityNedYaw  # noqa: E402
-from mavsdk.plugins.telemetry import Telemetry  # noqa: E402
+from tests.simtools.process import SimProcess
 
 
 def _until(pred, timeout: float, what: str):

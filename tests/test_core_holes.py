@@ -17,7 +17,7 @@ from scipy.spatial import ConvexHull
 from gcs.core.grid import make_grid
 from gcs.core.holes import count_holes, covered, exact_holes, find_holes
 from tests.core_cases import square_grid
-from tests.reference import exact_holes_reference
+from tests.reference import Undecided, holes_reference, signed_distance_to_polygon
 
 PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
 SQUARE = np.array([[-4.0, -4.0], [4.0, -4.0], [4.0, 4.0], [-4.0, 4.0]])
@@ -587,28 +587,39 @@ def test_step_metrics_and_evaluate_report_the_exact_count():
     assert ev.holes == 1 and ev.hole_area == pytest.approx(area, rel=1e-6) and ev.grid_holes == 0
 
 
-# ---- the compiled detector against its numpy reference ------------------------------------------------
-# gcs.core.holes.exact_holes is compiled with numba; tests/reference.py keeps the numpy implementation it
-# replaced. Mission logs are compared line by line with earlier runs, so the two must agree to the bit:
-# the same count, the same areas (each and their sum) and the same points, bitwise.
+# ---- the compiled detector against an independent reference ---------------------------------------------
+# tests/reference.py counts the holes another way (the nerve of the disks, and a fine raster for where they
+# lie and how large they are), with margins of its own: where it cannot tell, it says so (`Undecided`) and the
+# case is counted as skipped. Where it can, the compiled detector's count is its count, each area is its area
+# within the raster's rim, and each point lies in a hole (outside every disk, inside Q, in a raster hole).
 
 
-def _bits(x):
-    return np.asarray(x, dtype=float).view(np.int64)
-
-
-def _assert_same_as_reference(c, r, poly):
-    """The compiled detector's answer is the reference's, bit for bit. Returns the answer."""
-    with np.errstate(invalid="ignore"):  # numpy's 0 / 0 for an edge of length 0 (the compiled one is silent)
-        ref = exact_holes_reference(c, r, poly)
+def _assert_agrees_with_reference(c, r, poly):
+    """The compiled detector against the reference. Returns (the compiled answer, whether compared)."""
     got = exact_holes(c, r, poly)
-    assert got.count == ref.count
     assert len(got.areas) == got.count and all(type(a) is float for a in got.areas)
-    np.testing.assert_array_equal(_bits(got.areas), _bits(ref.areas))
-    assert _bits(got.area) == _bits(ref.area)
-    assert got.points.shape == ref.points.shape == (ref.count, 2)
-    np.testing.assert_array_equal(_bits(got.points), _bits(ref.points))
-    return got
+    assert got.area == pytest.approx(sum(got.areas), rel=1e-12, abs=1e-300)
+    assert list(got.areas) == sorted(got.areas, reverse=True)
+    assert got.points.shape == (got.count, 2)
+    cc, rr = np.asarray(c, float).reshape(-1, 2), np.asarray(r, float)
+    for p in got.points:  # a point of a hole: in no disk, inside Q
+        assert np.all(np.hypot(*(cc - p).T) > rr)
+        assert signed_distance_to_polygon(p[0], p[1], poly) > 0
+    try:
+        ref = holes_reference(c, r, poly)
+    except Undecided:
+        return got, False
+    assert got.count == ref.count
+    if ref.areas is not None and got.count:
+        for a, b, tol in zip(got.areas, ref.areas, ref.area_tol, strict=True):
+            assert a == pytest.approx(b, abs=tol)
+        # Each point in its own hole: the raster's hole with the pixel nearest to it (the point lies just off the
+        # arc of a disk, so its own pixel may be covered).
+        jj, ii = np.nonzero(ref.label)
+        seen = [int(ref.label[jj[k], ii[k]]) for k in
+                (np.argmin(np.hypot(ref.x0 + ii * ref.h - px, ref.y0 + jj * ref.h - py)) for px, py in got.points)]
+        assert sorted(seen) == list(range(1, got.count + 1))
+    return got, True
 
 
 def _convex_polygon(rng, scale):
@@ -719,13 +730,19 @@ def _far_from_the_origin(rng):
 
 @pytest.mark.parametrize("family", [_scattered, _lattice_team, _near_tangent, _doubled_and_nested, _holes_in_holes,
                                     _through_one_point, _far_from_the_origin], ids=lambda f: f.__name__[1:])
-def test_compiled_exact_holes_is_the_numpy_reference_bit_for_bit(family):
+def test_compiled_exact_holes_agrees_with_the_reference(family):
     rng = np.random.default_rng(sum(map(ord, family.__name__)))
-    holes = 0
-    for _ in range(150):
-        holes += _assert_same_as_reference(*family(rng)).count
+    holes = compared = 0
+    for _ in range(100):
+        got, ok = _assert_agrees_with_reference(*family(rng))
+        compared += ok
+        holes += got.count if ok else 0
+    # Not vacuous: most cases decided, with holes among them (three circles through a point have none).
+    # The near tangencies are decided only where they are exact (rounding) or beyond 1e-8 of the scene; a
+    # raster cannot resolve a hole of a few pixels, nor one close to Q's edge.
+    assert compared >= (25 if family is _far_from_the_origin else 40)
     if family is not _through_one_point:
-        assert holes >= 15  # not vacuous: the family has holes (three circles through a point have none)
+        assert holes >= 5
 
 
 def _bench_team(n):
@@ -748,13 +765,16 @@ def test_compiled_exact_holes_on_the_benchmarks_teams_and_the_paper_mission():
 
     for n in (4, 16, 64, 100):
         c, r, q = _bench_team(n)
-        assert _assert_same_as_reference(c, r, q).count == 0
-        assert _assert_same_as_reference(c, 0.85 * r, q).count > 0  # 2.55 m: gaps between four close
+        got, compared = _assert_agrees_with_reference(c, r, q)
+        assert compared and got.count == 0
+        got, compared = _assert_agrees_with_reference(c, 0.85 * r, q)  # 2.55 m: gaps between four close
+        assert compared and got.count > 0
     m = load_mission(PAPER)
     s = m.initial_states()
-    _assert_same_as_reference(s[:, :2], fov_radius(s[:, 2], s[:, 3], m.sensing.r), m.polygon)
+    assert _assert_agrees_with_reference(s[:, :2], fov_radius(s[:, 2], s[:, 3], m.sensing.r), m.polygon)[1]
     four = np.array([[-1.8, -1.6], [2.0, -1.8], [2.1, 2.0], [-1.7, 2.2]]) * 1.25
-    assert _assert_same_as_reference(four, np.full(4, 3.0), SQUARE * 1.5).count == 1
+    got, compared = _assert_agrees_with_reference(four, np.full(4, 3.0), SQUARE * 1.5)
+    assert compared and got.count == 1
 
 
 def test_compiled_exact_holes_on_the_hand_made_cases():
@@ -762,32 +782,40 @@ def test_compiled_exact_holes_on_the_hand_made_cases():
     # closed (its first vertex repeated: an edge of length 0) or clockwise.
     c, r = _ring(0.0, 0.0, 2.0, 1.3)
     cs, rs = _ring(0.0, 0.0, 0.2, 0.18, n=3)
-    nested = _assert_same_as_reference(np.vstack([c, cs, [0.0, 0.0]]), np.concatenate([r, rs, [0.005]]), SQUARE)
-    assert nested.count == 2
-    for rad in (0.3, 0.7 - 1e-9, 0.7, 0.7 + 1e-9):
-        _assert_same_as_reference(np.vstack([c, [0.0, 0.0]]), np.append(r, rad), SQUARE)
+    nested = _assert_agrees_with_reference(np.vstack([c, cs, [0.0, 0.0]]), np.concatenate([r, rs, [0.005]]), SQUARE)
+    assert nested[0].count == 2 and nested[1]
+    decided = 0
+    for rad in (0.3, 0.7 - 1e-9, 0.7, 0.7 + 1e-9):  # 0.7: the middle disk tangent to the ring's six
+        decided += _assert_agrees_with_reference(np.vstack([c, [0.0, 0.0]]), np.append(r, rad), SQUARE)[1]
     tangent = np.array([[0.0, 0.0], [2.0, 0.0], [1.0, math.sqrt(3)]])
     for eps in (0.0, 1e-9, -1e-9, 1e-13, -1e-13):
-        _assert_same_as_reference(tangent, np.full(3, 1.0 + eps), SQUARE)
-        _assert_same_as_reference(np.vstack([tangent, tangent]), np.full(6, 1.0 + eps), SQUARE)
-    assert _assert_same_as_reference(c, r, np.vstack([SQUARE, SQUARE[:1]])).count == 0
-    _assert_same_as_reference(c, r, SQUARE[::-1])
+        decided += _assert_agrees_with_reference(tangent, np.full(3, 1.0 + eps), SQUARE)[1]
+        decided += _assert_agrees_with_reference(np.vstack([tangent, tangent]), np.full(6, 1.0 + eps), SQUARE)[1]
+    assert decided >= 8
+    # The ring's one hole whichever way Q is given (a closed Q once lost every hole: its edge of length 0 had a
+    # NaN normal that no arc cleared; the numpy reference of the time had the same bug).
+    for q in (SQUARE, np.vstack([SQUARE, SQUARE[:1]]), SQUARE[::-1]):
+        got, compared = _assert_agrees_with_reference(c, r, q)
+        assert compared and got.count == 1
 
 
-@pytest.mark.parametrize(("centres", "radii", "polygon"), [
-    ([[0.0, 0.0]], [1.0, 2.0], SQUARE),
-    ([[0.0, np.nan]], [1.0], SQUARE),
-    ([[0.0, 0.0]], [np.inf], SQUARE),
-    ([[0.0, 0.0]], [1.0], [[0.0, 0.0], [1.0, np.nan], [0.0, 1.0]]),
-    ([[0.0, 0.0]], [1.0], [[0.0, 0.0], [1.0, 0.0]]),
-    ([[0.0, 0.0]], [np.nan], [[0.0, 0.0], [1.0, 0.0]]),  # non-finite is reported before the polygon
-    ([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]], [1.0, 1.0, 1.0], np.zeros((0, 2))),
+@pytest.mark.parametrize(("centres", "radii", "polygon", "message"), [
+    ([[0.0, 0.0]], [1.0, 2.0], SQUARE, "1 centres but 2 radii"),
+    ([[0.0, np.nan]], [1.0], SQUARE, "centres, radii and polygon must be finite"),
+    ([[0.0, 0.0]], [np.inf], SQUARE, "centres, radii and polygon must be finite"),
+    ([[0.0, 0.0]], [1.0], [[0.0, 0.0], [1.0, np.nan], [0.0, 1.0]], "centres, radii and polygon must be finite"),
+    ([[0.0, 0.0]], [1.0], [[0.0, 0.0], [1.0, 0.0]], "the polygon needs at least 3 vertices"),
+    # non-finite is reported before the polygon
+    ([[0.0, 0.0]], [np.nan], [[0.0, 0.0], [1.0, 0.0]], "centres, radii and polygon must be finite"),
+    ([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]], [1.0, 1.0, 1.0], np.zeros((0, 2)), "the polygon needs at least 3 vertices"),
 ])
-def test_compiled_exact_holes_rejects_what_the_reference_rejects(centres, radii, polygon):
-    with pytest.raises(ValueError) as expected:
-        exact_holes_reference(centres, radii, polygon)
-    with pytest.raises(ValueError, match=f"^{re.escape(str(expected.value))}$"):
+def test_compiled_exact_holes_rejects_bad_input_by_name(centres, radii, polygon, message):
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
         exact_holes(centres, radii, polygon)
+
+
+def _bits(x):
+    return np.asarray(x, dtype=float).view(np.int64)
 
 
 def test_pairwise_sum_is_numpys():

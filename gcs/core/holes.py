@@ -409,10 +409,10 @@ def _prepare(c: np.ndarray, r: np.ndarray, poly: np.ndarray) -> tuple[int, np.nd
         a, b = (nv - 1 - k, nv - 1 - (k + 1) % nv) if flip else (k, (k + 1) % nv)
         ex, ey = pc[b, 0] - pc[a, 0], pc[b, 1] - pc[a, 1]
         length = math.hypot(ex, ey)
-        # A repeated vertex (an edge of length 0) has no normal: NaN, as numpy's 0 / 0, and no arc clears it.
-        nx, ny = (-ey / length, ex / length) if length > 0 else (math.nan, math.nan)
+        # A repeated vertex (an edge of length 0) bounds nothing: a normal 0 and an offset -inf, clear of every arc.
+        nx, ny = (-ey / length, ex / length) if length > 0 else (0.0, 0.0)
         edges[k, 0], edges[k, 1] = nx, ny
-        edges[k, 2] = 0.0 + nx * pc[a, 0] + ny * pc[a, 1]  # numpy's einsum sums from 0
+        edges[k, 2] = 0.0 + nx * pc[a, 0] + ny * pc[a, 1] if length > 0 else -math.inf  # numpy's einsum sums from 0
         y[2 * npairs + k], x[2 * npairs + k] = ny, nx
     return 0, cc, rr, origin, tol, area_tol, pairs, edges, y, x
 
@@ -545,7 +545,7 @@ def _arc_clear(cx: float, cy: float, rr: float, t0: float, t1: float, edges: np.
     """The arc (circle (cx, cy) [m] of radius rr [m], angles t0 < t1 [rad]) lies more than tol [m] inside
     every edge's half-plane (edges (V, 3) as `_prepare` gives them, tn (V,) their normals' angles [rad]):
     its least signed distance to an edge's line is at its end points, or at its extreme point in the edge's
-    outward normal direction when it contains it. A NaN distance (an edge of length 0) is not clear."""
+    outward normal direction when it contains it. An edge of length 0 (offset -inf) clears every arc."""
     for k in range(edges.shape[0]):
         centre_dist = cx * edges[k, 0] + cy * edges[k, 1] - edges[k, 2]
         if centre_dist - rr > tol:
