@@ -51,7 +51,30 @@ def test_every_mission_is_drawn_and_flown(flown):
 
 
 def test_the_campaign_uses_the_exact_detector():
-    assert campaign.detector_name() == "exact", "gcs.core.holes.exact_holes is missing: the campaign counts on the grid"
+    # A hole smaller than a cell of the campaign's 0.2 m grid: three fields of view (Delta = 1.99 m) 2 m from
+    # a cell corner. Only the exact detector sees it, with its closed-form area.
+    import math
+
+    import numpy as np
+
+    from gcs import load_mission
+
+    m = load_mission(Path(__file__).resolve().parents[1] / "missions" / "paper.toml").with_section(
+        "domain", resolution=RESOLUTION)
+    assert campaign.detector_name() == "exact"
+    centre = np.array([0.0, 0.0])  # a cell corner of the 0.2 m grid (Q = [-6, 6]^2: centres at +-0.1, ...)
+    a, rad = 2.0, 1.99
+    t = np.pi / 2 + 2 * np.pi * np.arange(3) / 3
+    xy = centre + a * np.column_stack([np.cos(t), np.sin(t)])
+    states = np.column_stack([xy, np.full(3, 3.0), np.full(3, m.sensing.r * 3.0 / rad)])
+    count, area = campaign.hole_check(m)(states)
+    # Closed form (tests/test_core_holes.py's ring): the triangle on the gap's corners, t0 from the middle,
+    # minus the three circular segments its sides cut off the disks.
+    t0 = a * math.cos(math.pi / 3) - math.sqrt(rad**2 - (a * math.sin(math.pi / 3)) ** 2)
+    beta = math.asin(t0 * math.sin(math.pi / 3) / rad)
+    expected = 1.5 * t0**2 * math.sin(2 * math.pi / 3) - 1.5 * rad**2 * (2 * beta - math.sin(2 * beta))
+    assert 0 < t0 < RESOLUTION / 2  # within half a cell of the corner: no cell centre in it, no grid sees it
+    assert count == 1 and area == pytest.approx(expected, rel=1e-6)
 
 
 def test_no_real_hole_under_the_barrier(flown):

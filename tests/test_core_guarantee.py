@@ -266,11 +266,24 @@ def test_calls_without_memory_or_neighbour_gradients_still_work(mission, grid):
         d = decide(int(i), states[a], per[int(i)], ids[o], states[o], {}, cfg, cfg.make_qp())
         assert d.status == "solved" and len(d.barriers) >= 1 and d.h_min is not None
         assert isinstance(d.memory, GuardMemory)
-    assert isinstance(per[0], Perception) and per[0].pockets == () or isinstance(per[0].pockets, tuple)
+        # Without them is the same as with a fresh memory and no neighbour gradients, to the bit.
+        given = decide(int(i), states[a], per[int(i)], ids[o], states[o], {}, cfg, cfg.make_qp(), GuardMemory(), {})
+        np.testing.assert_array_equal(d.u, given.u)
+        assert d.barriers == given.barriers and d.pockets == given.pockets and d.slack == given.slack
+    assert all(isinstance(per[int(i)], Perception) and isinstance(per[int(i)].pockets, tuple) for i in ids)
 
 
-def test_gains_dataclass_is_unchanged():
-    assert Gains() == Gains(1e-3, 1e-3)
+def test_the_gains_scale_the_gradient_into_the_nominal_input(mission):
+    # u_nom = W^-1 K dH/dp_i: gain dH/dx, dH/dy, dH/dz and zoom_gain / w_lens dH/dlambda, with the paper
+    # mission's [controller] (gain = zoom_gain = 2e-4, not the dataclass's defaults) and with other gains.
+    from dataclasses import replace
+
+    cfg = mission.controller_config()
+    assert cfg.gains == Gains(2e-4, 2e-4)
+    grad = np.array([1000.0, -2000.0, 300.0, 5.0])
+    for c, g, zg in ((cfg, 2e-4, 2e-4), (replace(cfg, gains=Gains(1e-3, 5e-3)), 1e-3, 5e-3)):
+        expected = np.array([g * 1000.0, -g * 2000.0, g * 300.0, zg * 5.0 / cfg.cbf.w_lens])
+        np.testing.assert_allclose(c.nominal(grad), expected, rtol=1e-14)
 
 
 def test_the_simulator_logs_the_slack(tmp_path):
@@ -282,7 +295,15 @@ def test_the_simulator_logs_the_slack(tmp_path):
     simulate(m, log_dir=tmp_path)
     steps = [json.loads(line) for line in (tmp_path / "mission.jsonl").read_text().splitlines()[1:]]
     steps = [s for s in steps if s.get("type") == "step"]
-    assert steps and all("slack" in s and s["slack"] >= 0.0 for s in steps)
+    assert len(steps) == 5
+    # Each step's logged slack is the team's largest guard relaxation at the logged states: the team's
+    # controllers stepped again through those states (their guard memories carried along) give it, to
+    # the bit.
+    team = Team(m.ids, m.controller_config(), m.grid())
+    for s in steps:
+        states = np.array([[a["x"], a["y"], a["z"], a["focal_length"]] for a in s["agents"]])
+        active = np.array([a["active"] for a in s["agents"]])
+        assert s["slack"] == team.step(states, active).slack
 
 
 @pytest.mark.parametrize("where", ["outside the fence", "at a corner, too high and zoomed out", "too close"])

@@ -174,7 +174,10 @@ def test_equality_row_reports_exact_when_approached_from_above():
     qp = FilterQP(2, 1e5)
     res = qp.solve(np.array([2.0, 0.0, 0.0, 0.0]), np.array([[1.0, 0.0, 0.0, 0.0]]), np.array([1.0]),
                    np.array([1.0]), np.zeros(4))
-    assert res.exact
+    # The projection of (2, 0, 0, 0) on u_x = 1: (1, 0, 0, 0), the row met exactly. (`violation` is that of
+    # OSQP's iterate before the exact projection: about 1e-9 here, not the answer's.)
+    assert res.exact and res.status == "solved" and res.violation <= 1e-8
+    np.testing.assert_allclose(res.u, [1.0, 0.0, 0.0, 0.0], rtol=0, atol=1e-12)
 
 
 # ---- soft rows (slack with an exact L1 penalty) and the exact dual active-set completion ---------------
@@ -333,7 +336,8 @@ def test_a_feasible_nominal_runs_no_solver(monkeypatch):
     res = FilterQP(2, 0.5, soft_rows=2).solve(u_nom, np.eye(4)[:3], np.full(3, -1.0), np.array([1.0, 1.0, INF]),
                                               np.zeros(4), soft=np.array([0.0, 0.0, 1.0]))
     assert not runs and res.status == "solved" and res.exact
-    np.testing.assert_array_equal(res.u, np.sqrt([1, 1, 1, 0.5]) * u_nom / np.sqrt([1, 1, 1, 0.5]))
+    # The answer is u_nom itself (up to the rounding of the solver's scaling there and back: one ulp).
+    np.testing.assert_allclose(res.u, u_nom, rtol=2.3e-16, atol=0)
 
 
 def test_compiled_sums_are_numpys_to_the_last_bit():

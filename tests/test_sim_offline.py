@@ -220,6 +220,19 @@ def test_logged_states_agree_with_an_independent_evaluation(mission_dict, tmp_pa
             grad = np.tensordot(dfs[i], sign * w, axes=([1, 2], [0, 1]))
             np.testing.assert_allclose(log.grad[k, i], grad, rtol=1e-8, atol=1e-8 * np.abs(grad).max())
         assert log.holes[k] == _holes_by_flood_fill(states, X, Y, inside, md["sensing"]["r"])
+    # The logged counts are 0 at every step of these missions (no hole opens): not a test of the counter by
+    # itself. The last states spread about their centre until the flood fill sees a hole between the agents:
+    # the product's count there (the exact detector, `evaluate`) is the flood fill's.
+    last = log.states[-1]
+    centre = last[:, :2].mean(axis=0)
+    for f in np.arange(1.05, 3.0, 0.05):
+        spread = last.copy()
+        spread[:, :2] = centre + f * (last[:, :2] - centre)
+        seen = _holes_by_flood_fill(spread, X, Y, inside, md["sensing"]["r"])
+        if seen:
+            break
+    assert seen >= 1
+    assert evaluate(m, spread).holes == seen
 
 
 def test_python_api_evaluates_any_states():
