@@ -5,18 +5,22 @@ id checks on a real zenoh session."""
 from __future__ import annotations
 
 import threading
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from gcs.core.controller import Limits
 from gcs.run.agent import StepGate
-from gcs.run.bus import TimedSamples
+from gcs.run.bus import Bus, TimedSamples, open_config
 from gcs.run.envelope import BRAKE_GAIN, Envelope, check_state, clamp_command, fence_distance
 from gcs.run.events import RunEvents
 from gcs.run.step import CommandInbox
 from protocol.exchange import AgentCommand, encode_exchange
 from protocol.payloads import AgentState, encode
+from protocol.zenoh_keys import agent_command_key, alive_key
+from tests.simtools.ports import free_tcp_port
 
 SQUARE = np.array([[-6.0, -6.0], [6.0, -6.0], [6.0, 6.0], [-6.0, 6.0]])
 LIMITS = Limits(speed=1.0, climb=0.5, zoom_rate=2.0, z_min=1.5, z_max=8.0, focal_min=2.8, focal_max=12.0)
@@ -169,47 +173,51 @@ def test_step_gate_refuses_jumps_but_resynchronises_on_a_confirmed_one():
 
 
 # --- the command inbox -----------------------------------------------------------------------------------
-class _FakeBus:
-    def __init__(self):
-        self.subs, self.lives = [], []
-
-    def subscribe(self, key, decode, handler, ids=None):
-        self.subs.append((key, handler, ids))
-
-    def liveliness(self, key, handler):
-        self.lives.append(handler)
-
-
 def _cmd(j, t, u=(0.0, 0.0, 0.0, 0.0)):
     return AgentCommand(j, t, tuple(u), (0.0,) * 4, (0.0,) * 4, None, "solved")
 
 
 def test_the_inbox_takes_exactly_the_current_step_once_per_agent():
+    # On the run's real zenoh bus (a router in this process): this session's own puts reach the inbox at
+    # once, in this thread, through the same key and payload checks as a sample from the network.
     ev = RunEvents(say=lambda s: None)
-    bus = _FakeBus()
-    inbox = CommandInbox(bus, "m", ev, ids=[0, 1, 2])
-    _, handler, ids = bus.subs[0]
-    assert ids == [0, 1, 2]  # the bus drops other keys and payloads whose id is not the key's
-    handler(_cmd(0, 0.5))  # before any step is open
-    inbox.open_step(1.0)
-    handler(_cmd(0, 1e9, (50.0, 0, 0, 0)))  # future
-    handler(_cmd(0, 0.95))  # late
-    handler(_cmd(0, 1.0, (0.1, 0, 0, 0)))
-    handler(_cmd(0, 1.0, (50.0, 0, 0, 0)))  # a second one for the same step
-    handler(_cmd(1, 1.0))
-    got = inbox.collect({0, 1}, 1.0, timeout=0.5)
-    assert set(got) == {0, 1} and got[0].u[0] == 0.1
-    assert inbox.refused == 4
-    inbox.open_step(1.05)
-    assert inbox.collect({0}, 1.05, timeout=0.05) == {}  # nothing carried over
+    port = free_tcp_port()
+    with Bus(open_config("router", listen=[f"tcp/127.0.0.1:{port}"]), ev) as bus:
+        inbox = CommandInbox(bus, "m", ev, ids=[0, 1, 2])
+
+        def put(c, key_id=None):
+            bus.put(agent_command_key("m", c.id if key_id is None else key_id), encode_exchange(c))
+
+        put(_cmd(7, 1.0))  # no agent of the mission: dropped by the bus, never the inbox's
+        put(_cmd(1, 1.0), key_id=2)  # a payload id not its key's: dropped too
+        assert bus.unknown == 1 and bus.bad == 1
+        put(_cmd(0, 0.5))  # before any step is open
+        inbox.open_step(1.0)
+        put(_cmd(0, 1e9, (50.0, 0, 0, 0)))  # future
+        put(_cmd(0, 0.95))  # late
+        put(_cmd(0, 1.0, (0.1, 0, 0, 0)))
+        put(_cmd(0, 1.0, (50.0, 0, 0, 0)))  # a second one for the same step
+        put(_cmd(1, 1.0))
+        got = inbox.collect({0, 1}, 1.0, timeout=0.5)
+        assert set(got) == {0, 1} and got[0].u[0] == 0.1
+        assert inbox.refused == 4
+        inbox.open_step(1.05)
+        assert inbox.collect({0}, 1.05, timeout=0.05) == {}  # nothing carried over
+        # Liveliness tokens of ids that are no agents of the mission are ignored; a token undeclared is gone.
+        seven, one = bus.token(alive_key("m", 7)), bus.token(alive_key("m", 1))
+        end = time.monotonic() + 10.0
+        while inbox.alive != {1} and time.monotonic() < end:
+            time.sleep(0.01)
+        assert inbox.alive == {1}
+        one.undeclare()
+        while inbox.alive and time.monotonic() < end:
+            time.sleep(0.01)
+        assert inbox.alive == set()
+        seven.undeclare()
     ev.close()
     kinds = [e["kind"] for e in ev.seen]
     assert kinds.count("command_refused") == 2 and "late_command" in kinds and "duplicate_command" in kinds
-    # Liveliness tokens of ids that are no agents of the mission are ignored.
-    live = bus.lives[0]
-    live("coverage/m/alive/7", True)
-    live("coverage/m/alive/1", True)
-    assert inbox.alive == {1}
+    assert "unknown_agent" in kinds and "bad_payload" in kinds
 
 
 # --- events -------------------------------------------------------------------------------------------
@@ -314,7 +322,7 @@ def test_the_in_process_inbox_judges_samples_heard_before_the_first_step():
 class _Vehicle:
     """What ControlStep._verdict reads of a link's Vehicle."""
 
-    def __init__(self):
+    def __init__(self, agent_id: int = 0):
         from types import SimpleNamespace
 
         from protocol.px4 import Px4Mode
@@ -322,6 +330,7 @@ class _Vehicle:
         self.tel = SimpleNamespace(armed=True, mode=Px4Mode.OFFBOARD, custom_mode=0, local_seq=0, local_t=0.0,
                                    heartbeat_t=0.0)
         self.pos, self.vel = np.array([0.0, 0.0, 3.0]), np.zeros(3)
+        self.agent_id = agent_id
 
     def heartbeat_age(self, now):
         return now - self.tel.heartbeat_t
@@ -334,14 +343,38 @@ class _Vehicle:
         self.tel.local_t = t
 
 
+_BUSES: list = []
+
+
+@pytest.fixture(autouse=True)
+def _close_buses():
+    yield
+    while _BUSES:
+        _BUSES.pop().close()
+
+
 def _watcher(**settings):
+    """A ControlStep built by its constructor for the paper mission (its limits and square are LIMITS and
+    SQUARE: its envelope is ENV) on the run's real zenoh bus, with no controllers; and agent 0's watch."""
+    from gcs import load_mission
     from gcs.run.events import RunSummary
     from gcs.run.settings import RunSettings
-    from gcs.run.step import ControlStep, Watch
+    from gcs.run.step import ControlStep
 
-    cs = ControlStep.__new__(ControlStep)  # only what _verdict needs
-    cs.settings, cs.env, cs.summary, cs.shadow = RunSettings(**settings), ENV, RunSummary("m", 0, ""), False
-    return cs, Watch(window=20, lag=6)
+    m = load_mission(Path(__file__).resolve().parents[1] / "missions" / "paper.toml")
+    ev = RunEvents(say=lambda s: None)
+    bus = Bus(open_config("router", listen=[f"tcp/127.0.0.1:{free_tcp_port()}"]), ev)
+    _BUSES.append(bus)
+    vehicles = [_Vehicle(int(j)) for j in m.ids]
+    cs = ControlStep(m, cfg=m.controller_config(), settings=RunSettings(**settings), vehicles=vehicles, bus=bus,
+                     controllers=[], inbox=CommandInbox(bus, m.name, ev, ids=m.ids),
+                     focal={int(j): 4.0 for j in m.ids}, events=ev, writer=None, summary=RunSummary(m.name, 0, ""),
+                     wait=0.0)
+    assert (cs.env.limits, cs.env.margin, cs.env.dt) == (ENV.limits, ENV.margin, ENV.dt) and not cs.shadow
+    np.testing.assert_array_equal(cs.env.polygon, ENV.polygon)
+    w = cs.watch[int(m.ids[0])]
+    assert (w.window, w.lag) == (20, 6)  # tracking_window 1 s and TRACKING_LAG 0.3 s at dt 0.05 s
+    return cs, w
 
 
 def _fly(cs, w, v, t0, t1, *, positions=True, heartbeats=(), sent=(0.0, 0.0, 0.0), dt=0.05):

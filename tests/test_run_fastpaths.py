@@ -8,9 +8,11 @@ import json
 import os
 import socket
 import threading
+import time
 
 import numpy as np
 import pytest
+import zenoh
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mav
@@ -19,7 +21,7 @@ import gcs.run.envelope as envelope
 from gcs import load_mission
 from gcs.core.controller import Limits
 from gcs.run.agent import AgentController
-from gcs.run.bus import Bus
+from gcs.run.bus import Bus, open_config
 from gcs.run.clock import LockstepClock
 from gcs.run.envelope import Envelope, check_state, clamp_command
 from gcs.run.link import Links, ListenOnly
@@ -30,6 +32,8 @@ from protocol.geodesy import GeoOrigin
 from protocol.payloads import AgentState, decode_agent_state, encode
 from protocol.ports import free_udp_block
 from protocol.simctl import SimControlClient
+from protocol.zenoh_keys import agent_command_key, agent_edges_key
+from tests.simtools.ports import free_tcp_port
 from tests.simtools.process import SimProcess
 
 SQUARE = np.array([[-6.0, -6.0], [6.0, -6.0], [6.0, 6.0], [-6.0, 6.0]])
@@ -72,47 +76,49 @@ def test_check_state_still_refuses_non_finite_positions():
 
 
 # --- objects handed to in-process subscribers are what their decoders would give ----------------------
-class _Capture(Bus):
-    """A Bus without zenoh that records put(key, data, known)."""
-
-    def __init__(self) -> None:  # no session
-        self.puts: list[tuple[str, bytes, tuple | None]] = []
-
-    def put(self, key, data, known=None) -> None:
-        self.puts.append((key, data, known))
-
-    def subscribe(self, *a, **k) -> None:
-        pass
-
-    def liveliness(self, *a, **k) -> None:
-        pass
-
-    def token(self, key):
-        class _T:
-            def undeclare(self) -> None:
-                pass
-
-        return _T()
-
-
 def test_the_known_objects_equal_the_decoded_payloads():
+    # The agent's controller on the run's real zenoh bus (a router in this process): its in-process
+    # subscribers get the objects it encoded (no decode); another session gets the bytes over zenoh. Each
+    # object is what its decoder makes of those bytes, of the same type.
     m = load_mission("missions/paper.toml")
     cfg, grid = m.controller_config(), m.grid()
-    bus = _Capture()
-    ctl = AgentController(int(m.ids[0]), m, cfg, grid, bus, stale_age=0.25, wait=0.0, events=lambda *a, **k: None)
-    states = m.initial_states()
-    t = np.float64(0.1)  # numpy scalars where a caller might pass them
-    for j, s in zip(m.ids, states, strict=True):
-        ctl.inbox._on_state(AgentState(int(j), float(t), tuple(map(float, s[:3])), (0.0, 0.0, 0.0), float(s[3])))
-    assert ctl.perceive_step(float(t)) and ctl.decide_step(float(t)) is not None
-    kinds = set()
-    for _key, data, known in bus.puts:
-        assert known is not None
-        decode, obj = known
-        assert decode(data) == obj
-        assert type(decode(data)) is type(obj)
-        kinds.add(type(obj))
-    assert kinds == {AgentEdges, AgentCommand}
+    port = free_tcp_port()
+    with Bus(open_config("router", listen=[f"tcp/127.0.0.1:{port}"]), lambda *a, **k: None) as bus:
+        local: dict[str, list] = {"edges": [], "cmd": []}
+        bus.subscribe(agent_edges_key(m.name), decode_agent_edges, local["edges"].append, ids=m.ids)
+        bus.subscribe(agent_command_key(m.name), decode_agent_command, local["cmd"].append, ids=m.ids)
+        other = zenoh.open(open_config("client", connect=[f"tcp/127.0.0.1:{port}"]))
+        try:
+            remote: list[tuple[str, bytes]] = []
+            subs = [other.declare_subscriber(k, lambda s: remote.append((str(s.key_expr), s.payload.to_bytes())))
+                    for k in (agent_edges_key(m.name), agent_command_key(m.name))]
+            time.sleep(0.5)  # the subscriptions reach the router
+            ctl = AgentController(int(m.ids[0]), m, cfg, grid, bus, stale_age=0.25, wait=0.0,
+                                  events=lambda *a, **k: None)
+            states = m.initial_states()
+            t = np.float64(0.1)  # numpy scalars where a caller might pass them
+            for j, s in zip(m.ids, states, strict=True):
+                ctl.inbox._on_state(AgentState(int(j), float(t), tuple(map(float, s[:3])), (0.0, 0.0, 0.0),
+                                               float(s[3])))
+            assert ctl.perceive_step(float(t)) and ctl.decide_step(float(t)) is not None
+            assert len(local["edges"]) == len(local["cmd"]) == 1  # at once, in this thread
+            end = time.monotonic() + 10.0
+            while len(remote) < 2 and time.monotonic() < end:
+                time.sleep(0.01)
+            for sub in subs:
+                sub.undeclare()
+        finally:
+            other.close()
+    assert sorted(k for k, _ in remote) == sorted([agent_edges_key(m.name, int(m.ids[0])),
+                                                  agent_command_key(m.name, int(m.ids[0]))])
+    for key, data in remote:
+        decode, obj = ((decode_agent_edges, local["edges"][0]) if key == agent_edges_key(m.name, int(m.ids[0]))
+                       else (decode_agent_command, local["cmd"][0]))
+        assert decode(data) == obj and type(decode(data)) is type(obj)
+    assert {type(local["edges"][0]), type(local["cmd"][0])} == {AgentEdges, AgentCommand}
+
+
+def test_payloads_built_from_numpy_scalars_decode_to_themselves():
     # the supervisor's state puts: built the same way as in ControlStep._publish
     pos, vel = np.array([1.0, -2.5, 3.0]), np.array([0.1, 0.0, -0.2])
     px, py, pz = pos.tolist()
