@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 RUNS   ?= runs
 
-.PHONY: demo test test-fast lint bench clean venv
+.PHONY: demo test test-fast lint bench clean venv mutation
 
 venv: $(STAMP)
 
@@ -50,3 +50,12 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) $(RUNS) .pytest_cache .ruff_cache
+
+# Mutation testing of gcs/core and protocol (cosmic-ray, tools/mutation.py): does `pytest -m fast` notice a
+# changed line? Not part of `make test` (hours for every mutant). A subset: `make mutation
+# MUTATE="gcs/core/grid.py protocol/wire.py" SAMPLE=20`; sessions persist in .mutation/ and carry on.
+MUTATE ?=
+SAMPLE ?=
+mutation: $(STAMP)
+	$(BIN)/python tools/mutation.py issue
+	$(BIN)/python tools/mutation.py run $(MUTATE) $(if $(SAMPLE),--sample $(SAMPLE))
