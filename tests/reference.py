@@ -420,3 +420,17 @@ def holes_reference(centres: np.ndarray, radii: np.ndarray, polygon: np.ndarray,
     return HolesReference(len(holes), tuple(float(size[k] * h * h) for k in holes),
                           tuple(float((2 * rim_px[k] + 4) * h * h) for k in holes), out, h, float(x[0]),
                           float(y[0]))
+
+
+# ---- the cost, eqs. (5)-(7) -----------------------------------------------------------------------------
+
+
+def coverage_cost_reference(states: np.ndarray, grid: Grid, model: SensingModel) -> tuple[float, float]:
+    """(H_C, H_O) of a team (states (n, 4)) over every cell of the grid: H_C the integral of the best f,
+    H_O of the sum of the others' (eqs. 5-7), with the numpy f above."""
+    s = np.asarray(states, dtype=float).reshape(-1, 4)
+    if not s.shape[0]:
+        return 0.0, 0.0
+    F = np.stack([sensing(p, grid.x, grid.y, model) for p in s])
+    best = F.max(axis=0)
+    return float(np.sum(best * grid.weight)), float(np.sum((F.sum(axis=0) - best) * grid.weight))

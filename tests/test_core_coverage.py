@@ -7,7 +7,7 @@ import pytest
 
 from gcs.core.coverage import FieldCache, coverage_cost, coverage_gradients, local_coverage
 from tests.core_cases import PAPER_MODEL, f_paper, square_grid
-from tests.reference import local_gradient_reference
+from tests.reference import coverage_cost_reference, local_gradient_reference
 
 MODEL = PAPER_MODEL
 GAUSS = [(3000.0, np.array([0.5, 0.8]), np.array([[4.0, 1.0], [1.0, 3.0]]))]
@@ -159,6 +159,11 @@ def test_team_pass_equals_each_agents_own_computation():
     neighbours = [np.array([k for k in rng.permutation(7) if k != a]) for a in range(7)]
     team = team_local_coverage(states, neighbours, grid, model)
     for a in range(7):
+        # The kernel against the independent reference (eq. 13 over the whole grid, numpy f and df) ...
+        ref = local_gradient_reference(states[a], states[neighbours[a]], grid, model)
+        np.testing.assert_allclose(team[a].grad, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+        # ... and, a consistency test of two public paths (the offline team's pass, one agent's own
+        # controller), the same numbers to the bit.
         own = local_coverage(states[a], states[neighbours[a]], grid, model)
         np.testing.assert_array_equal(team[a].grad, own.grad)
         assert team[a].conic_neighbours == own.conic_neighbours
@@ -180,6 +185,11 @@ def test_cost_from_the_team_pass_fields_is_the_same_bit_for_bit():
     C.team_local_coverage(states, [np.array([k for k in range(9) if k != a]) for a in range(9)], grid, model)
     assert C._last_fields and C._last_fields[0].grid is grid
     memo = C.coverage_cost(states, grid, model)
+    # The kernel against the independent reference (eqs. 5-7 over every cell, numpy f) ...
+    h_c, h_o = coverage_cost_reference(states, grid, model)
+    assert memo.H_C == pytest.approx(h_c, rel=1e-12) and memo.H_O == pytest.approx(h_o, rel=1e-12)
+    assert memo.H == pytest.approx(h_c - h_o, rel=1e-12) and h_o > 0.01 * h_c  # overlaps: H_O counts
+    # ... and, a consistency test of the memo (the team pass's fields) with the computation from scratch.
     C._last_fields.clear()
     assert memo == C.coverage_cost(states, grid, model)
     moved = states.copy()
@@ -209,7 +219,22 @@ def test_team_windows_are_each_agents_window():
     states = np.column_stack([rng.uniform(-7, 7, 400), rng.uniform(-7, 7, 400), rng.uniform(0.5, 9, 400),
                               rng.uniform(2, 16, 400)])
     win = team_windows(states, grid, MODEL)
+    X, Y = np.meshgrid(grid.x, grid.y)
     for p, w in zip(states, win, strict=True):
+        # Independently: every cell whose centre the field of view reaches (Delta = r z / lambda) is in the
+        # window, which is in the grid and at most two cells beyond the disk's box on each side.
+        delta = MODEL.r * p[2] / p[3]
+        jj, ii = np.nonzero((X - p[0]) ** 2 + (Y - p[1]) ** 2 <= delta * delta)
+        j0, j1, i0, i1 = (int(v) for v in w)
+        assert 0 <= j0 <= j1 and 0 <= i0 <= i1
+        if j1 > j0 and i1 > i0:  # (an empty window may lie beyond the grid: no cell is read)
+            assert j1 <= grid.y.size and i1 <= grid.x.size
+        if jj.size:
+            assert j0 <= jj.min() and jj.max() < j1 and i0 <= ii.min() and ii.max() < i1
+        if j1 > j0 and i1 > i0:
+            assert grid.x[i0] >= p[0] - delta - 2 * grid.res and grid.x[i1 - 1] <= p[0] + delta + 2 * grid.res
+            assert grid.y[j0] >= p[1] - delta - 2 * grid.res and grid.y[j1 - 1] <= p[1] + delta + 2 * grid.res
+        # A consistency test of two product paths: the compiled windows are `agent_window`'s.
         sy, sx = agent_window(grid, p, MODEL.r)
         assert tuple(w) == (sy.start, sy.stop, sx.start, sx.stop)
     assert any(w[0] == w[1] or w[2] == w[3] for w in win) and any(w[0] > 0 and w[3] < grid.x.size for w in win)

@@ -316,6 +316,8 @@ def test_a_request_missed_at_the_all_hard_answer_skips_osqp_with_the_same_answer
     u_nom = np.array([0.0, -1.0, 0.0, 0.0])
     fast = FilterQP(2, 1.0, soft_rows=2).solve(u_nom, A, lo, hi, np.zeros(4), soft=soft, price=price)
     assert not runs
+    # (The independent expectation is the closed form at the end: u_x = price 0.6, u_y = -0.2; the
+    # comparison with the full path below is a consistency test of two product paths.)
     # The path after the compiled front (`_front` has REQUEST_MISS compiled in), told never to skip.
     monkeypatch.setattr(Q, "REQUEST_MISS", INF)
     full = FilterQP(2, 1.0, soft_rows=2)._solve_osqp(u_nom, A, lo, hi, np.zeros(4), soft, price)
@@ -389,6 +391,9 @@ def test_the_compiled_front_answers_as_the_solver_path_does():
         if code != Q._F_DONE:
             continue
         settled += 1
+        if not np.any(prices > 0):  # independently: u_nom inside every row is its own answer (to an ulp)
+            np.testing.assert_allclose(u, u_nom, rtol=4.5e-16, atol=1e-300)
+        # A consistency test of two product paths (`solve` with and without the compiled front).
         full = qp._solve_osqp(u_nom, A, lo, hi, np.zeros(4), tiers, prices)
         assert full.status == "solved"
         np.testing.assert_array_equal(u, full.u)
@@ -403,7 +408,7 @@ def test_step_one_on_osqp_answers_as_the_solver_path_does():
     import gcs.core.qp as Q
 
     rng = np.random.default_rng(21)
-    need = 0
+    need = checked = 0
     for _ in range(300):
         A, lo, hi, tiers, prices, u_nom = _random_filter_problem(rng, 0.3, 3.0)
         fast, full = FilterQP(8, 0.3, soft_rows=8), FilterQP(8, 0.3, soft_rows=8)
@@ -412,8 +417,17 @@ def test_step_one_on_osqp_answers_as_the_solver_path_does():
             continue
         need += 1
         a = fast.solve(u_nom, A, lo, hi, np.zeros(4), soft=tiers, price=prices)
+        # Independently: with no request, where every row can hold at once the answer is the minimiser
+        # with every row hard (the exact L1 penalty), found by enumerating active sets in W = diag(1, 1, 1, 0.3).
+        if not np.any(prices > 0):
+            brute = _brute_force(u_nom, A, lo, hi, np.array([1.0, 1.0, 1.0, 0.3]))
+            if brute is not None:
+                checked += 1
+                assert a.status == "solved"
+                np.testing.assert_allclose(a.u, brute, rtol=0, atol=1e-7 * (1 + np.abs(brute).max()))
+        # A consistency test of two product paths (`solve`'s compiled step 1 and `_solve_osqp`'s).
         b = full._solve_osqp(u_nom, A, lo, hi, np.zeros(4), tiers, prices)
         assert (a.status, a.exact, a.violation) == (b.status, b.exact, b.violation)
         np.testing.assert_array_equal(a.u, b.u)
         np.testing.assert_array_equal(a.slack, b.slack)
-    assert need > 100
+    assert need > 100 and checked > 30
