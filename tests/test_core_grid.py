@@ -107,3 +107,11 @@ def test_a_random_convex_polygon_is_held_by_its_cells(seed):
     np.testing.assert_allclose(g.y, ref.y, rtol=0, atol=1e-12)
     np.testing.assert_allclose(g.phi, ref.phi, rtol=1e-12)
     np.testing.assert_allclose(g.weight, ref.weight, rtol=1e-12)
+
+
+def test_a_polygon_without_width_or_height_still_has_a_row_and_a_column():
+    # Q degenerate to a segment (width 0, then height 0): one column (row) of cells, none of them in Q's
+    # interior but every one of them on the segment's line, so the grid's arrays are never empty.
+    for poly in (np.array([[1.0, -2.0], [1.0, 2.0], [1.0, 0.0]]), np.array([[-2.0, 1.0], [2.0, 1.0], [0.0, 1.0]])):
+        g = make_grid(poly, 0.5, 1.0, [])
+        assert g.weight.shape == (g.y.size, g.x.size) and min(g.x.size, g.y.size) == 1 and max(g.shape) == 8
