@@ -4,6 +4,7 @@ part of `make test`.
 
     python tools/mutation.py run [MODULE ...] [--sample N] [--seed S]   mutate, test, report (default: all)
     python tools/mutation.py report [MODULE ...]                       the score of the sessions run so far
+    python tools/mutation.py retest [MODULE ...]                       the survivors again (after a test was added)
     python tools/mutation.py issue                                     issue 22's two mutants, each tested
     python tools/mutation.py test MODULE                               (cosmic-ray's test command, per mutant)
 
@@ -166,6 +167,23 @@ def run(modules: list[str], sample: int | None, seed: int) -> None:
     report(modules)
 
 
+def retest(modules: list[str]) -> None:
+    """Forget the survivors' results (only theirs) and run them again: after tests were added for them."""
+    import sqlite3
+
+    warm()
+    for module in modules:
+        session = STATE / f"{_slug(module)}.sqlite"
+        if not session.exists():
+            continue
+        with sqlite3.connect(session) as db:
+            n = db.execute("DELETE FROM work_results WHERE test_outcome = 'SURVIVED'").rowcount
+        print(f"mutation: {module}: {n} survivors again ...", flush=True)
+        if n:
+            _cr("exec", str(_config(module)), str(session))
+    report(modules)
+
+
 def _equivalent() -> set[tuple[str, str, int]]:
     out = set()
     if EQUIVALENT.exists():
@@ -239,6 +257,7 @@ def main() -> None:
     r.add_argument("--sample", type=int)
     r.add_argument("--seed", type=int, default=22)
     sub.add_parser("report").add_argument("modules", nargs="*")
+    sub.add_parser("retest").add_argument("modules", nargs="*")
     sub.add_parser("issue")
     sub.add_parser("test").add_argument("module")
     a = ap.parse_args()
@@ -246,6 +265,8 @@ def main() -> None:
         run(a.modules or MODULES, a.sample, a.seed)
     elif a.cmd == "report":
         report(a.modules or MODULES)
+    elif a.cmd == "retest":
+        retest(a.modules or MODULES)
     elif a.cmd == "issue":
         issue()
     else:
