@@ -36,3 +36,37 @@ def test_the_geodetic_origin_takes_the_closed_ranges(lat, lon):
 def test_the_geodetic_origin_refuses_beyond_them(lat, lon, name):
     with pytest.raises(ValueError, match=f"GeoOrigin.{name}"):
         GeoOrigin(lat, lon, 488.0)
+
+
+def test_fields_of_view_are_their_closed_forms():
+    import math
+
+    from protocol.camera import hfov_rad, vfov_rad
+
+    # 2 atan(s / 2f): a sensor side equal to 2 f sees a right angle; equal to f, 2 atan(1/2).
+    assert hfov_rad(24.0, 12.0) == pytest.approx(math.pi / 2, rel=1e-15)
+    assert vfov_rad(24.0, 12.0) == pytest.approx(math.pi / 2, rel=1e-15)
+    assert vfov_rad(6.0, 6.0) == pytest.approx(2 * math.atan(0.5), rel=1e-15)
+
+
+def test_zoom_percent_is_clamped_to_the_lens_range():
+    from protocol.camera import LensRange
+
+    lens = LensRange(2.8, 12.0)
+    assert lens.from_percent(0.0) == 2.8 and lens.from_percent(100.0) == 12.0
+    assert lens.from_percent(150.0) == 12.0 and lens.from_percent(100.5) == 12.0 and lens.from_percent(-5.0) == 2.8
+    assert lens.from_percent(50.0) == pytest.approx(7.4, rel=1e-15)
+
+
+def test_key_chunks_and_ids():
+    from protocol.zenoh_keys import alive_key, chunk, id_from_key
+
+    assert chunk("".join(["*"])) == "*"  # the wildcard by value, however the string was made
+    assert chunk(7) == "7" and chunk("a.b-c_1") == "a.b-c_1"
+    for bad in ("a/b", "", "**", True, -1):
+        with pytest.raises(ValueError):
+            chunk(bad)
+    assert id_from_key(alive_key("m", 3)) == "3"
+    for bad in ("coverage/m/alive", "coverage/m", "other/m/alive/3", "coverage/m/grid/3"):
+        with pytest.raises(ValueError, match="not a coverage key"):
+            id_from_key(bad)
