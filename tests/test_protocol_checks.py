@@ -70,3 +70,15 @@ def test_key_chunks_and_ids():
     for bad in ("coverage/m/alive", "coverage/m", "other/m/alive/3", "coverage/m/grid/3"):
         with pytest.raises(ValueError, match="not a coverage key"):
             id_from_key(bad)
+
+
+def test_px4_custom_mode_round_trips_over_the_whole_uint32():
+    from protocol.px4 import decode_custom_mode, encode_custom_mode
+
+    assert decode_custom_mode(0) == (0, 0)  # a HEARTBEAT before any mode is set
+    assert decode_custom_mode(0xFFFFFFFF) == (255, 255)
+    for main, sub in ((0, 0), (6, 0), (4, 3), (255, 255)):
+        assert decode_custom_mode(encode_custom_mode(main, sub)) == (main, sub)
+    for bad in (-1, 2**32):
+        with pytest.raises(ValueError, match="uint32"):
+            decode_custom_mode(bad)
