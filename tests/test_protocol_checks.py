@@ -61,7 +61,7 @@ def test_zoom_percent_is_clamped_to_the_lens_range():
 def test_key_chunks_and_ids():
     from protocol.zenoh_keys import alive_key, chunk, id_from_key
 
-    assert chunk("".join(["*"])) == "*"  # the wildcard by value, however the string was made
+    assert chunk("".join(["*"])) == "*"  # the wildcard
     assert chunk(7) == "7" and chunk("a.b-c_1") == "a.b-c_1"
     for bad in ("a/b", "", "**", True, -1):
         with pytest.raises(ValueError):
