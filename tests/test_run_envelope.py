@@ -323,13 +323,12 @@ class _Vehicle:
     """What ControlStep._verdict reads of a link's Vehicle."""
 
     def __init__(self, agent_id: int = 0):
-        from types import SimpleNamespace
-
+        from gcs.run.link import Telemetry
         from protocol.px4 import Px4Mode
 
-        self.tel = SimpleNamespace(armed=True, mode=Px4Mode.OFFBOARD, custom_mode=0, local_seq=0, local_t=0.0,
-                                   heartbeat_t=0.0)
-        self.pos, self.vel = np.array([0.0, 0.0, 3.0]), np.zeros(3)
+        self.tel = Telemetry(armed=True, mode=Px4Mode.OFFBOARD, custom_mode=0, local_seq=0, local_t=0.0,
+                             heartbeat_t=0.0)  # the link's own record: every field the watch may read
+        self.pos, self.vel = np.array([5.0 * agent_id, 0.0, 3.0]), np.zeros(3)  # apart: no separation hold
         self.agent_id = agent_id
 
     def heartbeat_age(self, now):
@@ -395,7 +394,7 @@ def _fly(cs, w, v, t0, t1, *, positions=True, heartbeats=(), sent=(0.0, 0.0, 0.0
 
 def test_the_watch_sees_a_stopped_position_stream_but_not_a_stall():
     cs, w = _watcher()
-    v = _Vehicle()
+    v = cs.vehicles[0]  # the watched one of the team (the others are 5 m apart: no separation hold)
     assert _fly(cs, w, v, 0.0, 1.0, heartbeats=(0.0, 1.0)) is None
     # A stall of 1.5 s (vehicle and link): the first message after it is a HEARTBEAT, a position next tick.
     assert _fly(cs, w, v, 2.5, 2.5, positions=False, heartbeats=(2.5,)) is None
@@ -409,13 +408,13 @@ def test_the_watch_tells_disarm_takeover_failsafe_and_not_following():
     from protocol.px4 import Px4Mode
 
     cs, w = _watcher()
-    v = _Vehicle()
+    v = cs.vehicles[0]  # the watched one of the team (the others are 5 m apart: no separation hold)
     assert _fly(cs, w, v, 0.0, 2.0, heartbeats=(0.0, 1.0, 2.0)) is None  # following (at rest, setpoints 0)
     v.vel = np.array([1.2, 0.0, 0.0])  # pushed by someone else's setpoints
     t, (reason, _) = _fly(cs, w, v, 2.05, 5.0, heartbeats=(3.0, 4.0))
     assert reason == "not_following" and t < 3.2
     cs, w = _watcher()
-    v = _Vehicle()
+    v = cs.vehicles[0]  # the watched one of the team (the others are 5 m apart: no separation hold)
     _fly(cs, w, v, 0.0, 1.0)
     v.tel.mode = Px4Mode.POSCTL
     assert cs._verdict(v, w, 1.05)[0] == "taken_over"  # our setpoints were streaming
