@@ -21,6 +21,7 @@ large for a float all raise MissionError naming the key. Every number also has a
                                     at most 100 Gaussians
     sensing.r                       0 .. 1e3 lens units;  kappa 0 .. 100;  R 0 .. 1e4 m;  sigma 1e-3 .. 1e4 m
     cbf.M                           0 .. 1e4 m;  w_lambda 1e-6 .. 1e9;  alpha_gain 0 .. 1e6;  limits_gain 0 .. 1e3
+    cbf.state_error                 0 .. 100 m (0 included: exact states)
     limits.speed / climb            0 .. 30 m/s / 0 .. 10 m/s (a multicopter; PX4's own caps are lower)
     limits.zoom_rate                0 .. 1e3 lens units/s
     limits.z_min, z_max             0 .. 1e4 m
@@ -190,7 +191,7 @@ _SECTIONS: dict[str, dict[str, tuple[str, Any]]] = {
     # (m/s)^2); the file's focal lengths are in mm, so the controller uses w_lambda * 1e-6 per (mm/s)^2
     # (BarrierSettings.w_lens): the paper's 1e5 is 0.1 per (mm/s)^2.
     "cbf": {"enabled": ("bool", REQUIRED), "M": ("pos", REQUIRED), "w_lambda": ("pos", REQUIRED),
-            "alpha_gain": ("pos", 1.0), "limits_gain": ("pos", 1.0)},
+            "alpha_gain": ("pos", 1.0), "limits_gain": ("pos", 1.0), "state_error": ("nonneg", 0.0)},
     "limits": {"speed": ("pos", REQUIRED), "climb": ("pos", REQUIRED), "zoom_rate": ("pos", REQUIRED),
                "z_min": ("pos", REQUIRED), "z_max": ("pos", REQUIRED), "focal_min": ("pos", REQUIRED),
                "focal_max": ("pos", REQUIRED), "min_separation": ("nonneg", 0.0),
@@ -223,6 +224,7 @@ BOUNDS: dict[str, tuple[float, float, str, str]] = {
     "cbf.w_lambda": (1e-6, 1e9, "", "QP weight of the zoom, the QP scales by its square root"),
     "cbf.alpha_gain": (0.0, 1e6, "1/(s m^4)", "alpha(h) is capped at h / dt anyway"),
     "cbf.limits_gain": (0.0, 1e3, "1/s", "capped at 1 / dt <= 1000 anyway"),
+    "cbf.state_error": (0.0, 100.0, "m", "bound of the position estimates' error per axis"),
     "limits.speed": (0.0, 30.0, "m/s", "a multicopter's horizontal speed"),
     "limits.climb": (0.0, 10.0, "m/s", "a multicopter's vertical speed"),
     "limits.zoom_rate": (0.0, 1e3, "lens units/s", "focal-length rate"),

@@ -176,3 +176,66 @@ def shared_barrier(p_i: np.ndarray, p_j: np.ndarray, p_k: np.ndarray, r: float, 
     if not ok[0]:
         raise ValueError("radical centre undefined: the three field-of-view centres are collinear or coincide")
     return SharedBarrier(float(B[0]), grad[0], float(h[0]), float(power[0]))
+
+
+SECOND_ORDER_FACTOR = 2.0  # the robust margin's second-order term, counted this many times (`robust_margin`)
+
+
+@njit(cache=True)
+def _position_norm1(g: np.ndarray) -> float:
+    """|g_x| + |g_y| + |g_z| of a gradient (4,): the first-order change per metre of box error."""
+    return abs(g[0]) + abs(g[1]) + abs(g[2])
+
+
+@njit(cache=True)
+def _trio_gradients(trio: np.ndarray, r: float, M: float) -> tuple[float, np.ndarray, bool]:
+    """B_T of the triangle trio (3, 4) and dB_T/dp_m (3, 4) of its three members (ok False if collinear)."""
+    grads = np.zeros((3, 4))
+    B0 = 0.0
+    for m in range(3):
+        o1, o2 = (1, 2) if m == 0 else (0, 2) if m == 1 else (0, 1)
+        B, g, _, _, ok = shared_barriers(trio[m], trio[o1:o1 + 1], trio[o2:o2 + 1], r, M)
+        if not ok[0]:
+            return 0.0, grads, False
+        grads[m] = g[0]
+        if m == 0:
+            B0 = B[0]
+    return B0, grads, True
+
+
+@njit(cache=True)
+def robust_margin(p_i: np.ndarray, p_j: np.ndarray, p_k: np.ndarray, r: float, M: float, eps: float) -> float:
+    """A bound m [m^2] of |B_T(p_hat) - B_T(p)| when each member's position estimate is off by at most eps [m]
+    on each axis (x, y, z; the focal length known exactly): the triangle's barrier is enforced as
+    B_T - m, so that B_T(p) >= 0 whenever B_T(p_hat) >= m. p_i, p_j, p_k (4,) the estimates.
+
+    Second-order Taylor bound over the box |d| <= eps (9 position coordinates of the three members):
+        |B_T(p + d) - B_T(p)| <= eps sum_a |g_a| + eps^2 / 2 sum_ab |H_ab|,
+    g = dB_T/dpos (analytic), H its Hessian by central differences of g at step eps (the secant
+    curvature over the box, which also takes in most of the third-order term); the second-order term is
+    counted twice (SECOND_ORDER_FACTOR) for the rest. `docs/design.md`, "Bounded state error". Returns 0
+    when eps is 0, inf when the estimates' centres are collinear."""
+    if not eps > 0:
+        return 0.0
+    trio = np.empty((3, 4))
+    trio[0], trio[1], trio[2] = p_i, p_j, p_k
+    _, g0, ok = _trio_gradients(trio, r, M)
+    if not ok:
+        return math.inf
+    first = 0.0
+    for m in range(3):
+        first += _position_norm1(g0[m])
+    second = 0.0
+    for m in range(3):
+        for c in range(3):
+            up, down = trio.copy(), trio.copy()
+            up[m, c] += eps
+            down[m, c] -= eps
+            _, gu, oku = _trio_gradients(up, r, M)
+            _, gd, okd = _trio_gradients(down, r, M)
+            if not (oku and okd):
+                return math.inf
+            for n in range(3):
+                for e in range(3):
+                    second += abs(gu[n, e] - gd[n, e]) / (2.0 * eps)
+    return eps * first + SECOND_ORDER_FACTOR * 0.5 * eps * eps * second

@@ -24,7 +24,10 @@ The hole guards, each a soft row of the QP (a slack with an exact L1 penalty; th
   while the others make up for it, by at most TRADE_CAP (B_T - level_T) per step, the third staying the
   guarantee and the rest a request priced at the joint filter's multiplier (met as far as it is
   worth). level_T is 0, or below 0 for a triangle that entered the filled set inside the margin (it
-  ratchets up to 0).
+  ratchets up to 0). With a declared bound eps on the position estimates' error ([cbf] state_error), the
+  budget is alpha(B_T - m_T - level_T), m_T >= |B_T(estimate) - B_T(truth)| (`robust_margin`), so that
+  the truth's B_T stays above the level while the estimate's stays above m_T (docs/design.md, "Bounded
+  state error").
 - a pocket: a power-diagram edge {i, k} crossing the segment of centres, with the two fields of view
   apart by less than a few steps' worth of closing: g = |c_i - c_k| - Delta_i - Delta_k >= POCKET_GAP,
   each of the two taking half: grad_i g . u_i >= -alpha_g(g - POCKET_GAP) / 2.
@@ -54,7 +57,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from gcs.core.barrier import shared_barriers
+from gcs.core.barrier import robust_margin, shared_barriers
 from gcs.core.coverage import FieldCache, LocalCoverage, local_coverage
 from gcs.core.grid import Grid
 from gcs.core.neighbours import _TOL, _power_spans, _power_vertices, tie_break
@@ -82,8 +85,8 @@ POCKET_GAP = 0.02  # [m] how far apart a guarded pocket's two fields of view sta
 # (P_METRIC: 4 entries).
 P_R, P_M, P_GAIN, P_METRIC, P_GAMMA, P_CLIMB, P_ZOOM, P_ZMIN, P_ZMAX, P_FMIN, P_FMAX, P_AIN, P_DT = (
     0, 1, 2, 3, 7, 8, 9, 10, 11, 12, 13, 14, 15)
-P_ALPHA, P_SPEED = 16, 17
-N_PARAMS = 18
+P_ALPHA, P_SPEED, P_EPS = 16, 17, 18
+N_PARAMS = 19
 _OCTAGON = np.array([[math.cos(a), math.sin(a)] for a in np.arange(4) * math.pi / 4])
 
 
@@ -101,13 +104,16 @@ class BarrierSettings:
     """The hole barriers and the filter QP (the mission file's [cbf]): enabled; M: margin [m]; w_lambda:
     the weight of dlambda/dt in W, in the paper's unit (focal length in metres: per (m/s)^2; the QP uses
     `w_lens` = w_lambda * LENS_UNIT^2 per (lens unit/s)^2); alpha_gain: gain of alpha(h) = h^3;
-    limits_gain: gain of the limit barriers."""
+    limits_gain: gain of the limit barriers; state_error: the bound eps [m] of every agent's position
+    error on each axis (0: states exact), from which each triangle's robust margin comes
+    (`gcs.core.barrier.robust_margin`)."""
 
     enabled: bool
     M: float
     w_lambda: float
     alpha_gain: float = 1.0
     limits_gain: float = 1.0
+    state_error: float = 0.0
 
     @property
     def w_lens(self) -> float:
@@ -215,6 +221,7 @@ class ControllerConfig:
         par[P_AIN] = lim.speed * math.cos(math.pi / 8)
         par[P_DT], par[P_ALPHA] = self.dt, self.cbf.alpha_gain
         par[P_SPEED] = lim.speed
+        par[P_EPS] = self.cbf.state_error
         par.flags.writeable = False
         return par
 
@@ -699,6 +706,8 @@ def _triangle_guards(p_i: np.ndarray, pj: np.ndarray, pk: np.ndarray, mem_kind: 
             lv = 0.0 if B >= 0 else B - ENTRY_BAND
         level[t], B_out[t], h_out[t] = lv, B, hs[t]
         e = B - lv
+        if par[P_EPS] > 0:  # bounded state error: B_T(truth) >= B_T(estimate) - margin
+            e -= robust_margin(p_i, pj[t], pk[t], r, M, par[P_EPS])
         budget = class_k(e, par[P_ALPHA], dt)
         share = -budget / 3.0
         if shared[t]:

@@ -114,6 +114,22 @@ def preflight(m: Mission, cfg: ControllerConfig) -> dict[str, Any]:
         bad = [(i, j, k, h) for i, bs in ev.barriers.items() for j, k, h in bs if h <= 0]
         raise PreflightError(f"agents: barrier h_ijk <= 0 at the start for triangle(s) {bad[:4]}: the fields of "
                              "view must overlap with margin cbf.M")
+    eps = cfg.cbf.state_error
+    if cfg.cbf.enabled and eps > 0:
+        from gcs.core.barrier import robust_margin, shared_barrier
+
+        states = dict(zip(m.ids, m.initial_states()))
+        worst = None
+        for i, bs in ev.barriers.items():
+            for j, k, _ in bs:
+                p = states[i], states[j], states[k]
+                slack = shared_barrier(*p, cfg.model.r, cfg.cbf.M).B - robust_margin(*p, cfg.model.r, cfg.cbf.M, eps)
+                if worst is None or slack < worst[0]:
+                    worst = (slack, (i, j, k))
+        if worst is not None and worst[0] <= 0:
+            raise PreflightError(f"cbf.state_error: the triangle {worst[1]}'s barrier at the start is "
+                                 f"{-worst[0]:.3g} m^2 short of its robust margin for a state error of {eps:g} m: "
+                                 "overlap the fields of view more or declare a smaller state_error")
     return {"holes": ev.holes, "h_min": ev.h_min, "H": ev.cost.H}
 
 
