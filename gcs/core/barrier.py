@@ -184,7 +184,7 @@ SECOND_ORDER_FACTOR = 2.0  # the robust margin's second-order term, counted this
 @njit(cache=True)
 def _position_norm1(g: np.ndarray) -> float:
     """|g_x| + |g_y| + |g_z| of a gradient (4,): the first-order change per metre of box error."""
-    return abs(g[0]) + abs(g[1]) + abs(g[2])
+    return float(abs(g[0]) + abs(g[1]) + abs(g[2]))
 
 
 @njit(cache=True)

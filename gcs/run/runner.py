@@ -118,7 +118,7 @@ def preflight(m: Mission, cfg: ControllerConfig) -> dict[str, Any]:
     if cfg.cbf.enabled and eps > 0:
         from gcs.core.barrier import robust_margin, shared_barrier
 
-        states = dict(zip(m.ids, m.initial_states()))
+        states = dict(zip(m.ids.tolist(), m.initial_states(), strict=True))
         worst = None
         for i, bs in ev.barriers.items():
             for j, k, _ in bs:
