@@ -1,5 +1,5 @@
 """The robust margin in closed loop, on real processes: `gcs run --sim` (lockstep) with agent-sim's position
-noise on every vehicle, the mission declaring that bound ([cbf] state_error), judged from the simulator's
+noise or latency on every vehicle, the mission declaring that bound ([cbf] state_error), judged from the simulator's
 ground truth (its control port's `truth` op, polled while the run flies) and from the run's own log.
 
 The paper's start allows a state_error up to 0.047 m (tests/test_core_robust.py); this mission is the paper's
@@ -32,9 +32,9 @@ NOISE = 0.05  # [m] agent-sim's noise per axis, and the declared state_error
 DURATION = 8.0  # [s] mission time
 
 
-def _mission(tmp_path: Path, state_error: float) -> Path:
+def _mission(tmp_path: Path, state_error: float, focal: float = 3.8) -> Path:
     text = (ROOT / "missions" / "paper.toml").read_text()
-    text = text.replace("focal_length = 4.0", "focal_length = 3.8")
+    text = text.replace("focal_length = 4.0", f"focal_length = {focal}")
     text = text.replace("limits_gain = 1.0", f"limits_gain = 1.0\nstate_error = {state_error}", 1)
     path = tmp_path / "robust.toml"
     path.write_text(text)
@@ -52,12 +52,13 @@ def _records(path: Path) -> list[dict]:
     return out
 
 
-def _fly(mission: Path, log: Path) -> tuple[int, str, list[dict]]:
-    """`gcs run --sim` with noise on every vehicle; the simulator's truth polled while it flies."""
+def _fly(mission: Path, log: Path, fault: str = f"all:noise={NOISE}@0", duration: float = DURATION
+         ) -> tuple[int, str, list[dict]]:
+    """`gcs run --sim` with a fault on every vehicle; the simulator's truth polled while it flies."""
     token = secrets.token_hex(16)
     env = dict(os.environ, PYTHONUNBUFFERED="1", AGENT_SIM_CONTROL_TOKEN=token)
-    cmd = [sys.executable, "-m", "gcs.cli", "run", str(mission), "--sim", "--duration", str(DURATION), "--log",
-           str(log), "--quiet", "--sim-fault", f"all:noise={NOISE}@0"]
+    cmd = [sys.executable, "-m", "gcs.cli", "run", str(mission), "--sim", "--duration", str(duration), "--log",
+           str(log), "--quiet", "--sim-fault", fault]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT, env=env)
     samples: list[dict] = []
     stop = threading.Event()
@@ -143,3 +144,18 @@ def test_noise_within_the_declared_bound_keeps_the_true_barrier(tmp_path):
     reported = [s["h_min"] for s in steps if s["h_min"] is not None]
     assert min(reported) >= 0.0, min(reported)
     assert all(s["holes"] == 0 for s in steps)
+
+
+def test_latency_as_a_state_error_keeps_the_true_barrier(tmp_path):
+    """Latency L is a state error of at most speed * L (docs/design.md): 0.1 s at the 1 m/s speed limit,
+    declared as state_error = 0.1 m (a start at focal length 3.7 mm, which allows 0.103 m). The true h_ijk
+    stays positive (+1.0 m^2 here); without the margin the same 14 s flight's true h fell to -0.032 m^2
+    (-0.058 over 20 s), below the issue's -0.01."""
+    mission = _mission(tmp_path, 0.1, focal=3.7)
+    rc, out, samples = _fly(mission, tmp_path / "log", "all:latency=0.1@0", duration=14.0)
+    assert rc == 0, out
+    recs = _records(tmp_path / "log" / "mission.jsonl")
+    true_h = _true_h(mission, recs, samples)
+    assert len(true_h) >= 50, len(true_h)
+    assert min(true_h) >= 0.0, min(true_h)
+    assert all(s["holes"] == 0 for s in recs if s.get("type") == "step")
