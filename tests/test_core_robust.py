@@ -140,3 +140,18 @@ def test_preflight_against_the_margin(tmp_path):
     bad = load_mission(_paper_with(tmp_path, "state_error = 0.06"))
     with pytest.raises(PreflightError, match="state_error"):
         preflight(bad, bad.controller_config())
+
+
+def test_collinear_within_the_box_asks_the_barrier_not_to_fall():
+    """Three centres eps from collinear (the third's y = eps): the margin's differences reach a collinear
+    configuration, no bound (the margin is infinite); the guard's rows stay finite, and a guarded one asks
+    for B_T not to fall (its bound is >= 0 when B_T is above its level)."""
+    p = np.array([[-2.0, 0.0, 3.0, 4.0], [2.0, 0.0, 3.0, 4.0], [0.0, 0.05, 3.0, 4.0]])
+    assert robust_margin(p[0], p[1], p[2], R_IMG, M, 0.05) == np.inf
+    mission = load_mission(PAPER)
+    cfg = mission.controller_config()
+    cfg = replace(cfg, cbf=replace(cfg.cbf, state_error=0.05))
+    levels, _, rows, cols, _ = _guards(cfg, p)
+    if not np.isnan(levels[0]):
+        assert np.all(np.isfinite(rows)) and np.all(np.isfinite(cols[:, 0]))
+        assert cols[0, 0] >= 0.0 or cols[0, 1] < 0.0

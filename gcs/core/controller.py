@@ -707,7 +707,9 @@ def _triangle_guards(p_i: np.ndarray, pj: np.ndarray, pk: np.ndarray, mem_kind: 
         level[t], B_out[t], h_out[t] = lv, B, hs[t]
         e = B - lv
         if par[P_EPS] > 0:  # bounded state error: B_T(truth) >= B_T(estimate) - margin
-            e -= robust_margin(p_i, pj[t], pk[t], r, M, par[P_EPS])
+            mg = robust_margin(p_i, pj[t], pk[t], r, M, par[P_EPS])
+            # collinear centres within the error box: no bound; B_T may not fall (or rises to its level)
+            e = e - mg if math.isfinite(mg) else min(e, 0.0)
         budget = class_k(e, par[P_ALPHA], dt)
         share = -budget / 3.0
         if shared[t]:
