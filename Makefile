@@ -47,6 +47,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench_wire.py --json $(RUNS)/bench_wire.json
 	$(BIN)/python tools/bench_run.py --json $(RUNS)/bench_run.json
 	$(BIN)/python tools/campaign.py --missions 300 --jobs 2 --json $(RUNS)/campaign.json
+	$(BIN)/python tools/faulted_campaign.py --missions 300 --jobs 2 --json $(RUNS)/faulted_campaign.json
 
 clean:
 	rm -rf $(VENV) $(RUNS) .pytest_cache .ruff_cache

@@ -253,18 +253,22 @@ def scan_tlog(tlog: Path, origin: GeoOrigin) -> dict[str, Any]:
     return {"landed": landed, "armed": armed, "ever_armed": ever, "pos": pos, "commands": commands}
 
 
-def min_separation(pos: dict[int, list[tuple[float, float, float, float]]], fresh: float = 0.25) -> float | None:
-    """Least 3-D distance between two systems' newest positions, both reported within `fresh` s [m]."""
+def min_separation(pos: dict[int, list[tuple[float, float, float, float]]],
+                   fresh: float = 0.25) -> tuple[float, dict[str, Any]] | None:
+    """Least 3-D distance [m] between two systems' newest positions, both reported within `fresh` s, and
+    where: the two systems and their heights above the world origin [m]; None with fewer than two."""
     events = sorted((p[0], s, p[1:]) for s, ps in pos.items() for p in ps)
     last: dict[int, tuple[float, np.ndarray]] = {}
-    best = math.inf
+    best, where = math.inf, {}
     for t, s, xyz in events:
         v = np.asarray(xyz, float)
         last[s] = (t, v)
         for o, (to, vo) in last.items():
             if o != s and t - to <= fresh:
-                best = min(best, float(np.linalg.norm(v - vo)))
-    return None if best == math.inf else best
+                d = float(np.linalg.norm(v - vo))
+                if d < best:
+                    best, where = d, {"systems": [s, o], "heights": [round(float(v[2]), 2), round(float(vo[2]), 2)]}
+    return None if best == math.inf else (best, where)
 
 
 def _team(mission: Any) -> Any:
@@ -386,10 +390,13 @@ def judge(log_dir: Path, rc: int, output: str, sent: dict[str, Any] | None, plan
 
     # separation
     sep_limit = float(spec.get("vehicles", {}).get("separation") or 1.0)
-    sep = min_separation(scan["pos"])
-    out.update({"min_separation": sep, "separation": sep_limit})
-    if sep is not None and sep < sep_limit and "noise=" not in settings and "bias=" not in settings:
-        fail.append(f"two vehicles {sep:.3f} m apart (separation {sep_limit} m)")
+    closest = min_separation(scan["pos"])
+    sep = None if closest is None else closest[0]
+    out.update({"min_separation": sep, "separation": sep_limit, "closest": None if closest is None else closest[1]})
+    if closest is not None and sep < sep_limit and "noise=" not in settings and "bias=" not in settings:
+        w = closest[1]
+        fail.append(f"systems {w['systems'][0]} and {w['systems'][1]} {sep:.3f} m apart at heights "
+                    f"{w['heights'][0]} and {w['heights'][1]} m (separation {sep_limit} m)")
 
     # hygiene
     started = next((e for e in events if e.get("kind") == "sim_started"), None)
