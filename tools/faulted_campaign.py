@@ -247,7 +247,8 @@ def scan_tlog(tlog: Path, origin: GeoOrigin) -> dict[str, Any]:
                 ever.add(src)
         elif kind == "GLOBAL_POSITION_INT" and msg.get_srcComponent() == 1:
             enu = geodetic_to_enu((msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3), origin)
-            pos.setdefault(src, []).append((float(getattr(msg, "_timestamp", 0.0)), *map(float, enu)))
+            e, n, u = (float(c) for c in enu)
+            pos.setdefault(src, []).append((float(getattr(msg, "_timestamp", 0.0)), e, n, u))
         elif kind == "COMMAND_LONG":
             commands[(msg.target_system, msg.command)] += 1
     return {"landed": landed, "armed": armed, "ever_armed": ever, "pos": pos, "commands": commands}
@@ -393,9 +394,9 @@ def judge(log_dir: Path, rc: int, output: str, sent: dict[str, Any] | None, plan
     closest = min_separation(scan["pos"])
     sep = None if closest is None else closest[0]
     out.update({"min_separation": sep, "separation": sep_limit, "closest": None if closest is None else closest[1]})
-    if closest is not None and sep < sep_limit and "noise=" not in settings and "bias=" not in settings:
+    if closest is not None and closest[0] < sep_limit and "noise=" not in settings and "bias=" not in settings:
         w = closest[1]
-        fail.append(f"systems {w['systems'][0]} and {w['systems'][1]} {sep:.3f} m apart at heights "
+        fail.append(f"systems {w['systems'][0]} and {w['systems'][1]} {closest[0]:.3f} m apart at heights "
                     f"{w['heights'][0]} and {w['heights'][1]} m (separation {sep_limit} m)")
 
     # hygiene
