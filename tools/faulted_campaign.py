@@ -21,7 +21,8 @@ its exit status and what was sent to it):
   armed vehicles (tlog: a HEARTBEAT armed) all are on the ground; 1 otherwise;
 - outcome: every agent landed, held, or lost with a reason its fault explains (a link fault: "link";
   battery: taken over / mode / battery; otherwise none is allowed to be lost); `landed` agents on the
-  ground in the tlog; no `not_landed`;
+  ground in the tlog and, when it armed, commanded down (LAND 21 or a disarm) unless its own battery
+  failsafe landed it; no `not_landed`; nothing armed or sent up after a stop while connecting;
 - signal: a signal sent is honoured: one `interrupted` event, with the signal, in the phase the run was
   in when it was sent or a later one;
 - holes: no hole among the active agents (gcs.core.holes.exact_holes on the logged states) at any step
@@ -334,6 +335,19 @@ def judge(log_dir: Path, rc: int, output: str, sent: dict[str, Any] | None, plan
                         fail.append(f"agent {a} lost ({reason}) without a fault that explains it")
                 elif name == "not_armed" and s in armed:
                     fail.append(f"agent {a} 'not armed' but armed in the tlog")
+        # the commands sent (tlog): nothing armed or sent up after a stop before the arm; a vehicle that
+        # armed and is `landed` was commanded down (LAND 21, or a disarm after the arm: 400 twice), unless
+        # its own battery failsafe brought it down
+        cmds = scan["commands"]
+        if stops and stops[0].get("phase") in ("setup", "connect"):
+            up = sorted({t for (t, c), k in cmds.items() if c in (400, 22) and k})
+            if up:
+                fail.append(f"arm/take-off sent to systems {up} after a stop in {stops[0].get('phase')}")
+        for a in outcome.get("landed", []):
+            s = next(k for k, v in agent_of.items() if v == int(a))
+            own = plan["family"] == "battery" and s in plan["faulty"]
+            if s in armed and not own and not cmds[(s, 21)] and cmds[(s, 400)] < 2:
+                fail.append(f"agent {a} armed and 'landed' but no land or disarm command was sent to it")
         listed = sum(counts.values())
         if listed != mission.n:
             fail.append(f"outcome lists {listed} agents of {mission.n}")
