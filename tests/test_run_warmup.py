@@ -182,3 +182,24 @@ def test_a_cold_kernel_cache_is_said_before_the_command_starts(tmp_path):
         assert warm.returncode == 2 and "note:" not in warm.stderr, warm.stderr
     plot = _gcs("plot", str(tmp_path / "nowhere"), env=empty)  # draws figures: no kernel, no note
     assert "note:" not in plot.stderr
+
+
+def test_a_run_that_compiles_logs_what_a_run_from_the_cache_logs(tmp_path):
+    """The first run after an install compiles the kernels; the next loads them from numba's cache. Both
+    must log the same steps to the last bit (reproducibility within one build). With fastmath on the cell
+    kernels they did not: a caller compiled in the process and one loaded from the cache summed the cells
+    in different orders (the first step's numbers differed)."""
+    import os
+
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba-cache"))  # cold: nothing compiled yet
+    logs = []
+    for name in ("compiled", "cached"):
+        log = tmp_path / name
+        proc = subprocess.run([sys.executable, "-m", "gcs.cli", "simulate", str(root / "missions" / "paper.toml"),
+                               "--duration", "0.5", "--log", str(log), "--quiet"], capture_output=True, text=True,
+                              timeout=600, cwd=root, env=env)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        logs.append([ln for ln in (log / "mission.jsonl").read_text().splitlines() if '"type":"step"' in ln
+                     or '"type": "step"' in ln])
+    assert len(logs[0]) == 11 and logs[0] == logs[1]

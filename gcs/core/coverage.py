@@ -18,7 +18,7 @@ from gcs.core.sensing import SensingModel, field, fov_radius
 
 # Compiled passes over grid cells. eq. (13) on one window, then the team's passes built on it.
 
-@njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def lens_terms(z: float, lam: float, r: float, kappa: float, sigma: float
                ) -> tuple[float, float, float, float, float, float]:
     """The per-agent constants of eq. (13)'s cell terms (`cell_terms`): B, 1 / (1 - B), 1 / B^kappa,
@@ -32,7 +32,7 @@ def lens_terms(z: float, lam: float, r: float, kappa: float, sigma: float
     return B, inv_one_b, 1.0 / Bk, 1.0 / (sigma * sigma), dB * inv_one_b * inv_one_b, kappa * Bk1 * dB
 
 
-@njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def cell_terms(dx: float, dy: float, z: float, f: float, R: float, B: float, inv_one_b: float, inv_Bk: float,
                inv_s2: float, dpers_lam: float, dres_lam: float) -> tuple[float, float, float]:
     """df/dp at one cell (dx, dy) from the agent where its field is f > 0, as (k_xy, k_z, k_l): df/dx =
@@ -53,7 +53,7 @@ def cell_terms(dx: float, dy: float, z: float, f: float, R: float, B: float, inv
     return k_xy, k_z, k_l
 
 
-@njit(cache=True, fastmath=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def gradient_pass(x: float, y: float, z: float, lam: float, r: float, kappa: float, R: float, sigma: float,
                   qx: np.ndarray, qy: np.ndarray, weight: np.ndarray, f_own: np.ndarray, best_other: np.ndarray,
                   mine: np.ndarray) -> np.ndarray:
@@ -62,7 +62,8 @@ def gradient_pass(x: float, y: float, z: float, lam: float, r: float, kappa: flo
     the cells of V_i (f > 0 and f >= best_other).
 
     f_own is the agent's own field on the window, from `field`: the cells are assigned by comparing values
-    that all come from `field`, so equal fields tie exactly, and this loop may be compiled with fastmath.
+    that all come from `field`, so equal fields tie exactly. Not fastmath (see `sensing.field`: a run
+    after a cold compile would sum in another order than one from the cache).
     Each row's chord of the disk (as `field` finds it) in one branch-free loop (selects, vectorised).
     """
     ny, nx = qy.size, qx.size

@@ -55,12 +55,12 @@ _C2, _C3, _C4, _C5, _C6, _C7 = 1 / 2, 1 / 6, 1 / 24, 1 / 120, 1 / 720, 1 / 5040
 _C8, _C9, _C10, _C11, _C12, _C13 = 1 / 40320, 1 / 362880, 1 / 3628800, 1 / 39916800, 1 / 479001600, 1 / 6227020800
 
 
-@njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def exp_neg(t: float) -> float:
     """e^t for t <= 0 (t below -708 is taken as -708: e^-708 = 3e-308), written out so that a loop
     calling it vectorises (the C library's exp is a call per element): t = k ln 2 + r, |r| <= ln 2 / 2,
     e^r by its Taylor polynomial of degree 13, 2^k from its IEEE bits. Relative error a few 1e-16
-    (fastmath may fuse and reorder the range reduction: still below 1e-13 for every t)."""
+    (below 1e-13 relative for every t)."""
     t = max(t, -708.0)
     k = np.floor(t * _LOG2E + 0.5)
     r = (t - k * _LN2_HI) - k * _LN2_LO
@@ -80,7 +80,7 @@ def exp_neg(t: float) -> float:
     return p * two_k
 
 
-@njit(cache=True, fastmath=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def field(x: float, y: float, z: float, lam: float, r: float, kappa: float, R: float, sigma: float,
           qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
     """f(p, q) on the block qy (ny,) x qx (nx,), shape (ny, nx); eq. (2), 0 outside the FOV.
@@ -89,8 +89,10 @@ def field(x: float, y: float, z: float, lam: float, r: float, kappa: float, R: f
     f_pers = (z/d - B) / (1 - B), f_res = B^kappa exp(-(d - R)^2 / (2 sigma^2)), d = |q - p_i|.
     Every field the controllers compare comes from here (an agent's own and its neighbours'), so two
     agents with equal fields tie exactly (both count the cell as theirs) instead of by rounding.
-    Compiled with fastmath and `exp_neg`: each row's cells in the disk (found by bisection when qx is
-    ascending, as a grid's is) in one vectorised loop; accuracy: tests/test_core_accuracy.py."""
+    Compiled with `exp_neg` and error_model='numpy' (no divide-by-zero branch), not fastmath (its
+    reductions' order depends on whether the caller was compiled here or loaded from the cache: a first
+    run would log other numbers than the next): each row's cells in the disk (found by bisection when qx
+    is ascending, as a grid's is) in one loop; accuracy: tests/test_core_accuracy.py."""
     ny, nx = qy.size, qx.size
     out = np.zeros((ny, nx))
     s = math.sqrt(lam * lam + r * r)
