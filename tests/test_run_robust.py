@@ -10,7 +10,6 @@ of a Gaussian noise means).
 
 from __future__ import annotations
 
-import json
 import os
 import secrets
 import subprocess
@@ -26,6 +25,7 @@ from gcs.core.neighbours import regular_triangles
 from gcs.core.sensing import fov_radius
 from gcs.mission import load_mission
 from protocol.simctl import SimControlClient
+from tests.simtools.gcsrun import log_records
 
 ROOT = Path(__file__).resolve().parents[1]
 NOISE = 0.05  # [m] agent-sim's noise per axis, and the declared state_error
@@ -39,17 +39,6 @@ def _mission(tmp_path: Path, state_error: float, focal: float = 3.8) -> Path:
     path = tmp_path / "robust.toml"
     path.write_text(text)
     return path
-
-
-def _records(path: Path) -> list[dict]:
-    out = []
-    if path.exists():
-        for ln in path.read_text().splitlines():
-            try:
-                out.append(json.loads(ln))
-            except json.JSONDecodeError:  # the line being written
-                break
-    return out
 
 
 def _fly(mission: Path, log: Path, fault: str = f"all:noise={NOISE}@0", duration: float = DURATION
@@ -79,7 +68,7 @@ def _fly(mission: Path, log: Path, fault: str = f"all:noise={NOISE}@0", duration
     try:
         end = time.monotonic() + 180
         while thread is None and proc.poll() is None and time.monotonic() < end:
-            started = [r for r in _records(log / "mission.jsonl") if r.get("kind") == "sim_started"]
+            started = [r for r in log_records(log / "mission.jsonl") if r.get("kind") == "sim_started"]
             if started:
                 thread = threading.Thread(target=poll, args=(started[0]["ready"]["control_port"],), daemon=True)
                 thread.start()
@@ -135,7 +124,7 @@ def test_noise_within_the_declared_bound_keeps_the_true_barrier(tmp_path):
     mission = _mission(tmp_path, NOISE)
     rc, out, samples = _fly(mission, tmp_path / "log")
     assert rc == 0, out
-    recs = _records(tmp_path / "log" / "mission.jsonl")
+    recs = log_records(tmp_path / "log" / "mission.jsonl")
     steps = [r for r in recs if r.get("type") == "step"]
     assert len(steps) == round(DURATION / 0.05) + 1
     true_h = _true_h(mission, recs, samples)
@@ -154,7 +143,7 @@ def test_latency_as_a_state_error_keeps_the_true_barrier(tmp_path):
     mission = _mission(tmp_path, 0.1, focal=3.7)
     rc, out, samples = _fly(mission, tmp_path / "log", "all:latency=0.1@0", duration=14.0)
     assert rc == 0, out
-    recs = _records(tmp_path / "log" / "mission.jsonl")
+    recs = log_records(tmp_path / "log" / "mission.jsonl")
     true_h = _true_h(mission, recs, samples)
     assert len(true_h) >= 50, len(true_h)
     assert min(true_h) >= 0.0, min(true_h)

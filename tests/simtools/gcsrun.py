@@ -26,6 +26,18 @@ def _env() -> dict:
     return dict(os.environ, PYTHONUNBUFFERED="1", COLUMNS="200", MAVLINK20="1")
 
 
+def log_records(path: Path) -> list[dict]:
+    """The lines of a mission log that may still be being written (the last, partial one left out)."""
+    out = []
+    if path.exists():
+        for ln in path.read_text().splitlines():
+            try:
+                out.append(json.loads(ln))
+            except json.JSONDecodeError:  # the line being written
+                break
+    return out
+
+
 def alive(pid: int) -> bool:
     """The process exists and is not a zombie."""
     try:
@@ -90,15 +102,7 @@ class GcsRun:
         return self.out.decode(errors="replace")
 
     def records(self) -> list[dict]:
-        path = self.log / "mission.jsonl"
-        out = []
-        if path.exists():
-            for ln in path.read_text().splitlines():
-                try:
-                    out.append(json.loads(ln))
-                except json.JSONDecodeError:  # the line being written
-                    pass
-        return out
+        return log_records(self.log / "mission.jsonl")
 
     def events(self) -> list[dict]:
         return [r for r in self.records() if r.get("type") == "event"]
